@@ -52,8 +52,11 @@ def _rot_x(a: float) -> np.ndarray:
 class PinholeCamera:
     """Projects floor poses to image poses; also the ground truth for metrics and rendering."""
 
-    def __init__(self, geometry: CameraGeometry) -> None:
+    def __init__(self, geometry: CameraGeometry, plane_z: float = 0.0) -> None:
+        """``plane_z``: height (m) of the horizontal plane the 2-D methods work on (a marker on
+        top of a robot sits above the floor; its image is what vision measures)."""
         self.geometry = g = geometry
+        self.plane_z = plane_z
         tilt, yaw, roll = np.radians([g.tilt_deg, g.yaw_deg, g.roll_deg])
         # Camera axes (columns) in world coordinates: straight down first, then tilt towards
         # +y, yaw about the vertical, roll about the optical axis.
@@ -68,8 +71,8 @@ class PinholeCamera:
         )
         if g.mirrored:  # a flipped feed: u -> width - u
             self.K = np.array([[-1.0, 0.0, g.width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ self.K
-        # Floor homography: (x, y, 1) -> image (u, v, w).
-        self.H = self.K @ np.column_stack([self.R[:, 0], self.R[:, 1], self.t])
+        # Homography of the plane z = plane_z: (x, y, 1) -> image (u, v, w).
+        self.H = self.K @ np.column_stack([self.R[:, 0], self.R[:, 1], self.R[:, 2] * plane_z + self.t])
         self.H_inv = np.linalg.inv(self.H)
 
     # --- points ---------------------------------------------------------------------------
