@@ -107,7 +107,9 @@ class Mission(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """A mission: which robots, and one of trajectory / formation / goto."""
 
     robots: Annotated[list[RobotId], msgspec.Meta(min_length=1, max_length=256)]
-    id: Annotated[str, msgspec.Meta(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")] = "m"
+    id: Annotated[
+        str, msgspec.Meta(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")
+    ] = "m"
     trajectory: TrajectorySpec | None = None
     formation: FormationSpec | None = None
     goto: GotoSpec | None = None

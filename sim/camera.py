@@ -72,7 +72,9 @@ class PinholeCamera:
         if g.mirrored:  # a flipped feed: u -> width - u
             self.K = np.array([[-1.0, 0.0, g.width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ self.K
         # Homography of the plane z = plane_z: (x, y, 1) -> image (u, v, w).
-        self.H = self.K @ np.column_stack([self.R[:, 0], self.R[:, 1], self.R[:, 2] * plane_z + self.t])
+        self.H = self.K @ np.column_stack(
+            [self.R[:, 0], self.R[:, 1], self.R[:, 2] * plane_z + self.t]
+        )
         self.H_inv = np.linalg.inv(self.H)
 
     # --- points ---------------------------------------------------------------------------

@@ -1,0 +1,123 @@
+"""Visual-impedance obstacle avoidance (paper §3.4, eqs. 3.34–3.38), vectorised over robots.
+
+For every robot and every obstacle (static image-plane circles, and the other robots) the
+fictitious force ``f = a - b (d - d_min)^n`` acts inside ``d_max`` (``b`` from 3.36). Its
+component along the direction of travel drives the impedance ``I x_a'' + B x_a' + K x_a``;
+the side it acts on picks the sign: ``psi = -x_a sign(f_r)`` turns the desired velocity away
+from the obstacle (``sign(0)`` is +1: a head-on meeting always turns right as the picture is
+seen, so two robots meeting head-on both turn right and pass). The rotated desired velocity
+is integrated into an offset of the reference, which decays once the robot is clear, so the
+robot comes back to its trajectory after the obstacle.
+
+Distances to other robots are measured in their apparent sizes, so the margin stays the same
+physical distance across a tilted image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control.angles import heading_vector, rotate_image
+from control.params import Avoidance
+
+
+def force_law(d: np.ndarray, d_min: np.ndarray, d_max: np.ndarray, a: float, n: float):
+    """(3.35) with (3.36): ``a`` at ``d_min`` and closer, 0 from ``d_max`` on."""
+    b = a / np.power(d_max - d_min, n)
+    inside = np.clip(d - d_min, 0.0, None)
+    f = a - b * np.power(inside, n)
+    return np.where(d < d_max, np.clip(f, 0.0, a), 0.0)
+
+
+class ImpedanceAvoidance:
+    """State of the avoidance impedance for N robots."""
+
+    def __init__(self, n: int, params: Avoidance) -> None:
+        self.p = params
+        self.x_a = np.zeros(n)
+        self.x_a_dot = np.zeros(n)
+        self.offset = np.zeros((n, 2))
+        self.psi = np.zeros(n)
+        self.force = np.zeros(n)
+        self.clearance = np.full(n, np.inf)  # px, nearest static obstacle edge
+
+    def step(
+        self,
+        pos: np.ndarray,
+        phi: np.ndarray,
+        size: np.ndarray,
+        v_d: np.ndarray,
+        active: np.ndarray,
+        obstacles: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Returns the reference offset (N, 2) and its rate (N, 2) for this step.
+
+        ``pos`` (N, 2) measured positions, ``phi`` headings, ``size`` apparent robot sizes
+        (px), ``v_d`` desired velocities (N, 2), ``active`` robots present in the picture,
+        ``obstacles`` (M, 3) static circles ``(cx, cy, r)``.
+        """
+        p = self.p
+        n = len(pos)
+        speed = np.linalg.norm(v_d, axis=1)
+        travel = np.where(
+            (speed > 1e-6)[:, None], v_d / np.maximum(speed, 1e-9)[:, None], heading_vector(phi)
+        )
+        total_t = np.zeros(n)
+        total_r = np.zeros(n)
+        self.clearance = np.full(n, np.inf)
+        if p.enabled and len(obstacles):
+            rel = obstacles[None, :, :2] - pos[:, None, :]  # (N, M, 2)
+            dist = np.linalg.norm(rel, axis=2) - obstacles[None, :, 2]
+            self.clearance = dist.min(axis=1)
+            f = force_law(dist, np.float64(p.d_min), np.float64(p.d_max), p.force_a, p.n)
+            ft, fr = self._components(f, rel, travel)
+            total_t += ft
+            total_r += fr
+        if p.enabled and n > 1:
+            rel = pos[None, :, :] - pos[:, None, :]  # (N, N, 2): from robot i to robot j
+            dist = np.linalg.norm(rel, axis=2)
+            scale = np.maximum(size, 1.0)[:, None]
+            f = force_law(dist, p.robot_d_min * scale, p.robot_d_max * scale, p.force_a, p.n)
+            both = active[:, None] & active[None, :]
+            np.fill_diagonal(both, False)
+            f = np.where(both, f, 0.0)
+            ft, fr = self._components(f, rel, travel)
+            total_t += ft
+            total_r += fr
+        total_t = np.where(active, total_t, 0.0)
+        # Impedance (3.34) driven by the approaching component, semi-implicit Euler.
+        acc = (total_t - p.damping * self.x_a_dot - p.stiffness * self.x_a) / p.inertia
+        self.x_a_dot += acc * dt
+        self.x_a += self.x_a_dot * dt
+        self.x_a = np.clip(self.x_a, 0.0, p.psi_max)
+        self.x_a_dot = np.where(self.x_a <= 0.0, np.maximum(self.x_a_dot, 0.0), self.x_a_dot)
+        side = np.where(total_r < 0.0, -1.0, 1.0)  # sign(f_r) with sign(0) = +1
+        # Hold the side while the rotation lasts, so noise cannot flip it mid-manoeuvre.
+        keep = (self.x_a > 1e-3) & (np.sign(self.psi) != 0)
+        side = np.where(keep & (total_r == 0.0), -np.sign(self.psi), side)
+        self.psi = -self.x_a * side
+        self.force = total_t
+        rotated = rotate_image(v_d, self.psi)
+        # Once nothing is ahead, the offset decays back to the trajectory, at a lateral speed
+        # capped below the travel speed so the robot never cuts back into what it passed.
+        clear = total_t <= 0.0
+        mag = np.linalg.norm(self.offset, axis=1)
+        back = np.minimum(p.return_rate * mag, p.return_speed_ratio * speed + 2.0)
+        back_vel = -self.offset * (back / np.maximum(mag, 1e-9))[:, None]
+        rate = rotated - v_d + np.where(clear[:, None], back_vel, 0.0)
+        rate = np.where(active[:, None], rate, 0.0)
+        self.offset += rate * dt
+        return self.offset, rate
+
+    @staticmethod
+    def _components(f: np.ndarray, rel: np.ndarray, travel: np.ndarray):
+        """Tangential (approaching) and lateral parts of forces (N, M) on each robot."""
+        norm = np.maximum(np.linalg.norm(rel, axis=2), 1e-9)
+        ux, uy = rel[..., 0] / norm, rel[..., 1] / norm
+        hx, hy = travel[:, None, 0], travel[:, None, 1]
+        cos_b = hx * ux + hy * uy
+        sin_b = hy * ux - hx * uy  # counter-clockwise as seen (image y is down)
+        ft = (f * np.clip(cos_b, 0.0, None)).sum(axis=1)
+        fr = (f * sin_b).sum(axis=1)
+        return ft, fr

@@ -1,0 +1,155 @@
+"""The paper's tracking controller for a whole fleet in one vectorised step.
+
+Per robot: the kinematic law (3.1–3.2) gives the reference velocity ``x_cr'`` from the
+reference point and the measured position; its heading and module are the references of the
+inverse-dynamics heading law (3.18, with the ``phi_r''`` feed-forward of 3.3/3.4) and speed
+law (3.25), which use the online Jacobian estimates. The model observer (2.2) is driven by the
+commands actually sent, after saturation. Obstacle avoidance rotates the desired velocity
+(3.37) before any of this.
+
+Time is an argument; nothing here does I/O. All arrays are indexed by robot slot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.angles import heading_vector, wrap
+from control.avoidance import ImpedanceAvoidance
+from control.jacobian import update_jacobian
+from control.mixing import saturate, to_wheels
+from control.observer import VelocityObserver
+from control.params import ControllerParams, Gains
+
+
+@dataclass(slots=True)
+class Measurement:
+    """Filtered image-plane state of every robot (from the alpha-beta filters)."""
+
+    pos: np.ndarray  # (N, 2) px
+    vel: np.ndarray  # (N, 2) px/s
+    phi: np.ndarray  # (N,) rad, coherent
+    omega: np.ndarray  # (N,) rad/s
+    size: np.ndarray  # (N,) px, apparent marker side
+    fresh: np.ndarray  # (N,) bool, a detection updated the filter this step
+    lost: np.ndarray  # (N,) bool, no usable pose: command stop
+
+
+@dataclass(slots=True)
+class Targets:
+    """Reference of every robot: position, velocity, acceleration; inactive robots stop."""
+
+    p: np.ndarray  # (N, 2)
+    v: np.ndarray  # (N, 2)
+    a: np.ndarray  # (N, 2)
+    active: np.ndarray  # (N,) bool
+
+
+@dataclass(slots=True)
+class Command:
+    u_left: np.ndarray
+    u_right: np.ndarray
+    err_px: np.ndarray  # measured tracking error |x_d - x_c|, px
+    avoiding: np.ndarray  # bool
+
+
+class FleetController:
+    """State and step of the controller for N robots."""
+
+    def __init__(self, n: int, params: ControllerParams | None = None) -> None:
+        self.n = n
+        self.params = p = params or ControllerParams()
+        self.gains = np.tile(_gain_row(p.gains), (n, 1))  # k1 k2 k3 k a
+        self.adapt = np.full(n, p.gains.adapt)
+        self.observer = VelocityObserver(n, p.model.T_v, p.model.T_w)
+        self.jv = np.full(n, p.model.jv0)
+        self.jw = np.full(n, p.model.jw0)
+        self.avoid = ImpedanceAvoidance(n, p.avoidance)
+        self.phi_r = np.full(n, np.nan)
+        self.phi_r_rate_lp = np.zeros(n)
+        self.phi_r_acc = np.zeros(n)
+        self._primed = np.zeros(n, bool)
+        self.u_plus = np.zeros(n)
+        self.u_minus = np.zeros(n)
+
+    def set_gains(self, slot: int, gains: Gains) -> None:
+        self.gains[slot] = _gain_row(gains)
+        self.adapt[slot] = gains.adapt
+
+    def set_jacobians(self, slot: int, jv: float, jw: float) -> None:
+        self.jv[slot] = jv
+        self.jw[slot] = jw
+
+    def step(self, meas: Measurement, ref: Targets, obstacles: np.ndarray, dt: float) -> Command:
+        p = self.params
+        est = p.estimator
+        k1, k2, k3, k, a = self.gains.T
+        usable = ~meas.lost
+        heading = heading_vector(meas.phi)
+        v_meas = np.einsum("ij,ij->i", meas.vel, heading)  # signed along the heading
+
+        # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
+        learn = self.adapt & usable & meas.fresh
+        self.jv = update_jacobian(
+            self.jv, v_meas, self.observer.v_w, est.alpha_v, est.eps_v, est.excite_v,
+            (est.jv_min, est.jv_max), learn,
+        )  # fmt: skip
+        self.jw = update_jacobian(
+            self.jw, meas.omega, self.observer.w_w, est.alpha_w, est.eps_w, est.excite_w,
+            (est.jw_min, est.jw_max), learn,
+        )  # fmt: skip
+
+        # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
+        offset, offset_rate = self.avoid.step(
+            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt
+        )
+        p_ref = ref.p + offset
+        v_ref = ref.v + offset_rate
+
+        # Kinematic law (3.1–3.2) and its exact time derivative.
+        x_err = p_ref - meas.pos
+        denom = a[:, None] + np.abs(x_err)
+        v_cr = v_ref + k[:, None] * x_err / denom
+        x_err_rate = v_ref - meas.vel
+        a_cr = ref.a + (k * a)[:, None] * x_err_rate / (denom * denom)
+        v_r = np.hypot(v_cr[:, 0], v_cr[:, 1])
+        moving = v_r > p.v_r_min
+        phi_new = np.arctan2(-v_cr[:, 1], v_cr[:, 0])
+        phi_r = np.where(moving | np.isnan(self.phi_r), phi_new, self.phi_r)
+        phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
+        v2 = np.maximum(v_r * v_r, 1e-9)
+        phi_r_rate = np.where(moving, (v_cr[:, 1] * a_cr[:, 0] - v_cr[:, 0] * a_cr[:, 1]) / v2, 0.0)
+        phi_r_rate = np.clip(phi_r_rate, -p.phi_r_rate_max, p.phi_r_rate_max)
+        v_r_rate = np.where(moving, np.einsum("ij,ij->i", v_cr, a_cr) / np.maximum(v_r, 1e-9), 0.0)
+        # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
+        fresh_start = ~self._primed
+        self.phi_r_rate_lp = np.where(fresh_start, phi_r_rate, self.phi_r_rate_lp)
+        self.phi_r_acc = (phi_r_rate - self.phi_r_rate_lp) / p.phi_dd_tau
+        self.phi_r_rate_lp += self.phi_r_acc * dt
+
+        # Heading law (3.18) and speed law (3.25), inverse dynamics with Ĵ (K = 1).
+        m = p.model
+        phi_err = wrap(phi_r - meas.phi)
+        phi_err_rate = phi_r_rate - meas.omega
+        u_minus = (
+            m.T_w * (self.phi_r_acc + k2 * phi_err_rate + k3 * phi_err) + meas.omega
+        ) / self.jw
+        v_err = v_r - v_meas
+        u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / self.jv
+
+        go = usable & ref.active
+        u_plus, u_minus = saturate(np.where(go, u_plus, 0.0), np.where(go, u_minus, 0.0), m.u_max)
+        self.u_plus, self.u_minus = u_plus, u_minus
+        self.observer.advance(u_plus, u_minus, dt)
+        self.phi_r = np.where(usable, phi_r, self.phi_r)
+        self._primed = go.copy()  # a robot that stops restarts its filtered derivative
+        u_left, u_right = to_wheels(u_plus, u_minus)
+        err = np.hypot(*(ref.p - meas.pos).T)
+        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (np.linalg.norm(offset, axis=1) > 1.0)
+        return Command(u_left, u_right, err, avoiding & go)
+
+
+def _gain_row(g: Gains) -> np.ndarray:
+    return np.array([g.k1, g.k2, g.k3, g.k, g.a], float)

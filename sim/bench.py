@@ -1,0 +1,18 @@
+"""Lockstep simulation speed: N robots tracking circles, ``realtime_factor`` = sim s / wall s."""
+
+from __future__ import annotations
+
+from sim.fleet_scenarios import circles_scenario
+from sim.runner import run_scenario
+
+
+def run(args) -> dict:
+    duration = args.duration or 60.0
+    result = run_scenario(circles_scenario(args.robots, duration=duration))
+    return {
+        "robots": args.robots,
+        "sim_s": duration,
+        "wall_s": round(result.wall_s, 4),
+        "realtime_factor": round(duration / result.wall_s, 1),
+        "rms_err_px_max": max(r["rms_err_px"] for r in result.report["robots"].values()),
+    }

@@ -1,0 +1,87 @@
+"""Workplane physics of differential-drive robots: kinematics (2.1), first-order dynamics (2.2).
+
+Commands are normalised wheel voltages in [-1, 1] (clipped: voltage saturation); the robot's
+common and differential voltages drive first-order lags towards ``K_v u_+`` and
+``K_w u_-``; wheel speeds are limited as real motors are. Integration uses substeps with the
+exact lag and an exact arc for the pose, so accuracy does not depend on the camera rate.
+Vectorised over robots; time is an argument, randomness is a seeded Generator.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+import numpy as np
+
+Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e3)]
+
+
+class RobotDynamics(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """True (unknown to the controller) robot constants."""
+
+    K_v: Pos = 0.15  # m/s per unit of u_+
+    K_w: Pos = 1.5  # rad/s per unit of u_-
+    T_v: Pos = 0.3  # s
+    T_w: Pos = 0.2  # s
+    wheel_max: Pos = 0.32  # m/s, wheel speed limit
+    half_track: Pos = 0.04  # m, D of (2.1)
+    body_radius: Pos = 0.05  # m, for collisions
+    actuator_noise: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0  # std, command units
+
+
+class RobotPhysics:
+    """Ground-truth state of N robots on the floor."""
+
+    def __init__(
+        self,
+        poses: np.ndarray,
+        dynamics: RobotDynamics | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        poses = np.asarray(poses, float).reshape(-1, 3)
+        self.dyn = dynamics or RobotDynamics()
+        self.rng = rng or np.random.default_rng(0)
+        self.x = poses[:, 0].copy()
+        self.y = poses[:, 1].copy()
+        self.theta = poses[:, 2].copy()
+        self.v = np.zeros(len(poses))
+        self.w = np.zeros(len(poses))
+
+    @property
+    def n(self) -> int:
+        return len(self.x)
+
+    def step(self, u_left: np.ndarray, u_right: np.ndarray, dt: float, substeps: int = 4) -> None:
+        """Advances by ``dt`` with the wheel commands held (zero-order hold)."""
+        d = self.dyn
+        ul = np.clip(np.nan_to_num(u_left), -1.0, 1.0)
+        ur = np.clip(np.nan_to_num(u_right), -1.0, 1.0)
+        if d.actuator_noise > 0.0:
+            ul = ul + self.rng.normal(0.0, d.actuator_noise, ul.shape)
+            ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
+        v_target = d.K_v * (ur + ul)
+        w_target = d.K_w * (ur - ul)
+        h = dt / substeps
+        gv = 1.0 - np.exp(-h / d.T_v)
+        gw = 1.0 - np.exp(-h / d.T_w)
+        for _ in range(substeps):
+            self.v += gv * (v_target - self.v)
+            self.w += gw * (w_target - self.w)
+            # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
+            w_lim = d.wheel_max / d.half_track
+            self.w = np.clip(self.w, -w_lim, w_lim)
+            v_lim = d.wheel_max - np.abs(self.w) * d.half_track
+            self.v = np.clip(self.v, -v_lim, v_lim)
+            # Exact arc over the substep.
+            dth = self.w * h
+            small = np.abs(dth) < 1e-9
+            safe = np.where(small, 1.0, dth)
+            sinc = np.where(small, 1.0, np.sin(dth * 0.5) / (safe * 0.5))
+            mid = self.theta + 0.5 * dth
+            self.x += self.v * h * sinc * np.cos(mid)
+            self.y += self.v * h * sinc * np.sin(mid)
+            self.theta += dth
+
+    def poses(self) -> np.ndarray:
+        return np.column_stack([self.x, self.y, self.theta])

@@ -1,0 +1,105 @@
+"""Alpha-beta estimation of image-plane pose and rates (paper §4, DESIGN.md §5).
+
+Gains come from Kalata's tracking index ``lambda = sigma_w T² / sigma_n`` (process noise in
+px/s² or rad/s², measurement noise in px or rad), which gives the steady-state Kalman gains
+of a constant-velocity model. Headings are unwrapped so the filter never sees a 2π jump. A
+missed detection is a predict-only step; after ``lost_after_s`` without a detection the track
+is ``lost`` and its controller must stop. Vectorised over robots; time is an argument.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def kalata_gains(sigma_w: float, sigma_n: float, dt: float) -> tuple[float, float]:
+    """(alpha, beta) of the steady-state alpha-beta filter for tracking index lambda."""
+    lam = sigma_w * dt * dt / sigma_n
+    r = (4.0 + lam - np.sqrt(8.0 * lam + lam * lam)) / 4.0
+    alpha = 1.0 - r * r
+    beta = 2.0 * (2.0 - alpha) - 4.0 * np.sqrt(1.0 - alpha)
+    return float(alpha), float(beta)
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    dt: float = 0.05  # nominal frame period, s (gains are computed for it)
+    pos_noise_px: float = 0.5
+    pos_accel_px_s2: float = 30.0
+    heading_noise_rad: float = 0.02
+    heading_accel_rad_s2: float = 6.0
+    lost_after_s: float = 0.5
+
+
+class PoseEstimator:
+    """Alpha-beta filters on x, y and unwrapped phi for N robots."""
+
+    def __init__(self, n: int, cfg: EstimatorConfig | None = None) -> None:
+        self.cfg = c = cfg or EstimatorConfig()
+        self.a_p, self.b_p = kalata_gains(c.pos_accel_px_s2, c.pos_noise_px, c.dt)
+        self.a_h, self.b_h = kalata_gains(c.heading_accel_rad_s2, c.heading_noise_rad, c.dt)
+        self.pos = np.zeros((n, 2))
+        self.vel = np.zeros((n, 2))
+        self.phi = np.zeros(n)  # unwrapped
+        self.omega = np.zeros(n)
+        self.size = np.zeros(n)
+        self.t_seen = np.full(n, -np.inf)
+        self.t = np.full(n, np.nan)  # time of the state
+        self.initialised = np.zeros(n, bool)
+        self.fresh = np.zeros(n, bool)
+
+    @property
+    def lost(self) -> np.ndarray:
+        """Tracks without a detection for too long (or never seen)."""
+        return ~self.initialised | ((self.t - self.t_seen) > self.cfg.lost_after_s)
+
+    @property
+    def phi_wrapped(self) -> np.ndarray:
+        return np.pi - np.mod(np.pi - self.phi, 2.0 * np.pi)
+
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted positions and headings at ``t`` (without changing the state)."""
+        dt = np.where(self.initialised, t - np.nan_to_num(self.t, nan=t), 0.0)
+        return self.pos + self.vel * dt[:, None], self.phi + self.omega * dt
+
+    def update(
+        self,
+        t: float,
+        detected: np.ndarray,
+        pos: np.ndarray,
+        phi: np.ndarray,
+        size: np.ndarray | None = None,
+    ) -> None:
+        """One frame at time ``t``: ``detected`` (N,) marks the robots with a measurement."""
+        detected = detected & np.isfinite(pos).all(axis=1) & np.isfinite(phi)
+        dt = np.where(self.initialised, t - np.nan_to_num(self.t, nan=t), 0.0)
+        dt = np.maximum(dt, 1e-6)
+        pred_pos = self.pos + self.vel * dt[:, None]
+        pred_phi = self.phi + self.omega * dt
+        # Measurement heading unwrapped next to the prediction.
+        z_phi = pred_phi + np.angle(np.exp(1j * (phi - pred_phi)))
+        r_pos = pos - pred_pos
+        r_phi = z_phi - pred_phi
+        upd = detected & self.initialised
+        new = detected & ~self.initialised
+        self.pos = np.where(upd[:, None], pred_pos + self.a_p * r_pos, pred_pos)
+        self.vel = np.where(upd[:, None], self.vel + (self.b_p / dt)[:, None] * r_pos, self.vel)
+        self.phi = np.where(upd, pred_phi + self.a_h * r_phi, pred_phi)
+        self.omega = np.where(upd, self.omega + self.b_h / dt * r_phi, self.omega)
+        # A first detection (or a reacquired lost track) restarts the filter at the measurement.
+        restart = new | (detected & self.lost)
+        self.pos = np.where(restart[:, None], pos, self.pos)
+        self.vel = np.where(restart[:, None], 0.0, self.vel)
+        self.phi = np.where(restart, phi, self.phi)
+        self.omega = np.where(restart, 0.0, self.omega)
+        if size is not None:
+            ok = detected & np.isfinite(size)
+            self.size = np.where(
+                ok, np.where(self.size > 0, 0.8 * self.size + 0.2 * size, size), self.size
+            )
+        self.initialised |= detected
+        self.t_seen = np.where(detected, t, self.t_seen)
+        self.t = np.full_like(self.t, t)
+        self.fresh = detected & ~restart
