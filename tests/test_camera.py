@@ -1,0 +1,58 @@
+"""Pinhole camera: coherent angles give positive Jacobians for every camera above the floor."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sim.camera import CameraGeometry, PinholeCamera
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    tilt=st.floats(0, 60), yaw=st.floats(-180, 180), roll=st.floats(-10, 10),
+    height=st.floats(1.5, 4.0), theta=st.floats(-np.pi, np.pi),
+)  # fmt: skip
+def test_jacobians_positive_and_match_numeric(tilt, yaw, roll, height, theta):
+    cam = PinholeCamera(CameraGeometry(tilt_deg=tilt, yaw_deg=yaw, roll_deg=roll, height_m=height))
+    x, y = np.array([0.2]), np.array([-0.1])
+    u, v, phi, jv, jw = cam.project_pose(x, y, np.array([theta]))
+    assert jv[0] > 0 and jw[0] > 0
+    eps = 1e-6
+    _, _, phi2, _, _ = cam.project_pose(x, y, np.array([theta + eps]))
+    assert np.angle(np.exp(1j * (phi2 - phi)))[0] / eps == pytest.approx(jw[0], rel=1e-3)
+    # moving along the heading moves the image point by jv per metre, along phi
+    u2, v2, *_ = cam.project_pose(x + eps * np.cos(theta), y + eps * np.sin(theta), np.array([theta]))
+    d = np.array([u2[0] - u[0], v2[0] - v[0]]) / eps
+    assert np.hypot(*d) == pytest.approx(jv[0], rel=1e-3)
+    assert np.arctan2(-d[1], d[0]) == pytest.approx(phi[0], abs=1e-3)
+
+
+def test_optical_axis_meets_floor_origin_at_image_centre_and_back_projection_inverts():
+    cam = PinholeCamera(CameraGeometry(tilt_deg=45, yaw_deg=30, roll_deg=5))
+    np.testing.assert_allclose(cam.project(np.zeros((1, 2))), [[640, 360]], atol=1e-9)
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 2))
+    np.testing.assert_allclose(cam.back_project(cam.project(pts)), pts, atol=1e-9)
+    x, y, th = cam.floor_pose(700.0, 300.0, 2.0)
+    u, v, phi, _, _ = cam.project_pose(np.array([x]), np.array([y]), np.array([th]))
+    np.testing.assert_allclose([u[0], v[0], phi[0]], [700, 300, 2.0], atol=1e-6)
+
+
+def test_mirrored_feed_flips_the_angular_jacobian():
+    cam = PinholeCamera(CameraGeometry(tilt_deg=30, mirrored=True))
+    *_, jv, jw = cam.project_pose(np.array([0.0]), np.array([0.0]), np.array([0.5]))
+    assert jv[0] > 0 and jw[0] < 0
+
+
+def test_marker_plane_is_seen_displaced_from_the_floor():
+    g = CameraGeometry(tilt_deg=45)
+    floor, top = PinholeCamera(g), PinholeCamera(g, plane_z=0.05)
+    pt = np.array([[0.3, 0.2]])
+    uv, _ = floor.project_3d(np.array([[0.3, 0.2, 0.05]]))
+    np.testing.assert_allclose(top.project(pt), uv)
+    assert np.linalg.norm(top.project(pt) - floor.project(pt)) > 1.0
+
+
+def test_impossible_geometry_is_refused():
+    with pytest.raises(ValueError, match="tilt_deg"):
+        CameraGeometry(tilt_deg=85)
