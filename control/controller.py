@@ -20,7 +20,7 @@ from control.angles import heading_vector, wrap
 from control.avoidance import ImpedanceAvoidance
 from control.jacobian import update_jacobian
 from control.mixing import saturate, to_wheels
-from control.observer import VelocityObserver
+from control.observer import MatchedRate, VelocityObserver
 from control.params import ControllerParams, Gains
 
 
@@ -64,6 +64,7 @@ class FleetController:
         self.gains = np.tile(_gain_row(p.gains), (n, 1))  # k1 k2 k3 k a
         self.adapt = np.full(n, p.gains.adapt)
         self.observer = VelocityObserver(n, p.model.T_v, p.model.T_w)
+        self.matched: tuple[MatchedRate, MatchedRate] | None = None
         self.jv = np.full(n, p.model.jv0)
         self.jw = np.full(n, p.model.jw0)
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
@@ -82,6 +83,12 @@ class FleetController:
         self.jv[slot] = jv
         self.jw[slot] = jw
 
+    def match_measurement_filter(
+        self, pos_gains: tuple[float, float], heading_gains: tuple[float, float]
+    ) -> None:
+        """Tells the estimator which alpha-beta gains filtered the measured rates."""
+        self.matched = (MatchedRate(self.n, *pos_gains), MatchedRate(self.n, *heading_gains))
+
     def step(self, meas: Measurement, ref: Targets, obstacles: np.ndarray, dt: float) -> Command:
         p = self.params
         est = p.estimator
@@ -92,12 +99,16 @@ class FleetController:
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh
+        model_v, model_w = self.observer.v_w, self.observer.w_w
+        if self.matched is not None:
+            model_v = self.matched[0].update(model_v, dt)
+            model_w = self.matched[1].update(model_w, dt)
         self.jv = update_jacobian(
-            self.jv, v_meas, self.observer.v_w, est.alpha_v, est.eps_v, est.excite_v,
+            self.jv, v_meas, model_v, est.alpha_v, est.eps_v, est.excite_v,
             (est.jv_min, est.jv_max), learn,
         )  # fmt: skip
         self.jw = update_jacobian(
-            self.jw, meas.omega, self.observer.w_w, est.alpha_w, est.eps_w, est.excite_w,
+            self.jw, meas.omega, model_w, est.alpha_w, est.eps_w, est.excite_w,
             (est.jw_min, est.jw_max), learn,
         )  # fmt: skip
 

@@ -25,3 +25,36 @@ class VelocityObserver:
     def reset(self, mask: np.ndarray) -> None:
         self.v_w[mask] = 0.0
         self.w_w[mask] = 0.0
+
+
+class MatchedRate:
+    """The model's velocity seen through the same alpha-beta filter as the measurement.
+
+    The measured image rates come out of an alpha-beta filter, which attenuates what the
+    model velocity still contains at high frequency (the controller's reaction to pose
+    noise). Regressing filtered measurements on unfiltered model velocities biases the
+    Jacobian low; feeding the integral of the model velocity through an identical filter
+    gives a regressor with the same response, since the Jacobian maps one linearly onto
+    the other.
+    """
+
+    def __init__(self, n: int, alpha: float, beta: float) -> None:
+        self.alpha, self.beta = alpha, beta
+        self.integral = np.zeros(n)
+        self.level = np.zeros(n)
+        self.rate = np.zeros(n)
+        self._last = np.zeros(n)
+
+    def update(self, model_velocity: np.ndarray, dt: float) -> np.ndarray:
+        """Integrates the model velocity over ``dt`` (trapezoid) and filters it."""
+        self.integral += 0.5 * (model_velocity + self._last) * dt
+        self._last = model_velocity.copy()
+        pred = self.level + self.rate * dt
+        resid = self.integral - pred
+        self.level = pred + self.alpha * resid
+        self.rate = self.rate + (self.beta / dt) * resid
+        return self.rate
+
+    def reset(self, mask: np.ndarray) -> None:
+        for arr in (self.integral, self.level, self.rate, self._last):
+            arr[mask] = 0.0

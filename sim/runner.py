@@ -119,6 +119,7 @@ def run_scenario(
             heading_accel_rad_s2=tr.heading_accel_rad_s2, lost_after_s=tr.lost_after_s,
         ),
     )  # fmt: skip
+    ctrl.match_measurement_filter((est.a_p, est.b_p), (est.a_h, est.b_h))
     obstacles = np.array([[*o.center, o.radius] for o in scn.obstacles], float).reshape(-1, 3)
     plans = [_RobotPlan([m for m in scn.missions if rid in m.robots]) for rid in ids]
     hist = History()
