@@ -1,0 +1,669 @@
+"""The zenoh -> asyncio bridge every component is built on (DESIGN.md §8).
+
+zenoh calls its callbacks on its own threads; components live on one asyncio loop. Each
+callback here only decodes the payload (msgspec, fast, never raising: a bad payload becomes a
+:class:`~fleet.messages.BadMessage`, counted) and hands the result to the loop with
+``loop.call_soon_threadsafe``. Everything else — component state, decisions, publishing —
+happens on the loop thread, so components need no locks.
+
+Two kinds of subscription, chosen by what the data means:
+
+* :class:`Latest` — latest value wins, per key (poses, states, camera info): a reader always
+  sees the freshest value and never a backlog. ``fetch=True`` also asks the current value of
+  latched keys with a ``get``, so a late joiner starts from the present.
+* :class:`Inbox` — a bounded queue of every sample in order (missions, commands, DELETEs).
+
+Publishing: :class:`Publisher` encodes structs as ``application/json``; ``latched=True``
+declares a queryable beside it that answers a plain ``get`` with the last value (and nothing
+after a DELETE). :class:`LatchedTable` does the same for a family of keys
+(``P/mission/*/state``) with one queryable. :meth:`Bus.serve` answers queries with an async
+handler (``P/missions``). Liveliness: :meth:`Bus.token` and :class:`Alive`.
+
+Typical component::
+
+    bus = Bus(session, site)                       # inside the running loop
+    poses = bus.latest(bus.keys.robot_pose("*"), Pose)
+    cmd = bus.publisher(bus.keys.robot_cmd(rid), WheelCommand)
+    state = bus.publisher(bus.keys.robot_state(rid), RobotState, latched=True)
+    bus.token("controller", str(rid))              # declare last: "alive" = "ready"
+    ...
+    await poses.updated.wait(); poses.updated.clear(); p = poses.get(bus.keys.robot_pose(rid))
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import msgspec
+import zenoh
+
+from fleet.keys import Keys
+from fleet.messages import BadMessage, decode, encode
+
+log = logging.getLogger("cellfleet.bus")
+
+T = TypeVar("T")
+JSON = zenoh.Encoding.APPLICATION_JSON
+RAW = bytes  # pass as the type to receive undecoded payload bytes as the value
+
+
+class WaitTimeout(TimeoutError):
+    """A bounded wait ran out; the message says what was awaited."""
+
+
+@dataclass(frozen=True, slots=True)
+class Received(Generic[T]):
+    """One sample as delivered to the loop. ``value`` is None for a DELETE or a bad payload
+    (then ``error`` says why); for ``type=bytes`` it is the raw payload."""
+
+    key: str
+    value: T | None
+    error: BadMessage | None
+    deleted: bool
+    payload: bytes
+    attachment: bytes | None
+    t_recv: float  # time.monotonic() when the callback ran
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and not self.deleted
+
+
+def _decode(type_: Any, payload: bytes) -> tuple[Any, BadMessage | None]:
+    if type_ is bytes:
+        return payload, None
+    value = decode(type_, payload)
+    if isinstance(value, BadMessage):
+        return None, value
+    return value, None
+
+
+def _received(type_: Any, sample: zenoh.Sample) -> Received[Any]:
+    key = str(sample.key_expr)
+    attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+    now = time.monotonic()
+    if sample.kind == zenoh.SampleKind.DELETE:
+        return Received(key, None, None, True, b"", attachment, now)
+    payload = sample.payload.to_bytes()
+    value, error = _decode(type_, payload)
+    return Received(key, value, error, False, payload, attachment, now)
+
+
+class _Watchable:
+    """Bounded waits on a condition that is re-checked after every update (no polling)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._waiters: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
+        self.updated = asyncio.Event()  # set on every update; the single owner clears it
+        self.version = 0
+
+    def _notify(self) -> None:
+        self.version += 1
+        self.updated.set()
+        for entry in list(self._waiters):
+            predicate, fut = entry
+            if fut.done():
+                continue
+            try:
+                if predicate():
+                    fut.set_result(None)
+            except Exception as exc:  # a broken predicate fails its own wait, nothing else
+                fut.set_exception(exc)
+
+    async def wait_for(
+        self, predicate: Callable[[], bool], timeout: float, what: str = "condition"
+    ) -> None:
+        """Returns once ``predicate()`` is true (checked now and after each update)."""
+        if predicate():
+            return
+        fut: asyncio.Future[None] = self._loop.create_future()
+        entry = (predicate, fut)
+        self._waiters.append(entry)
+        try:
+            await asyncio.wait_for(fut, timeout)
+        except TimeoutError:
+            raise WaitTimeout(f"timed out after {timeout:.1f} s waiting for {what}") from None
+        finally:
+            self._waiters.remove(entry)
+
+
+class Bus:
+    """A process's handle on the bus: the session, the site's keys and the loop.
+
+    Create it inside the running loop. Everything declared through it is undeclared by
+    :meth:`close` (the session itself is closed by its owner, see ``fleet.session``).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        site: str = "lab",
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> None:
+        self.session = session
+        self.keys = Keys(site)
+        self.loop = loop or asyncio.get_running_loop()
+        self._declared: list[Any] = []
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._closed = False
+        self.bad_messages = 0  # payloads that failed to decode, all subscriptions
+        self.dropped = 0  # samples dropped by full inboxes
+
+    # -- plumbing -----------------------------------------------------------------------
+
+    def post(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Runs ``fn(*args)`` on the loop thread; silently dropped once closed."""
+        if self._closed:
+            return
+        with contextlib.suppress(RuntimeError):  # loop closed: the process is going away
+            self.loop.call_soon_threadsafe(fn, *args)
+
+    def _track(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def _forget(self, entity: Any) -> None:
+        if entity in self._declared:
+            self._declared.remove(entity)
+        with contextlib.suppress(zenoh.ZError):
+            entity.undeclare()
+
+    def _note_bad(self, item: Received[Any]) -> None:
+        self.bad_messages += 1
+        if self.bad_messages <= 20 or self.bad_messages % 1000 == 0:
+            log.warning(
+                "bad payload on %s: %s (%d so far)", item.key, item.error, self.bad_messages
+            )
+
+    def subscribe(
+        self, keyexpr: str, type_: Any, deliver: Callable[[Received[Any]], None]
+    ) -> zenoh.Subscriber[Any]:
+        """Low level: ``deliver(received)`` runs on the loop for every sample."""
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                item = _received(type_, sample)
+            except Exception:  # never raise into zenoh's thread
+                log.exception("undecodable sample on %s", keyexpr)
+                return
+            self.post(deliver, item)
+
+        return self._track(self.session.declare_subscriber(keyexpr, callback))
+
+    # -- subscriptions ------------------------------------------------------------------
+
+    def latest(self, keyexpr: str, type_: Any, *, fetch: bool = False) -> Latest[Any]:
+        """Latest value per key under ``keyexpr``; ``fetch`` also gets the latched values."""
+        return Latest(self, keyexpr, type_, fetch=fetch)
+
+    def inbox(self, keyexpr: str, type_: Any, *, maxsize: int = 1024) -> Inbox[Any]:
+        """Every sample under ``keyexpr`` (PUT and DELETE), in order, bounded."""
+        return Inbox(self, keyexpr, type_, maxsize=maxsize)
+
+    def alive(self, component: str = "*", name: str = "*") -> Alive:
+        """The liveliness tokens present under ``component``/``name`` (history included)."""
+        return Alive(self, component, name)
+
+    # -- publishing ---------------------------------------------------------------------
+
+    def publisher(
+        self, key: str, type_: Any = None, *, latched: bool = False, express: bool = False
+    ) -> Publisher[Any]:
+        """A JSON publisher on one key; ``latched`` answers ``get`` with the last value."""
+        return Publisher(self, key, type_, latched=latched, express=express)
+
+    def latched_table(self, keyexpr: str) -> LatchedTable:
+        """Latched values for a family of keys under ``keyexpr`` (one queryable for all)."""
+        return LatchedTable(self, keyexpr)
+
+    def serve(
+        self, keyexpr: str, handler: Callable[[Request], Awaitable[Any] | Any]
+    ) -> zenoh.Queryable[Any]:
+        """Answers queries on ``keyexpr`` with ``handler(request)`` run on the loop.
+
+        The handler returns a struct / None (encoded as JSON) or bytes; an exception is sent
+        back as a reply error with its message, and logged.
+        """
+
+        def callback(query: zenoh.Query) -> None:
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                req = Request(str(query.key_expr), payload, str(query.parameters))
+            except Exception:
+                log.exception("unreadable query on %s", keyexpr)
+                query.drop()
+                return
+            self.post(self._spawn_answer, query, req, handler)
+
+        return self._track(self.session.declare_queryable(keyexpr, callback))
+
+    def _spawn_answer(
+        self, query: zenoh.Query, req: Request, handler: Callable[[Request], Any]
+    ) -> None:
+        task = self.loop.create_task(self._answer(query, req, handler))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _answer(
+        self, query: zenoh.Query, req: Request, handler: Callable[[Request], Any]
+    ) -> None:
+        try:
+            result = handler(req)
+            if inspect.isawaitable(result):
+                result = await result
+            data = result if isinstance(result, bytes) else encode(result)
+            query.reply(query.key_expr, data, encoding=JSON)
+        except zenoh.ZError as exc:  # the querier or the session went away
+            log.debug("reply on %s failed: %s", req.key, exc)
+        except Exception as exc:
+            log.exception("query handler on %s failed", req.key)
+            with contextlib.suppress(zenoh.ZError):
+                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+        finally:
+            query.drop()
+
+    # -- liveliness ---------------------------------------------------------------------
+
+    def token(self, component: str, name: str) -> zenoh.LivelinessToken:
+        """Declares ``@cellfleet_lv/<site>/<component>/<name>``; declare it last in startup,
+        so that seeing it means every subscription of the component is in place."""
+        return self._track(
+            self.session.liveliness().declare_token(self.keys.liveliness(component, name))
+        )
+
+    async def wait_alive(self, component: str, name: str, timeout: float = 5.0) -> None:
+        """Waits until the token ``component``/``name`` is present."""
+        alive = self.alive(component, name)
+        try:
+            await alive.wait_present(component, name, timeout)
+        finally:
+            alive.close()
+
+    # -- queries ------------------------------------------------------------------------
+
+    async def get(
+        self, selector: str, type_: Any, *, payload: bytes | None = None, timeout: float = 2.0
+    ) -> list[Received[Any]]:
+        """Every reply to ``get(selector)`` (no consolidation), decoded; errors as BadMessage."""
+        done: asyncio.Future[None] = self.loop.create_future()
+        replies: list[Received[Any]] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            try:
+                item = _reply_item(type_, reply)
+            except Exception:
+                log.exception("unreadable reply to %s", selector)
+                return
+            self.post(replies.append, item)
+
+        def on_done() -> None:
+            self.post(lambda: done.done() or done.set_result(None))
+
+        self.session.get(
+            selector,
+            zenoh.handlers.Callback(on_reply, on_done),
+            payload=payload,
+            encoding=JSON if payload is not None else None,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        with contextlib.suppress(TimeoutError):  # zenoh's own timeout fires first
+            await asyncio.wait_for(done, timeout + 1.0)
+        return replies  # replies are posted before `done`, so all of them are in
+
+    async def wait_value(
+        self,
+        keyexpr: str,
+        type_: Any,
+        predicate: Callable[[Any], bool] = lambda _v: True,
+        *,
+        timeout: float = 5.0,
+        fetch: bool = True,
+    ) -> Any:
+        """The first value under ``keyexpr`` (live or latched) for which ``predicate`` holds."""
+        latest = self.latest(keyexpr, type_, fetch=fetch)
+        found: list[Any] = []
+
+        def match() -> bool:
+            for item in latest.items.values():
+                if item.ok and predicate(item.value):
+                    found.append(item.value)
+                    return True
+            return False
+
+        try:
+            await latest.wait_for(match, timeout, f"a matching value on {keyexpr}")
+        finally:
+            latest.close()
+        return found[0]
+
+    # -- teardown -----------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Undeclares everything declared through this bus (newest first)."""
+        self._closed = True
+        for task in list(self._tasks):
+            task.cancel()
+        while self._declared:
+            entity = self._declared.pop()
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+def _reply_item(type_: Any, reply: zenoh.Reply) -> Received[Any]:
+    now = time.monotonic()
+    ok = reply.ok
+    if ok is None:
+        err = reply.err
+        text = err.payload.to_bytes().decode("utf-8", "replace") if err is not None else ""
+        return Received(
+            "", None, BadMessage("<reply>", text, "reply_error"), False, text.encode(), None, now
+        )
+    return _received(type_, ok)
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A query as seen by a :meth:`Bus.serve` handler."""
+
+    key: str
+    payload: bytes
+    parameters: str
+
+
+class Latest(_Watchable, Generic[T]):
+    """Latest value per key of a key expression (latest wins; a DELETE removes the key).
+
+    ``items`` maps key -> :class:`Received` of the last good sample; bad payloads are counted
+    in ``errors`` (the previous good value stays). With ``fetch`` the current latched values
+    are requested once; a live sample that arrived first is never overwritten by them, and
+    ``fetched`` is set when that request has finished.
+    """
+
+    def __init__(self, bus: Bus, keyexpr: str, type_: Any, *, fetch: bool = False) -> None:
+        super().__init__(bus.loop)
+        self.bus, self.keyexpr, self.type = bus, keyexpr, type_
+        self.items: dict[str, Received[T]] = {}
+        self.errors = 0
+        self.last_error: Received[T] | None = None
+        self.fetched = asyncio.Event()
+        self._live: set[str] = set()
+        self._sub = bus.subscribe(keyexpr, type_, self._on_live)
+        if fetch:
+            self._fetch()
+        else:
+            self.fetched.set()
+
+    def _fetch(self) -> None:
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is None:
+                return
+            try:
+                item = _received(self.type, reply.ok)
+            except Exception:
+                log.exception("unreadable latched value on %s", self.keyexpr)
+                return
+            self.bus.post(self._on_fetched, item)
+
+        self.bus.session.get(
+            self.keyexpr,
+            zenoh.handlers.Callback(on_reply, lambda: self.bus.post(self.fetched.set)),
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=2.0,
+        )
+
+    def _apply(self, item: Received[T]) -> None:
+        if item.deleted:
+            self.items.pop(item.key, None)
+        elif item.error is not None:
+            self.errors += 1
+            self.last_error = item
+            self.bus._note_bad(item)
+        else:
+            self.items[item.key] = item
+        self._notify()
+
+    def _on_live(self, item: Received[T]) -> None:
+        self._live.add(item.key)
+        self._apply(item)
+
+    def _on_fetched(self, item: Received[T]) -> None:
+        if item.key not in self._live:
+            self._apply(item)
+
+    def get(self, key: str) -> T | None:
+        """The latest good value of ``key`` (None if none, or if the value is JSON null)."""
+        item = self.items.get(key)
+        return None if item is None else item.value
+
+    def values(self) -> dict[str, T]:
+        return {k: v.value for k, v in self.items.items() if v.value is not None}
+
+    def close(self) -> None:
+        self.bus._forget(self._sub)
+
+
+class Inbox(_Watchable, Generic[T]):
+    """Every sample under a key expression, in arrival order; the oldest is dropped when full."""
+
+    def __init__(self, bus: Bus, keyexpr: str, type_: Any, *, maxsize: int = 1024) -> None:
+        super().__init__(bus.loop)
+        self.bus, self.keyexpr = bus, keyexpr
+        self._items: deque[Received[T]] = deque()
+        self._maxsize = maxsize
+        self.dropped = 0
+        self._sub = bus.subscribe(keyexpr, type_, self._on_sample)
+
+    def _on_sample(self, item: Received[T]) -> None:
+        if len(self._items) >= self._maxsize:
+            self._items.popleft()
+            self.dropped += 1
+            self.bus.dropped += 1
+        if item.error is not None:
+            self.bus._note_bad(item)
+        self._items.append(item)
+        self._notify()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get_nowait(self) -> Received[T] | None:
+        return self._items.popleft() if self._items else None
+
+    async def get(self) -> Received[T]:
+        """The next sample, waiting as long as needed (cancel to stop)."""
+        while not self._items:
+            self.updated.clear()
+            await self.updated.wait()
+        return self._items.popleft()
+
+    def close(self) -> None:
+        self.bus._forget(self._sub)
+
+
+class Alive(_Watchable):
+    """Liveliness tokens present under ``@cellfleet_lv/<site>/<component>/<name>``."""
+
+    def __init__(self, bus: Bus, component: str = "*", name: str = "*") -> None:
+        super().__init__(bus.loop)
+        self.bus = bus
+        self.present: set[tuple[str, str]] = set()
+        keyexpr = bus.keys.liveliness(component, name)
+
+        def callback(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            gone = sample.kind == zenoh.SampleKind.DELETE
+            bus.post(self._on_token, key, gone)
+
+        self._sub = bus._track(
+            bus.session.liveliness().declare_subscriber(keyexpr, callback, history=True)
+        )
+
+    def _on_token(self, key: str, gone: bool) -> None:
+        parts = self.bus.keys.liveliness_parts(key)
+        if parts is None:
+            return
+        if gone:
+            self.present.discard(parts)
+        else:
+            self.present.add(parts)
+        self._notify()
+
+    async def wait_present(self, component: str, name: str, timeout: float = 5.0) -> None:
+        await self.wait_for(
+            lambda: (component, name) in self.present, timeout, f"liveliness of {component}/{name}"
+        )
+
+    async def wait_absent(self, component: str, name: str, timeout: float = 5.0) -> None:
+        await self.wait_for(
+            lambda: (component, name) not in self.present, timeout, f"{component}/{name} to go away"
+        )
+
+    def close(self) -> None:
+        self.bus._forget(self._sub)
+
+
+class _Latch:
+    """Thread-safe key -> payload map answering gets (zenoh threads read, the loop writes)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._values: dict[str, bytes] = {}
+
+    def set(self, key: str, payload: bytes | None) -> None:
+        with self._lock:
+            if payload is None:
+                self._values.pop(key, None)
+            else:
+                self._values[key] = payload
+
+    def snapshot(self) -> dict[str, bytes]:
+        with self._lock:
+            return dict(self._values)
+
+    def answer(self, query: zenoh.Query) -> None:
+        try:
+            wanted = query.key_expr
+            for key, payload in self.snapshot().items():
+                if wanted.intersects(zenoh.KeyExpr(key)):
+                    query.reply(key, payload, encoding=JSON)
+        except zenoh.ZError as exc:
+            log.debug("latched reply failed: %s", exc)
+        except Exception:
+            log.exception("latched reply failed")
+        finally:
+            query.drop()
+
+
+class Publisher(Generic[T]):
+    """JSON publisher on one key. ``put(None)`` publishes JSON ``null``."""
+
+    def __init__(
+        self, bus: Bus, key: str, type_: Any = None, *, latched: bool = False, express: bool = False
+    ) -> None:
+        self.bus, self.key, self.type, self.latched = bus, key, type_, latched
+        congestion = zenoh.CongestionControl.BLOCK if latched else zenoh.CongestionControl.DROP
+        self._pub = bus._track(
+            bus.session.declare_publisher(
+                key, encoding=JSON, congestion_control=congestion, express=express
+            )
+        )
+        self._latch: _Latch | None = None
+        if latched:
+            self._latch = _Latch()
+            bus._track(bus.session.declare_queryable(key, self._latch.answer))
+        self.count = 0
+
+    def put(self, msg: T | None, *, attachment: bytes | None = None) -> None:
+        if self.type is not None and msg is not None and not isinstance(msg, self.type):
+            raise TypeError(f"{self.key}: expected {self.type!r}, got {type(msg).__name__}")
+        self.put_raw(encode(msg), attachment=attachment)
+
+    def put_raw(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        if self._latch is not None:
+            self._latch.set(self.key, payload)
+        self._pub.put(payload, attachment=attachment)
+        self.count += 1
+
+    def delete(self) -> None:
+        """Removes the value: subscribers see a DELETE, a ``get`` answers nothing."""
+        if self._latch is not None:
+            self._latch.set(self.key, None)
+        self._pub.delete()
+
+    @property
+    def last(self) -> bytes | None:
+        return None if self._latch is None else self._latch.snapshot().get(self.key)
+
+
+class LatchedTable:
+    """Latched values for many keys under one key expression, e.g. every mission's state."""
+
+    def __init__(self, bus: Bus, keyexpr: str) -> None:
+        self.bus, self.keyexpr = bus, keyexpr
+        self._latch = _Latch()
+        self._space = zenoh.KeyExpr(keyexpr)
+        bus._track(bus.session.declare_queryable(keyexpr, self._latch.answer))
+
+    def put(self, key: str, msg: Any, *, attachment: bytes | None = None) -> None:
+        payload = msg if isinstance(msg, bytes) else encode(msg)
+        if not self._space.includes(zenoh.KeyExpr(key)):
+            raise ValueError(f"{key} is not under {self.keyexpr}")
+        self._latch.set(key, payload)
+        self.bus.session.put(
+            key,
+            payload,
+            encoding=JSON,
+            attachment=attachment,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+
+    def delete(self, key: str) -> None:
+        self._latch.set(key, None)
+        self.bus.session.delete(key)
+
+    def keys(self) -> list[str]:
+        return sorted(self._latch.snapshot())
+
+
+# ------------------------------------------------------------------------- synchronous use
+
+
+def get_sync(
+    session: zenoh.Session,
+    selector: str,
+    type_: Any,
+    *,
+    payload: bytes | None = None,
+    timeout: float = 2.0,
+) -> list[Received[Any]]:
+    """Blocking ``get`` for command-line tools (no loop): every reply, decoded."""
+    replies = session.get(
+        selector,
+        payload=payload,
+        encoding=JSON if payload is not None else None,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout,
+    )
+    return [_reply_item(type_, r) for r in replies]
+
+
+def json_payload(msg: msgspec.Struct | dict[str, Any] | list[Any] | None) -> bytes:
+    """JSON bytes of a struct or plain data (for tools that build payloads by hand)."""
+    return encode(msg)

@@ -1,0 +1,286 @@
+"""Message types on the bus (DESIGN.md §4, contract field names) and their JSON codec.
+
+Every payload is JSON so that a plain zenoh client can read and write it. Decoding external
+input never raises: :func:`decode` returns either the typed struct or a :class:`BadMessage`
+naming the offending field, so a malformed sample is counted and dropped inside a callback
+instead of killing it. Floats carry finite ranges, which doubles as the NaN/inf guard.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+
+from control.specs import Mission
+from fleet.errors import field_of
+
+__all__ = [
+    "Assignment",
+    "BadMessage",
+    "CameraInfo",
+    "FleetState",
+    "Mission",
+    "MissionError",
+    "MissionState",
+    "Obstacle",
+    "Pose",
+    "RadioState",
+    "RobotState",
+    "WheelCommand",
+    "decode",
+    "decode_assignment",
+    "encode",
+    "nonfinite_fields",
+]
+
+T = TypeVar("T")
+
+# Finite ranges: msgspec rejects NaN and inf against any bound.
+Px = Annotated[float, msgspec.Meta(ge=-1e6, le=1e6)]
+Time = Annotated[float, msgspec.Meta(ge=0.0, le=1e11)]  # s (UNIX time or a sim clock)
+Finite = Annotated[float, msgspec.Meta(ge=-1e9, le=1e9)]
+Unit = Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)]
+Millis = Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
+Rid = Annotated[int, msgspec.Meta(ge=0, le=65535)]
+Seq = Annotated[int, msgspec.Meta(ge=0)]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+RobotMode = Literal["idle", "tracking", "avoiding", "holding", "lost", "stopped", "error"]
+MissionStatus = Literal["queued", "underway", "completed", "failed", "canceled", "rejected"]
+TERMINAL_STATUSES: frozenset[str] = frozenset({"completed", "failed", "canceled", "rejected"})
+
+
+class _Msg(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Base: unknown fields are errors, instances are immutable values."""
+
+
+class Pose(_Msg):
+    """Image-plane pose of one robot at capture time ``t`` (px, image convention, y down)."""
+
+    rid: Rid
+    cam: Name
+    seq: Seq
+    t: Time
+    x: Px
+    y: Px
+    phi: Finite  # rad, counter-clockwise as the picture is seen (DESIGN.md §5)
+    v: Finite = 0.0  # px/s, signed along the heading
+    omega: Finite = 0.0  # rad/s
+    size: Annotated[float, msgspec.Meta(ge=0.0, le=1e5)] = 0.0  # px, apparent marker side
+    quality: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 1.0
+
+
+class WheelCommand(_Msg):
+    """Normalised wheel voltages answering the pose captured at ``t_frame``; void after ttl."""
+
+    rid: Rid
+    seq: Seq
+    t: Time  # issued
+    t_frame: Time  # capture time of the pose it answers
+    u_left: Unit
+    u_right: Unit
+    ttl_ms: Annotated[float, msgspec.Meta(gt=0.0, le=60_000.0)] = 200.0
+
+    @classmethod
+    def stop(cls, rid: int, seq: int, t: float, t_frame: float | None = None) -> WheelCommand:
+        """The safe command: both wheels at zero."""
+        return cls(
+            rid=rid,
+            seq=seq,
+            t=t,
+            t_frame=t if t_frame is None else t_frame,
+            u_left=0.0,
+            u_right=0.0,
+        )
+
+
+class RobotState(_Msg):
+    """What a robot's controller is doing; ``mission_done`` reports a finite mission's end."""
+
+    rid: Rid
+    t: Time
+    mode: RobotMode
+    mission_id: str | None = None
+    err_px: Finite | None = None
+    x_d: Px | None = None
+    y_d: Px | None = None
+    jv: Finite | None = None
+    jw: Finite | None = None
+    u_left: Unit = 0.0
+    u_right: Unit = 0.0
+    pose_age_ms: Millis | None = None
+    latency_ms: Millis | None = None
+    # extensions
+    mission_done: bool = False  # every reference of mission_id has reached its end
+    x: Px | None = None  # measured position, px
+    y: Px | None = None
+    detail: str = ""
+
+
+class MissionError(_Msg):
+    """One reason a mission was rejected or failed: ``field`` is a path like ``trajectory.radius``."""
+
+    code: str
+    field: str
+    detail: str
+
+
+class MissionState(_Msg):
+    """Lifecycle of a mission: queued -> underway -> completed | failed | canceled, or rejected."""
+
+    id: str
+    status: MissionStatus
+    detail: str = ""
+    errors: list[MissionError] = []
+    robots: list[int] = []
+    t_start: float | None = None
+    t_end: float | None = None
+    # extensions
+    t_submit: float | None = None
+
+    @property
+    def terminal(self) -> bool:
+        return self.status in TERMINAL_STATUSES
+
+
+class FleetState(_Msg):
+    """Every configured robot's last state in one message (keys are rids as strings in JSON)."""
+
+    t: Time
+    robots: dict[int, RobotState] = {}
+    stale: list[int] = []  # configured robots with no state within the staleness limit
+    missions: list[MissionState] = []  # missions not yet finished (queued or underway)
+
+
+class CameraInfo(_Msg):
+    """Geometry of camera ``cam``; ``mirrored`` when markers are seen with reversed corners."""
+
+    cam: Name
+    width: Annotated[int, msgspec.Meta(gt=0, le=100_000)]
+    height: Annotated[int, msgspec.Meta(gt=0, le=100_000)]
+    fps: Annotated[float, msgspec.Meta(gt=0.0, le=10_000.0)]
+    mirrored: bool = False
+    t: Time | None = None
+
+
+class Obstacle(_Msg):
+    """An image-plane circle to avoid (extension: §3 names the key, not the fields)."""
+
+    oid: Name
+    cam: Name
+    x: Px
+    y: Px
+    radius: Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
+    t: Time | None = None
+
+
+class RadioState(_Msg):
+    """Link statistics of one radio; ``stats`` is free-form (counters, rates)."""
+
+    radio: Name
+    t: Time
+    connected: bool = True
+    stats: dict[str, Any] = {}
+
+
+class Assignment(_Msg):
+    """What the mission manager asks robot ``rid``'s controller to run from ``t_start``.
+
+    Published latched on ``P/robot/<rid>/assign``; the JSON ``null`` means "no mission".
+    """
+
+    rid: Rid
+    mission: Mission
+    t_start: Time
+
+
+# ------------------------------------------------------------------------------------ codec
+
+_encoder = msgspec.json.Encoder()
+
+
+def encode(msg: Any) -> bytes:
+    """JSON bytes of a struct (or None -> ``null``). NaN would encode as null: check first
+    with :func:`nonfinite_fields` where an output must be sanitised."""
+    return _encoder.encode(msg)
+
+
+@dataclass(frozen=True, slots=True)
+class BadMessage:
+    """Why a payload could not be decoded; ``field`` is a path (``trajectory.radius``)."""
+
+    field: str
+    detail: str
+    code: str = "invalid"
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.detail}"
+
+
+_decoders: dict[Any, msgspec.json.Decoder] = {}
+# "<word> must ..." in a __post_init__ message names the field below the error's path.
+_LEADING_FIELD = re.compile(r"^([a-z_][a-z0-9_.]*) (must|needs|and)\b")
+_UNKNOWN_FIELD = re.compile(r"unknown field `([^`]+)`")
+
+
+def _refine(path: str, message: str) -> str:
+    """Pushes a field named by the message itself into the path (``trajectory`` + ``omega``)."""
+    m = _UNKNOWN_FIELD.search(message) or _LEADING_FIELD.match(message)
+    if message.startswith("exactly one of "):
+        sub = message.removeprefix("exactly one of ").split(",")[0].strip()
+        m = re.match(r"[a-z_]+", sub)
+        name = m.group(0) if m else ""
+    elif m:
+        name = m.group(1)
+    else:
+        return path
+    if path in ("<root>", ""):
+        return name
+    return path if name.startswith(path + ".") else f"{path}.{name}"
+
+
+def _bad(exc: msgspec.ValidationError | msgspec.DecodeError, code: str) -> BadMessage:
+    path, reason = field_of(exc)
+    return BadMessage(_refine(path, reason), reason, code)
+
+
+def decode(cls: type[T], data: bytes | bytearray | memoryview | str) -> T | BadMessage:
+    """Decodes JSON into ``cls``; never raises. Non-standard ``NaN``/``Infinity`` tokens are
+    parsed leniently so that the rejection names the field they sit in."""
+    dec = _decoders.get(cls)
+    if dec is None:
+        dec = _decoders[cls] = msgspec.json.Decoder(cls)
+    try:
+        return dec.decode(data)
+    except msgspec.ValidationError as exc:
+        return _bad(exc, "invalid")
+    except msgspec.DecodeError as exc:
+        first = _bad(exc, "bad_json")
+    try:  # Python's json accepts NaN/Infinity: convert to find the field that holds one
+        obj = json.loads(data)
+    except (ValueError, TypeError, RecursionError):
+        return first
+    try:
+        return msgspec.convert(obj, cls)
+    except msgspec.ValidationError as exc:
+        return _bad(exc, "invalid")
+
+
+def decode_assignment(data: bytes) -> Assignment | BadMessage | None:
+    """``P/robot/<rid>/assign`` payload: an Assignment, or None for JSON ``null``."""
+    return decode(Assignment | None, data)  # type: ignore[arg-type]
+
+
+def nonfinite_fields(msg: msgspec.Struct) -> list[str]:
+    """Names of float fields of ``msg`` that are NaN or infinite (outputs to sanitise)."""
+    bad = []
+    for name in msg.__struct_fields__:
+        value = getattr(msg, name)
+        if isinstance(value, float) and not math.isfinite(value):
+            bad.append(name)
+    return bad
