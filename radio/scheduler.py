@@ -1,0 +1,430 @@
+"""Which frame goes on the radio next, a pure core (no I/O, no clock: ``now`` is an argument).
+
+Why this shape: one serial radio is shared by up to 16 robots, so the link is the scarce
+resource. Every configured robot gets exactly one frame per period (its latest command, or a
+``stop``), in round-robin slots spread evenly over the period: the load is constant, known at
+start (and checked against the baud rate then), and no robot can starve another. Safety is
+decided here too: a command older than its ttl, a non-finite or malformed command, an unknown
+state, all become ``stop`` on the wire.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from fleet.errors import BadInput
+from radio.codec import (
+    MAX_ADDRESS,
+    DownFrame,
+    FrameError,
+    FrameType,
+    Stop,
+    StopAll,
+    Wheels,
+    pwm_from_u,
+    wire_size,
+)
+
+BITS_PER_BYTE = 10
+"""8N1 serial: a start bit, 8 data bits, a stop bit per byte."""
+
+ADDRESSES_PER_RADIO = MAX_ADDRESS + 1
+
+
+class ConfigError(BadInput):
+    """A radio configuration that cannot work; ``field`` names the setting to change."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+class CapacityError(ConfigError):
+    """The baud rate cannot carry robots x rate x frame size."""
+
+
+class CommandError(ValueError):
+    """A wheel command that cannot be used; ``field`` names the offending field."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+@dataclass(frozen=True, slots=True)
+class LinkBudget:
+    """The load a configuration puts on the radio, in bits per second of 8N1 serial."""
+
+    robots: int
+    rate_hz: float
+    baud: int
+    frame_bytes: int
+    bits_per_s: float
+    utilisation: float
+
+
+def link_budget(
+    robots: int,
+    rate_hz: float,
+    baud: int,
+    *,
+    reply_every: int = 0,
+    half_duplex: bool = False,
+) -> LinkBudget:
+    """Downlink load of ``robots`` wheel frames at ``rate_hz`` each (plus replies if the radio
+    is half duplex and robots are polled every ``reply_every`` frames)."""
+    frame = wire_size(FrameType.WHEELS)
+    bits = robots * rate_hz * frame * BITS_PER_BYTE
+    if half_duplex and reply_every > 0:
+        bits += robots * rate_hz / reply_every * wire_size(FrameType.TELEMETRY) * BITS_PER_BYTE
+    return LinkBudget(robots, rate_hz, baud, frame, bits, bits / baud)
+
+
+def check_capacity(
+    robots: int,
+    rate_hz: float,
+    baud: int,
+    *,
+    max_utilisation: float = 0.9,
+    reply_every: int = 0,
+    half_duplex: bool = False,
+) -> LinkBudget:
+    """The budget of a valid configuration; raises ConfigError / CapacityError naming the field.
+
+    ``max_utilisation`` keeps headroom for stop-all bursts, resync bytes and clock drift of
+    cheap UARTs; 16 robots x 50 Hz x 11 B x 10 bit = 88 kbit/s is 76 % of 115200 baud.
+    """
+    if not isinstance(baud, int) or isinstance(baud, bool) or baud <= 0:
+        raise ConfigError("baud", f"must be a positive integer, got {baud!r}")
+    if not _is_number(rate_hz) or not math.isfinite(rate_hz) or rate_hz <= 0:
+        raise ConfigError("rate_hz", f"must be a positive finite number, got {rate_hz!r}")
+    if not 1 <= robots <= ADDRESSES_PER_RADIO:
+        raise ConfigError("addresses", f"{robots} robots; a radio serves 1..16")
+    if not _is_number(max_utilisation) or not 0 < max_utilisation <= 1:
+        raise ConfigError("max_utilisation", f"must be in (0, 1], got {max_utilisation!r}")
+    if not isinstance(reply_every, int) or reply_every < 0:
+        raise ConfigError("reply_every", f"must be an integer >= 0, got {reply_every!r}")
+    budget = link_budget(robots, rate_hz, baud, reply_every=reply_every, half_duplex=half_duplex)
+    if budget.utilisation > max_utilisation:
+        fit = max_utilisation * baud / (budget.bits_per_s / rate_hz)
+        raise CapacityError(
+            "baud",
+            f"{baud} baud cannot carry {robots} robots x {rate_hz:g} Hz x {budget.frame_bytes} B"
+            f" ({budget.bits_per_s:.0f} bit/s = {budget.utilisation:.0%} of the link, limit"
+            f" {max_utilisation:.0%}); lower rate_hz to {fit:.1f} or raise baud",
+        )
+    return budget
+
+
+def validate_addresses(addresses: Mapping[int, int]) -> dict[int, int]:
+    """rid -> 4-bit radio address, checked: at most 16 robots, addresses 0..15, no sharing."""
+    if not isinstance(addresses, Mapping) or not addresses:
+        raise ConfigError("addresses", "must map at least one robot id to a radio address")
+    out: dict[int, int] = {}
+    seen: dict[int, int] = {}
+    for rid, addr in addresses.items():
+        if not isinstance(rid, int) or isinstance(rid, bool):
+            raise ConfigError("addresses", f"robot id {rid!r} is not an integer")
+        if not isinstance(addr, int) or isinstance(addr, bool) or not 0 <= addr <= MAX_ADDRESS:
+            raise ConfigError(f"addresses.{rid}", f"address {addr!r} is not 0..{MAX_ADDRESS}")
+        if addr in seen:
+            raise ConfigError(f"addresses.{rid}", f"address {addr} already used by {seen[addr]}")
+        seen[addr] = rid
+        out[rid] = addr
+    return out
+
+
+def assign_addresses(
+    rids: Iterable[int], per_radio: int = ADDRESSES_PER_RADIO
+) -> list[dict[int, int]]:
+    """Splits a fleet over radios: sorted rids, 16 per radio, addresses 0.. on each radio.
+
+    A fleet larger than 16 runs one gateway per radio, each with one of these maps.
+    """
+    if not 1 <= per_radio <= ADDRESSES_PER_RADIO:
+        raise ConfigError("per_radio", f"must be 1..{ADDRESSES_PER_RADIO}, got {per_radio}")
+    ordered = sorted(set(rids))
+    return [
+        {rid: i for i, rid in enumerate(ordered[k : k + per_radio])}
+        for k in range(0, len(ordered), per_radio)
+    ]
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A validated wheel command (DESIGN.md §4 WheelCommand), u already finite and in [-1, 1]."""
+
+    rid: int
+    seq: int
+    t: float
+    t_frame: float
+    u_left: float
+    u_right: float
+    ttl_ms: float
+
+
+_FIELDS = ("rid", "seq", "t", "t_frame", "u_left", "u_right", "ttl_ms")
+
+
+def _get(obj: Any, name: str) -> Any:
+    if isinstance(obj, Mapping):
+        if name not in obj:
+            raise CommandError(name, "missing")
+        return obj[name]
+    try:
+        return getattr(obj, name)
+    except AttributeError:
+        raise CommandError(name, "missing") from None
+
+
+def command_rid(obj: Any) -> int | None:
+    """The robot id of a command if it has a usable one (to stop that robot on bad input)."""
+    try:
+        rid = _get(obj, "rid")
+    except CommandError:
+        return None
+    return rid if isinstance(rid, int) and not isinstance(rid, bool) else None
+
+
+def parse_command(obj: Any) -> tuple[Command, bool]:
+    """Any object with the WheelCommand attributes, or a dict -> (Command, u_was_finite).
+
+    Raises CommandError naming the field for a missing or mistyped field. A non-finite u is
+    not an error of the message shape: it comes back as u = 0 with ``False``, so the caller
+    stops the robot and counts it, and the number never reaches the wire.
+    """
+    values = {name: _get(obj, name) for name in _FIELDS}
+    rid, seq = values["rid"], values["seq"]
+    if not isinstance(rid, int) or isinstance(rid, bool):
+        raise CommandError("rid", f"must be an integer, got {rid!r}")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise CommandError("seq", f"must be an integer >= 0, got {seq!r}")
+    for name in ("t", "t_frame", "u_left", "u_right", "ttl_ms"):
+        if not _is_number(values[name]):
+            raise CommandError(name, f"must be a number, got {values[name]!r}")
+    t, t_frame, ttl_ms = float(values["t"]), float(values["t_frame"]), float(values["ttl_ms"])
+    if not math.isfinite(t):
+        raise CommandError("t", f"not finite ({t!r})")
+    if not math.isfinite(ttl_ms) or ttl_ms <= 0:
+        raise CommandError("ttl_ms", f"must be a positive finite number, got {ttl_ms!r}")
+    u_left, u_right = float(values["u_left"]), float(values["u_right"])
+    finite = math.isfinite(u_left) and math.isfinite(u_right)
+    if not finite:
+        u_left = u_right = 0.0
+    command = Command(
+        rid,
+        seq,
+        t,
+        t_frame,
+        max(-1.0, min(1.0, u_left)),
+        max(-1.0, min(1.0, u_right)),
+        ttl_ms,
+    )
+    return command, finite
+
+
+@dataclass(slots=True)
+class _Robot:
+    rid: int
+    addr: int
+    command: Command | None = None  # None: stopped (never commanded, or told to stop)
+    received: float = -math.inf
+    last_key: tuple[float, int] | None = None  # (t, seq) of the newest command seen
+    driving: bool = False  # the last frame sent was wheels
+    seq: int = 0  # link sequence of the next frame to this address
+    frames: int = 0
+    wheels_frames: int = 0
+    stop_frames: int = 0
+    ttl_stops: int = 0
+    last_stop_reason: str = "idle"  # why the robot is being sent stop
+
+
+class Scheduler:
+    """Latest command per robot, one frame per robot per period, round robin, ttl -> stop.
+
+    ``submit(cmd, now)`` stores a robot's command; ``due(now)`` returns the frames whose slots
+    have come; ``next_due()`` is when to call again. Slot k of a period goes to robot k of the
+    rid-sorted list, so the order is stable and every robot waits the same time.
+    """
+
+    def __init__(
+        self,
+        addresses: Mapping[int, int],
+        rate_hz: float,
+        *,
+        max_ttl_ms: float = 1000.0,
+        reply_every: int = 0,
+    ) -> None:
+        self.addresses = validate_addresses(addresses)
+        if not _is_number(rate_hz) or not math.isfinite(rate_hz) or rate_hz <= 0:
+            raise ConfigError("rate_hz", f"must be a positive finite number, got {rate_hz!r}")
+        if not _is_number(max_ttl_ms) or not math.isfinite(max_ttl_ms) or max_ttl_ms <= 0:
+            raise ConfigError("max_ttl_ms", f"must be a positive number, got {max_ttl_ms!r}")
+        if not isinstance(reply_every, int) or reply_every < 0:
+            raise ConfigError("reply_every", f"must be an integer >= 0, got {reply_every!r}")
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.max_ttl_ms = float(max_ttl_ms)
+        self.reply_every = reply_every
+        self._robots = {rid: _Robot(rid, addr) for rid, addr in sorted(self.addresses.items())}
+        self._order = list(self._robots.values())
+        self.slot = self.period / len(self._order)
+        self._cursor = 0
+        self._next: float | None = None
+        self._broadcast_seq = 0
+        # Counters (the gateway publishes them on P/radio/<radio>/state).
+        self.accepted = 0
+        self.nonfinite = 0
+        self.rejected = 0
+        self.unknown_rid = 0
+        self.out_of_order = 0
+        self.ttl_clamped = 0
+        self.slots_skipped = 0
+        self.last_reject: str | None = None
+
+    # -- input --------------------------------------------------------------------------
+    def submit(self, obj: Any, now: float) -> str:
+        """Stores a command; returns what happened: accepted | nonfinite | rejected | unknown |
+        out_of_order. Never raises: bad input is counted, and doubt stops the robot."""
+        try:
+            command, finite = parse_command(obj)
+        except CommandError as exc:
+            self.rejected += 1
+            self.last_reject = str(exc)
+            rid = command_rid(obj)
+            if rid in self._robots:
+                self._stop(self._robots[rid], now, f"rejected: {exc}")
+            return "rejected"
+        robot = self._robots.get(command.rid)
+        if robot is None:
+            self.unknown_rid += 1
+            self.last_reject = f"rid: {command.rid} is not on this radio"
+            return "unknown"
+        key = (command.t, command.seq)
+        if robot.last_key is not None and key <= robot.last_key:
+            self.out_of_order += 1
+            return "out_of_order"
+        robot.last_key = key
+        if not finite:
+            self.nonfinite += 1
+            self.last_reject = f"u: non-finite command for robot {command.rid}"
+            self._stop(robot, now, "nonfinite")
+            return "nonfinite"
+        if command.ttl_ms > self.max_ttl_ms:
+            self.ttl_clamped += 1
+        robot.command = command
+        robot.received = now
+        self.accepted += 1
+        return "accepted"
+
+    def stop_all(self, repeats: int = 1) -> list[StopAll]:
+        """Forgets every command (each robot gets ``stop`` from now on) and returns ``repeats``
+        stop-all frames to send at once, ahead of the round robin."""
+        for robot in self._order:
+            self._stop(robot, -math.inf, "stop-all")
+        frames = []
+        for _ in range(max(1, repeats)):
+            frames.append(StopAll(self._broadcast_seq))
+            self._broadcast_seq = (self._broadcast_seq + 1) & 0xFF
+        return frames
+
+    def _stop(self, robot: _Robot, now: float, reason: str) -> None:
+        robot.command = None
+        robot.received = now
+        robot.last_stop_reason = reason
+
+    # -- output -------------------------------------------------------------------------
+    def next_due(self) -> float:
+        """Time of the next slot (``-inf`` before the first ``due``: call it at once)."""
+        return -math.inf if self._next is None else self._next
+
+    def due(self, now: float) -> list[DownFrame]:
+        """Frames of the slots that have come by ``now``, at most one round: after a stall the
+        schedule restarts from ``now`` instead of bursting old slots (counted as skipped)."""
+        if self._next is None:
+            self._next = now
+        frames: list[DownFrame] = []
+        while self._next <= now and len(frames) < len(self._order):
+            robot = self._order[self._cursor]
+            self._cursor = (self._cursor + 1) % len(self._order)
+            self._next += self.slot
+            frames.append(self._frame_for(robot, now))
+        if self._next <= now:
+            self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
+            self._next = now + self.slot
+        return frames
+
+    def _frame_for(self, robot: _Robot, now: float) -> DownFrame:
+        seq = robot.seq
+        robot.seq = (seq + 1) & 0xFF
+        robot.frames += 1
+        reply = self.reply_every > 0 and robot.frames % self.reply_every == 0
+        command = robot.command
+        if command is not None and self._stale(robot, command, now):
+            robot.ttl_stops += 1
+            self._stop(robot, now, "ttl")
+            command = None
+        if command is None:
+            robot.driving = False
+            robot.stop_frames += 1
+            return Stop(robot.addr, seq, reply)
+        robot.driving = True
+        robot.wheels_frames += 1
+        try:
+            left, right = pwm_from_u(command.u_left), pwm_from_u(command.u_right)
+        except FrameError:  # pragma: no cover - parse_command already made u finite
+            robot.stop_frames += 1
+            return Stop(robot.addr, seq, reply)
+        return Wheels(robot.addr, seq, left, right, reply)
+
+    def _stale(self, robot: _Robot, command: Command, now: float) -> bool:
+        ttl_s = min(command.ttl_ms, self.max_ttl_ms) / 1000.0
+        return now - robot.received > ttl_s
+
+    # -- introspection ------------------------------------------------------------------
+    def robot_for_address(self, addr: int) -> int | None:
+        for robot in self._order:
+            if robot.addr == addr:
+                return robot.rid
+        return None
+
+    def robot_states(self, now: float) -> dict[int, dict[str, Any]]:
+        """Per robot: address, what it is being sent, command age, frame counts."""
+        out: dict[int, dict[str, Any]] = {}
+        for robot in self._order:
+            command = robot.command
+            fresh = command is not None and not self._stale(robot, command, now)
+            out[robot.rid] = {
+                "addr": robot.addr,
+                "state": "driving" if fresh else "stopped",
+                "u_left": command.u_left if fresh and command else 0.0,
+                "u_right": command.u_right if fresh and command else 0.0,
+                "age_ms": (now - robot.received) * 1000.0 if command is not None else None,
+                "frames": robot.frames,
+                "wheels_frames": robot.wheels_frames,
+                "stop_frames": robot.stop_frames,
+                "ttl_stops": robot.ttl_stops,
+                "stop_reason": None if fresh else robot.last_stop_reason,
+            }
+        return out
+
+    def counters(self) -> dict[str, int | str | None]:
+        return {
+            "accepted": self.accepted,
+            "nonfinite": self.nonfinite,
+            "rejected": self.rejected,
+            "unknown_rid": self.unknown_rid,
+            "out_of_order": self.out_of_order,
+            "ttl_clamped": self.ttl_clamped,
+            "slots_skipped": self.slots_skipped,
+            "last_reject": self.last_reject,
+        }

@@ -1,0 +1,294 @@
+"""One serial port, opened by pyserial URL, kept open: the I/O shell under the radio gateway.
+
+Why threads: pyserial's I/O is blocking, and blocking in ``select`` inside a thread is the
+cheapest way not to poll. A supervisor thread opens the port (``serial.serial_for_url``: a
+device path, ``socket://``, ``hwgrep://``, ``spy://``, ...), reads it while it stays up and
+reopens it with exponential backoff when it disappears (a USB dongle pulled out, a socket
+dropped) or never opens. A writer thread drains a bounded queue, so the asyncio loop never
+blocks on a full UART buffer. Nothing is queued while the port is down: a wheel command that
+could not be sent is stale by the time the port is back, so it is dropped and counted.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import serial
+
+OnBytes = Callable[[bytes, float], None]
+"""Reader callback: (bytes just read, monotonic time); runs on the reader thread."""
+
+OnOpen = Callable[[], None]
+"""Called on the supervisor thread each time the port (re)opens, before any byte is read."""
+
+RESYNC = b"\x00"
+"""Written first after every open: ends whatever partial frame the receiver holds."""
+
+
+class SerialLink:
+    """A self-healing serial port: ``start()``, ``send(bytes)``, ``flush()``, ``close()``."""
+
+    def __init__(
+        self,
+        url: str,
+        baud: int,
+        *,
+        on_bytes: OnBytes | None = None,
+        on_open: OnOpen | None = None,
+        read_timeout: float = 0.05,
+        write_timeout: float = 0.25,
+        backoff_initial: float = 0.05,
+        backoff_max: float = 2.0,
+        queue_limit: int = 64,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "serial",
+    ) -> None:
+        self.url = url
+        self.baud = baud
+        self.name = name
+        self._on_bytes = on_bytes
+        self._on_open = on_open
+        self._read_timeout = read_timeout
+        self._write_timeout = write_timeout
+        self._backoff_initial = backoff_initial
+        self._backoff_max = backoff_max
+        self._queue_limit = queue_limit
+        self._clock = clock
+        self._cond = threading.Condition()
+        self._queue: collections.deque[bytes] = collections.deque()
+        self._port: Any = None  # serial.SerialBase while open
+        self._writing = False
+        self._closing = False
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        # Statistics, guarded by _cond.
+        self._stats: dict[str, Any] = {
+            "opens": 0,
+            "open_failures": 0,
+            "disconnects": 0,
+            "bytes_written": 0,
+            "writes": 0,
+            "write_errors": 0,
+            "write_timeouts": 0,
+            "bytes_read": 0,
+            "dropped_offline": 0,
+            "dropped_overflow": 0,
+            "dropped_superseded": 0,
+            "callback_errors": 0,
+            "last_error": None,
+        }
+        self._connected_since: float | None = None
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def start(self) -> None:
+        """Starts the supervisor (open, read, reopen) and writer threads; returns at once."""
+        if self._threads:
+            return
+        for target, role in ((self._supervise, "io"), (self._write_loop, "writer")):
+            thread = threading.Thread(target=target, name=f"{self.name}-{role}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def close(self, timeout: float = 1.0) -> None:
+        """Stops the threads and closes the port; queued bytes not yet written are dropped
+        (call ``flush`` first to get them out)."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout)
+        with self._cond:
+            port, self._port = self._port, None
+        if port is not None:
+            _close_quietly(port)
+
+    def __enter__(self) -> SerialLink:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- state --------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        with self._cond:
+            return self._port is not None
+
+    def wait_connected(self, timeout: float) -> bool:
+        """Blocks until the port is open (True) or ``timeout`` passes (False)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._port is not None, timeout)
+
+    def stats(self) -> dict[str, Any]:
+        with self._cond:
+            out = dict(self._stats)
+            out["url"] = self.url
+            out["baud"] = self.baud
+            out["connected"] = self._port is not None
+            out["queued"] = len(self._queue)
+            out["reconnects"] = max(0, out["opens"] - 1)
+        return out
+
+    # -- writing ------------------------------------------------------------------------
+    def send(self, data: bytes, *, replace: bool = False) -> bool:
+        """Queues ``data`` for the writer; ``replace`` first drops everything still queued
+        (a stop-all must not be followed by wheel frames queued before it).
+
+        Returns False (and counts it) when the port is down or the queue is full: the
+        caller's bytes are then lost, as on a radio out of range.
+        """
+        with self._cond:
+            if self._port is None or self._closing:
+                self._stats["dropped_offline"] += 1
+                return False
+            if replace:
+                self._stats["dropped_superseded"] += sum(1 for chunk in self._queue if chunk)
+                self._queue.clear()
+            elif len(self._queue) >= self._queue_limit:
+                self._stats["dropped_overflow"] += 1
+                return False
+            self._queue.append(data)
+            self._cond.notify_all()
+            return True
+
+    def flush(self, timeout: float) -> bool:
+        """Waits until every queued byte was handed to the OS; False on timeout or if the
+        port went down with bytes still queued."""
+        with self._cond:
+            self._cond.wait_for(
+                lambda: (not self._queue and not self._writing) or self._port is None,
+                timeout,
+            )
+            return self._port is not None and not self._queue and not self._writing
+
+    def _write_loop(self) -> None:
+        consecutive_timeouts = 0
+        while True:
+            with self._cond:
+                self._cond.wait_for(
+                    lambda: self._closing or (self._queue and self._port is not None)
+                )
+                if self._closing:
+                    return
+                port = self._port
+                data = self._queue.popleft()
+                self._writing = True
+            error: BaseException | None = None
+            written = 0
+            try:
+                written = port.write(data) or 0
+                consecutive_timeouts = 0
+            except serial.SerialTimeoutException as exc:
+                consecutive_timeouts += 1
+                error = exc
+            except (serial.SerialException, OSError, ValueError, TypeError) as exc:
+                error = exc
+            with self._cond:
+                self._writing = False
+                if error is None:
+                    self._stats["writes"] += 1
+                    self._stats["bytes_written"] += written
+                elif isinstance(error, serial.SerialTimeoutException):
+                    self._stats["write_timeouts"] += 1
+                    self._stats["last_error"] = f"write: {error}"
+                else:
+                    self._stats["write_errors"] += 1
+                self._cond.notify_all()
+            if error is not None and (
+                not isinstance(error, serial.SerialTimeoutException) or consecutive_timeouts >= 3
+            ):
+                # A port that errors, or stays blocked for three writes, is gone: reopen it.
+                self._drop(port, f"write: {error}")
+                consecutive_timeouts = 0
+
+    # -- opening and reading --------------------------------------------------------------
+    def _supervise(self) -> None:
+        backoff = self._backoff_initial
+        while not self._stop.is_set():
+            try:
+                port = serial.serial_for_url(
+                    self.url,
+                    baudrate=self.baud,
+                    timeout=self._read_timeout,
+                    write_timeout=self._write_timeout,
+                )
+            except (serial.SerialException, OSError, ValueError) as exc:
+                with self._cond:
+                    self._stats["open_failures"] += 1
+                    self._stats["last_error"] = f"open: {exc}"
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2.0, self._backoff_max)
+                continue
+            if self._on_open is not None:
+                self._guarded(self._on_open)
+            with self._cond:
+                if self._closing:
+                    _close_quietly(port)
+                    return
+                self._port = port
+                self._queue.clear()
+                self._queue.append(RESYNC)
+                self._stats["opens"] += 1
+                self._connected_since = self._clock()
+                self._cond.notify_all()
+            opened = self._clock()
+            self._read_loop(port)
+            if self._clock() - opened >= 1.0:
+                backoff = self._backoff_initial  # it worked for a while: retry at once
+            else:  # a port that opens and fails at once must not spin: keep backing off
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2.0, self._backoff_max)
+
+    def _read_loop(self, port: Any) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                if self._port is not port:
+                    return  # the writer dropped it
+            try:
+                data = port.read(port.in_waiting or 1)
+            except (serial.SerialException, OSError, ValueError, TypeError) as exc:
+                self._drop(port, f"read: {exc}")
+                return
+            if not data:
+                continue
+            now = self._clock()
+            with self._cond:
+                self._stats["bytes_read"] += len(data)
+            if self._on_bytes is not None:
+                self._guarded(self._on_bytes, data, now)
+
+    def _drop(self, port: Any, reason: str) -> None:
+        """Forgets a failed port once (reader and writer may both notice) and clears the
+        queue; the supervisor then reopens with backoff."""
+        with self._cond:
+            if self._port is not port:
+                return
+            self._port = None
+            self._stats["disconnects"] += 1
+            self._stats["last_error"] = reason
+            self._stats["dropped_offline"] += len(self._queue)
+            self._queue.clear()
+            self._connected_since = None
+            self._cond.notify_all()
+        _close_quietly(port)
+
+    def _guarded(self, fn: Callable[..., None], *args: Any) -> None:
+        """The user's callback failing is not an I/O error: count it, keep the port."""
+        try:
+            fn(*args)
+        except Exception as exc:
+            with self._cond:
+                self._stats["callback_errors"] += 1
+                self._stats["last_error"] = f"callback: {type(exc).__name__}: {exc}"
+
+
+def _close_quietly(port: Any) -> None:
+    with contextlib.suppress(serial.SerialException, OSError, ValueError):
+        port.close()
