@@ -268,7 +268,8 @@ def decode(cls: type[T], data: bytes | bytearray | memoryview | str) -> T | BadM
     try:
         return msgspec.convert(obj, cls)
     except msgspec.ValidationError as exc:
-        return _bad(exc, "invalid")
+        bad = _bad(exc, "invalid")
+        return BadMessage(bad.field, f"{bad.detail} (NaN and infinity are not allowed)", bad.code)
 
 
 def decode_assignment(data: bytes) -> Assignment | BadMessage | None:

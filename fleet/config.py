@@ -1,0 +1,155 @@
+"""The fleet config file (TOML): site, camera, robots, gains, avoidance, radios, zenoh.
+
+Decoded with msgspec into typed structs: unknown keys are rejected, every number has a
+range, and every error names its field (``robots[1].address: Expected int >= 0``). Checks
+that span fields (unique ids, a robot's radio must exist) run after decoding and name the
+field the same way. The controller's parameter structs are reused from ``control.params``
+so a gain has one definition and one default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+from control.params import Avoidance, Gains, Model
+from fleet.errors import BadInput, describe_validation_error
+from fleet.keys import DEFAULT_SITE
+from fleet.missions import DEFAULT_FAIL_AFTER_S
+
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
+
+
+class _Cfg(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    pass
+
+
+class CameraConfig(_Cfg):
+    """One fixed camera: where frames come from and how they are searched for markers."""
+
+    name: Name = "cam0"
+    source: str = "0"  # cv2.VideoCapture index or URL, or "sim" (frames from the sim camera)
+    detector: Literal["aruco", "tracker"] = "tracker"  # full ArUco each frame, or ROI tracker
+    width: Annotated[int, msgspec.Meta(gt=0, le=16384)] = 1280  # px
+    height: Annotated[int, msgspec.Meta(gt=0, le=16384)] = 720  # px
+    fps: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0
+    mirrored: bool = False  # the feed is flipped (vision also detects it)
+
+
+class RobotConfig(_Cfg):
+    """A robot: its id on the bus, its radio address, its marker, its identified model."""
+
+    id: Annotated[int, msgspec.Meta(ge=0, le=65535)]
+    address: Annotated[int, msgspec.Meta(ge=0, le=255)]  # radio address
+    marker: Annotated[int, msgspec.Meta(ge=0, le=4095)]  # ArUco marker id
+    radio: Name | None = None  # radio name; None = the first [[radios]] entry
+    T_v: Pos | None = None  # s, linear time constant (None: the [model] default)
+    T_w: Pos | None = None  # s, rotational time constant (T_omega)
+    jv0: Pos | None = None  # initial Ĵ_v, px/s per unit of u_+
+    jw0: Pos | None = None  # initial Ĵ_omega, rad/s per unit of u_-
+
+    def model(self, defaults: Model) -> Model:
+        """The controller model of this robot: its own constants over the fleet defaults."""
+        own = {k: getattr(self, k) for k in ("T_v", "T_w", "jv0", "jw0")
+               if getattr(self, k) is not None}
+        return msgspec.structs.replace(defaults, **own)
+
+
+class RadioConfig(_Cfg):
+    """A serial radio dongle (pyserial URL: /dev/ttyUSB0, socket://host:port, loop://)."""
+
+    name: Name
+    url: str
+    baud: Annotated[int, msgspec.Meta(ge=1200, le=4_000_000)] = 115200
+    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0  # commands/s per robot
+
+
+class ZenohConfig(_Cfg):
+    """How components reach each other; ``config_file`` carries TLS / auth / ACL."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = []
+    listen: list[str] = []
+    config_file: str | None = None
+    multicast: bool = False
+
+
+class MissionsConfig(_Cfg):
+    fail_after_s: Pos = DEFAULT_FAIL_AFTER_S  # lost/error/silent this long fails a mission
+    keep_finished: Annotated[int, msgspec.Meta(ge=0, le=100_000)] = 256
+
+
+class FleetConfig(_Cfg):
+    site: Name = DEFAULT_SITE
+    camera: CameraConfig = CameraConfig()
+    robots: list[RobotConfig] = []
+    gains: Gains = Gains()
+    model: Model = Model()
+    avoidance: Avoidance = Avoidance()
+    radios: list[RadioConfig] = []
+    zenoh: ZenohConfig = ZenohConfig()
+    missions: MissionsConfig = MissionsConfig()
+
+    def robot(self, rid: int) -> RobotConfig:
+        for r in self.robots:
+            if r.id == rid:
+                return r
+        raise KeyError(rid)
+
+    def robot_radio(self, robot: RobotConfig) -> RadioConfig | None:
+        name = robot.radio or (self.radios[0].name if self.radios else None)
+        return next((r for r in self.radios if r.name == name), None)
+
+
+def _dupes(items: list[object]) -> int | None:
+    seen: set[object] = set()
+    for i, item in enumerate(items):
+        if item in seen:
+            return i
+        seen.add(item)
+    return None
+
+
+def check(cfg: FleetConfig) -> FleetConfig:
+    """Cross-field checks; BadInput names the field."""
+    for attr in ("id", "marker"):
+        i = _dupes([getattr(r, attr) for r in cfg.robots])
+        if i is not None:
+            raise BadInput(f"robots[{i}].{attr}: {getattr(cfg.robots[i], attr)} is used twice")
+    i = _dupes([r.name for r in cfg.radios])
+    if i is not None:
+        raise BadInput(f"radios[{i}].name: {cfg.radios[i].name!r} is used twice")
+    names = {r.name for r in cfg.radios}
+    for i, robot in enumerate(cfg.robots):
+        if robot.radio is not None and robot.radio not in names:
+            raise BadInput(f"robots[{i}].radio: no radio named {robot.radio!r}")
+    i = _dupes([(cfg.robot_radio(r).name if cfg.robot_radio(r) else None, r.address)
+                for r in cfg.robots])
+    if i is not None:
+        raise BadInput(f"robots[{i}].address: {cfg.robots[i].address} is used twice on its radio")
+    return cfg
+
+
+def parse(text: str | bytes, source: str = "config") -> FleetConfig:
+    """Decodes TOML text; BadInput (``field: reason``) on any error."""
+    try:
+        cfg = msgspec.toml.decode(text, type=FleetConfig)
+    except msgspec.ValidationError as exc:
+        raise BadInput(f"{source}: {describe_validation_error(exc)}") from exc
+    except (msgspec.DecodeError, tomllib.TOMLDecodeError) as exc:
+        raise BadInput(f"{source}: not valid TOML: {exc}") from exc
+    return check(cfg)
+
+
+def load(path: str | Path) -> FleetConfig:
+    """Reads and validates a fleet config file."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except OSError as exc:
+        raise BadInput(f"--config: cannot read {p}: {exc.strerror}") from exc
+    return parse(text, str(p))

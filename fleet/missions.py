@@ -1,0 +1,399 @@
+"""The mission manager as a pure core: no zenoh, no clock (``now`` is an argument).
+
+Inputs: submissions (raw JSON bytes or a Mission struct), cancellations, robot states, time.
+Outputs, collected in an :class:`Outbox` drained by :meth:`MissionManager.tick`: changed
+mission states, changed robot assignments, and mission ids whose state is forgotten.
+``fleet.mission_service`` is the zenoh shell that feeds it and publishes the outbox.
+
+Rules (DESIGN.md §4, and the choices made here):
+
+* Every field is validated; anything wrong gives a ``rejected`` state listing every error
+  found, each naming its field. Rejected missions are not kept: their id stays free.
+* The id in the key (``P/mission/<mid>``) wins: a JSON ``id`` that differs is rejected
+  (field ``id``); a JSON without ``id`` takes the key's. An id already known (queued, underway
+  or in the finished history) is rejected as a duplicate.
+* Missions run in submission order per robot: a mission starts when none of its robots is
+  used by an underway mission or claimed by an earlier queued one, and ``start`` (UNIX time)
+  has come. Its trajectory time origin is ``t_start = max(now, start)``.
+* An underway mission completes when ``duration`` has elapsed, or — finite references only
+  (polynomial, non-looping waypoints, goto, formation on such a leader) — when every robot's
+  state reports ``mission_done`` for it. ``hold``, ``line`` and ``circle`` without a duration
+  run until canceled.
+* It fails when one of its robots has been ``lost`` or ``error``, or silent (no state at all),
+  for ``fail_after_s`` (default 10 s), counted from no earlier than the mission's own start.
+  Safety first: its robots are then unassigned, so their controllers stop.
+* Cancel (DELETE on the mission key) ends a queued or underway mission as ``canceled``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import msgspec
+
+from control.specs import (
+    CircleSpec,
+    HoldSpec,
+    LineSpec,
+    Mission,
+    PolynomialSpec,
+    TrajectorySpec,
+    WaypointsSpec,
+    trajectory_points,
+)
+from fleet.keys import spec
+from fleet.messages import (
+    Assignment,
+    BadMessage,
+    FleetState,
+    MissionError,
+    MissionState,
+    RobotState,
+    decode,
+)
+
+DEFAULT_FAIL_AFTER_S = 10.0
+DEFAULT_KEEP_FINISHED = 256
+MAX_START_AHEAD_S = 24 * 3600.0  # a start further ahead is a typo, not a plan
+OPEN = frozenset({"queued", "underway"})
+_ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class _IdProbe(msgspec.Struct):
+    """Just the ``id`` of a submission (unknown fields ignored), to tell "absent" from "m"."""
+
+    id: object = msgspec.UNSET
+
+
+def _valid_id(mid: str) -> bool:
+    """Same rule as ``Mission.id``: 1-128 of letters, digits, ``_ . -``."""
+    return len(mid) <= 128 and _ID.match(mid) is not None
+
+
+@dataclass
+class Outbox:
+    """What changed since the last drain: publish these (all latched)."""
+
+    missions: list[MissionState] = field(default_factory=list)
+    assignments: dict[int, Assignment | None] = field(default_factory=dict)
+    forget: list[str] = field(default_factory=list)  # ids whose latched state is removed
+
+    def __bool__(self) -> bool:
+        return bool(self.missions or self.assignments or self.forget)
+
+
+@dataclass
+class _Entry:
+    mission: Mission
+    state: MissionState
+    order: int
+    started_at: float | None = None  # `now` when it went underway
+
+
+def is_finite(mission: Mission) -> bool:
+    """True when the reference has an end the controllers can report (``mission_done``)."""
+    if mission.goto is not None:
+        return True
+    ref = mission.trajectory if mission.trajectory is not None else mission.formation.leader
+    return isinstance(ref, PolynomialSpec) or (isinstance(ref, WaypointsSpec) and not ref.loop)
+
+
+def _ref_points(ref: TrajectorySpec, prefix: str,
+                duration: float | None) -> list[tuple[str, tuple[float, float]]]:
+    """(field, pixel) pairs a reference passes through, for the image-bounds check."""
+    match ref:
+        case LineSpec():
+            pts = [(f"{prefix}.start", ref.start)]
+            if duration is not None:
+                end = (ref.start[0] + ref.velocity[0] * duration,
+                       ref.start[1] + ref.velocity[1] * duration)
+                pts.append((f"{prefix}.velocity", end))
+            return pts
+        case CircleSpec():
+            cx, cy = ref.center
+            r = ref.radius
+            return [(f"{prefix}.center", ref.center)] + [
+                (f"{prefix}.radius", p) for p in ((cx - r, cy - r), (cx + r, cy + r))]
+        case PolynomialSpec():
+            return [(f"{prefix}.coeffs", p) for p in trajectory_points(ref)]
+        case WaypointsSpec():
+            return [(f"{prefix}.points[{i}]", p) for i, p in enumerate(ref.points)]
+        case HoldSpec():
+            return [(f"{prefix}.point", ref.point)]
+    return []
+
+
+def image_errors(mission: Mission, width: float, height: float) -> list[MissionError]:
+    """Every field of ``mission`` that puts a reference outside the ``width`` x ``height`` image."""
+
+    def inside(p: tuple[float, float]) -> bool:
+        return 0.0 <= p[0] <= width and 0.0 <= p[1] <= height
+
+    errors: dict[str, MissionError] = {}
+
+    def flag(name: str, p: tuple[float, float]) -> None:
+        if not inside(p) and name not in errors:
+            errors[name] = MissionError(
+                "out_of_image", name,
+                f"({p[0]:.0f}, {p[1]:.0f}) px is outside the {width:.0f}x{height:.0f} image")
+
+    if mission.trajectory is not None:
+        for name, p in _ref_points(mission.trajectory, "trajectory", mission.duration):
+            flag(name, p)
+    elif mission.formation is not None:
+        leader = _ref_points(mission.formation.leader, "formation.leader", mission.duration)
+        for name, p in leader:
+            flag(name, p)
+        for i, (dx, dy) in enumerate(mission.formation.offsets):
+            for _, (x, y) in leader:
+                flag(f"formation.offsets[{i}]", (x + dx, y + dy))
+    elif mission.goto is not None:
+        for i, goal in enumerate(mission.goto.goals):
+            flag(f"goto.goals[{i}]", goal)
+    return list(errors.values())
+
+
+class MissionManager:
+    """Queues, starts, ends and rejects missions; see the module docstring for the rules."""
+
+    def __init__(self, robots: Iterable[int], cameras: Mapping[str, tuple[int, int]], *,
+                 fail_after_s: float = DEFAULT_FAIL_AFTER_S,
+                 keep_finished: int = DEFAULT_KEEP_FINISHED) -> None:
+        if not (fail_after_s > 0.0 and math.isfinite(fail_after_s)):
+            raise ValueError("fail_after_s must be a positive number of seconds")
+        self.robots = frozenset(robots)
+        self.cameras: dict[str, tuple[int, int]] = dict(cameras)
+        self.fail_after_s = fail_after_s
+        self.keep_finished = keep_finished
+        self._entries: dict[str, _Entry] = {}  # open and finished missions, by id
+        self._finished: list[str] = []  # finished ids, oldest first (history pruning)
+        self._order = 0
+        self._last: dict[int, RobotState] = {}
+        self._heard: dict[int, float] = {}  # rid -> `now` of its last state
+        self._trouble: dict[int, float] = {}  # rid -> since when lost/error
+        self._out = Outbox()
+        self.rejected = 0
+        self.ignored_states = 0
+
+    # -- inputs -------------------------------------------------------------------------
+
+    def set_camera(self, cam: str, width: int, height: int) -> None:
+        """Image size of ``cam`` (from config, then from its latched ``camera/<cam>/info``)."""
+        self.cameras[cam] = (width, height)
+
+    def submit(self, data: bytes | Mission, now: float, *, key_id: str | None = None,
+               auto_id: bool = False) -> MissionState:
+        """Validates and queues a mission; returns its state (rejected, queued or underway).
+
+        ``key_id`` is the id from ``P/mission/<mid>``. ``auto_id``: a JSON without ``id``
+        gets a fresh one (query submissions) instead of the struct default.
+        """
+        mission: Mission | None = None
+        given_id: str | None = None
+        if isinstance(data, Mission):
+            mission, given_id = data, data.id
+        else:
+            probe = decode(_IdProbe, data)
+            if not isinstance(probe, BadMessage) and isinstance(probe.id, str):
+                given_id = probe.id
+            decoded = decode(Mission, data)
+            if isinstance(decoded, BadMessage):
+                mid = key_id or given_id or ""
+                return self._reject(mid, [MissionError(decoded.code, decoded.field,
+                                                       decoded.detail)], now)
+            mission = decoded
+        errors: list[MissionError] = []
+        mid = mission.id
+        if key_id is not None:
+            if not _valid_id(key_id):
+                return self._reject(key_id, [MissionError(
+                    "invalid", "id", f"{key_id!r} is not a valid mission id")], now)
+            if given_id is not None and given_id != key_id:
+                errors.append(MissionError(
+                    "id_mismatch", "id", f"id {given_id!r} differs from the key's {key_id!r}"))
+            mid = key_id
+        elif given_id is None and auto_id:
+            mid = f"m-{int(now)}-{self._order + 1}"
+        if mid != mission.id:
+            mission = msgspec.structs.replace(mission, id=mid)
+        errors += self._check(mission, now)
+        if errors:
+            return self._reject(mid, errors, now)
+        self._order += 1
+        state = MissionState(id=mid, status="queued", robots=list(mission.robots),
+                             t_submit=now, detail="waiting for its robots")
+        self._entries[mid] = _Entry(mission, state, self._order)
+        self._out.missions.append(state)
+        self._schedule(now)
+        return self._entries[mid].state
+
+    def cancel(self, mid: str, now: float, detail: str = "canceled by request") -> MissionState | None:
+        """Ends a queued/underway mission; the current state if already finished; None if unknown."""
+        entry = self._entries.get(mid)
+        if entry is None:
+            return None
+        if entry.state.status in OPEN:
+            self._finish(entry, "canceled", now, detail)
+            self._schedule(now)
+        return entry.state
+
+    def on_robot_state(self, state: RobotState, now: float) -> None:
+        """Records a controller's state (``now`` = arrival time on this manager's clock)."""
+        if state.rid not in self.robots:
+            self.ignored_states += 1
+            return
+        self._last[state.rid] = state
+        self._heard[state.rid] = now
+        if state.mode in ("lost", "error"):
+            self._trouble.setdefault(state.rid, now)
+        else:
+            self._trouble.pop(state.rid, None)
+
+    def tick(self, now: float) -> Outbox:
+        """Applies time (durations, failures, start times) and drains the outbox."""
+        for entry in self._open("underway"):
+            self._check_running(entry, now)
+        self._schedule(now)
+        out, self._out = self._out, Outbox()
+        return out
+
+    def shutdown(self, now: float, detail: str = "mission manager shut down") -> Outbox:
+        """Cancels every open mission (their robots are unassigned) and drains the outbox."""
+        for entry in self._open():
+            self._finish(entry, "canceled", now, detail)
+        out, self._out = self._out, Outbox()
+        return out
+
+    # -- queries ------------------------------------------------------------------------
+
+    def state(self, mid: str) -> MissionState | None:
+        entry = self._entries.get(mid)
+        return None if entry is None else entry.state
+
+    def states(self) -> list[MissionState]:
+        return [e.state for e in sorted(self._entries.values(), key=lambda e: e.order)]
+
+    def current(self, rid: int) -> str | None:
+        """Id of the mission underway on ``rid``, if any."""
+        for entry in self._open("underway"):
+            if rid in entry.mission.robots:
+                return entry.state.id
+        return None
+
+    def fleet_state(self, now: float, t: float | None = None) -> FleetState:
+        """Every configured robot's last state; ``stale`` per the key table's limit."""
+        stale_s = spec("robot_state").stale_s or math.inf
+        stale = sorted(r for r in self.robots
+                       if r not in self._heard or now - self._heard[r] > stale_s)
+        return FleetState(t=now if t is None else t,
+                          robots={r: self._last[r] for r in sorted(self._last)},
+                          stale=stale, missions=[e.state for e in self._open()])
+
+    # -- internals ----------------------------------------------------------------------
+
+    def _open(self, status: str | None = None) -> list[_Entry]:
+        wanted = OPEN if status is None else {status}
+        return sorted((e for e in self._entries.values() if e.state.status in wanted),
+                      key=lambda e: e.order)
+
+    def _reject(self, mid: str, errors: list[MissionError], now: float) -> MissionState:
+        self.rejected += 1
+        detail = "; ".join(f"{e.field}: {e.detail}" for e in errors)
+        state = MissionState(id=mid, status="rejected", detail=detail, errors=errors,
+                             t_submit=now, t_end=now)
+        # A rejection is published only where it cannot hide a real mission's state.
+        if mid and _valid_id(mid) and mid not in self._entries:
+            self._out.missions.append(state)
+        return state
+
+    def _check(self, mission: Mission, now: float) -> list[MissionError]:
+        errors: list[MissionError] = []
+        if mission.id in self._entries:
+            errors.append(MissionError("duplicate", "id",
+                                       f"mission {mission.id!r} already exists "
+                                       f"({self._entries[mission.id].state.status})"))
+        for i, rid in enumerate(mission.robots):
+            if rid not in self.robots:
+                known = ", ".join(map(str, sorted(self.robots))) or "none"
+                errors.append(MissionError("unknown_robot", f"robots[{i}]",
+                                           f"robot {rid} is not in the fleet (robots: {known})"))
+        size = self.cameras.get(mission.cam)
+        if size is None:
+            known = ", ".join(sorted(self.cameras)) or "none"
+            errors.append(MissionError("unknown_camera", "cam",
+                                       f"camera {mission.cam!r} is unknown (cameras: {known})"))
+        else:
+            errors += image_errors(mission, *size)
+        if mission.start is not None and mission.start > now + MAX_START_AHEAD_S:
+            errors.append(MissionError("invalid", "start",
+                                       "start is more than 24 h ahead (UNIX time, s)"))
+        return errors
+
+    def _schedule(self, now: float) -> None:
+        """Starts queued missions whose robots are free, in submission order per robot."""
+        busy: set[int] = set()
+        for entry in self._open():
+            robots = set(entry.mission.robots)
+            if entry.state.status == "queued" and not robots & busy:
+                start = entry.mission.start
+                if start is None or start <= now:
+                    self._start(entry, now)
+            busy |= robots
+
+    def _start(self, entry: _Entry, now: float) -> None:
+        t_start = max(now, entry.mission.start or now)
+        entry.started_at = now
+        self._set(entry, msgspec.structs.replace(entry.state, status="underway", t_start=t_start,
+                                                 detail=""))
+        for rid in entry.mission.robots:
+            self._out.assignments[rid] = Assignment(rid=rid, mission=entry.mission,
+                                                    t_start=t_start)
+
+    def _finish(self, entry: _Entry, status: str, now: float, detail: str,
+                errors: list[MissionError] | None = None) -> None:
+        was_underway = entry.state.status == "underway"
+        self._set(entry, msgspec.structs.replace(entry.state, status=status, t_end=now,
+                                                 detail=detail, errors=errors or []))
+        if was_underway:
+            for rid in entry.mission.robots:
+                self._out.assignments[rid] = None  # a following mission may overwrite it
+        self._finished.append(entry.state.id)
+        while len(self._finished) > self.keep_finished:
+            old = self._finished.pop(0)
+            self._entries.pop(old, None)
+            self._out.forget.append(old)
+
+    def _set(self, entry: _Entry, state: MissionState) -> None:
+        entry.state = state
+        self._out.missions.append(state)
+
+    def _check_running(self, entry: _Entry, now: float) -> None:
+        mission, mid = entry.mission, entry.state.id
+        started = entry.started_at if entry.started_at is not None else now
+        if mission.duration is not None and now >= entry.state.t_start + mission.duration:
+            self._finish(entry, "completed", now, f"duration of {mission.duration:g} s elapsed")
+            return
+        if is_finite(mission) and all(
+            (s := self._last.get(r)) is not None and s.mission_id == mid and s.mission_done
+            for r in mission.robots
+        ):
+            self._finish(entry, "completed", now, "every robot reached the end of its reference")
+            return
+        errors = []
+        for i, rid in enumerate(mission.robots):
+            heard = self._heard.get(rid, started)
+            silent_for = now - max(heard, started)
+            if silent_for > self.fail_after_s:
+                errors.append(MissionError("robot_silent", f"robots[{i}]",
+                                           f"no state from robot {rid} for {silent_for:.1f} s"))
+                continue
+            since = self._trouble.get(rid)
+            if since is not None and now - max(since, started) >= self.fail_after_s:
+                mode = self._last[rid].mode
+                errors.append(MissionError(f"robot_{mode}", f"robots[{i}]",
+                                           f"robot {rid} {mode} for {now - max(since, started):.1f} s"))
+        if errors:
+            self._finish(entry, "failed", now, "; ".join(e.detail for e in errors), errors)

@@ -1,0 +1,331 @@
+"""The mission manager's pure core: validation, queueing, completion, failure, cancel."""
+
+from __future__ import annotations
+
+import json
+
+import hypothesis.strategies as st
+from hypothesis import HealthCheck, given, settings
+
+from fleet.messages import Assignment, MissionState, RobotState
+from fleet.missions import MissionManager
+
+W, H = 1280, 720
+CIRCLE = {"kind": "circle", "center": [640, 360], "radius": 75, "omega": 0.18}
+
+
+def mgr(**kw) -> MissionManager:
+    return MissionManager([1, 2, 3], {"cam0": (W, H)}, **kw)
+
+
+def raw(**fields) -> bytes:
+    body = {"robots": [1], "trajectory": CIRCLE}
+    body.update(fields)
+    return json.dumps({k: v for k, v in body.items() if v is not None}).encode()
+
+
+def fields(state: MissionState) -> set[str]:
+    return {e.field for e in state.errors}
+
+
+def alive(m: MissionManager, rid: int, now: float, mode="tracking", mission_id=None, done=False):
+    m.on_robot_state(
+        RobotState(rid=rid, t=now, mode=mode, mission_id=mission_id, mission_done=done), now
+    )
+
+
+def test_valid_mission_starts_at_once_and_assigns_its_robot():
+    m = mgr()
+    state = m.submit(raw(id="m1"), 100.0, key_id="m1")
+    assert state.status == "underway" and state.t_start == 100.0 and state.robots == [1]
+    out = m.tick(100.0)
+    assert [s.status for s in out.missions] == ["queued", "underway"]
+    a = out.assignments[1]
+    assert isinstance(a, Assignment) and a.mission.id == "m1" and a.t_start == 100.0
+
+
+def test_json_without_id_takes_the_key_id_and_a_different_id_is_rejected():
+    m = mgr()
+    assert m.submit(raw(), 1.0, key_id="fromkey").id == "fromkey"
+    bad = m.submit(raw(id="other", robots=[2]), 1.0, key_id="k2")
+    assert bad.status == "rejected" and fields(bad) == {"id"}
+    assert bad.errors[0].code == "id_mismatch"
+
+
+def test_query_submissions_without_id_get_fresh_ids():
+    m = mgr()
+    a = m.submit(raw(), 1.0, auto_id=True)
+    b = m.submit(raw(robots=[2]), 1.0, auto_id=True)
+    assert a.status == b.status == "underway" and a.id != b.id
+
+
+def test_rejections_name_the_field():
+    m = mgr()
+    cases = {
+        b"{not json": "<root>",
+        raw(robots=[9]): "robots[0]",
+        raw(robots=["a"]): "robots[0]",
+        raw(trajectory={"kind": "spiral"}): "trajectory.kind",
+        raw(trajectory={**CIRCLE, "radius": -1}): "trajectory.radius",
+        raw(trajectory={**CIRCLE, "center": [2000, 360]}): "trajectory.center",
+        raw(trajectory={**CIRCLE, "center": [40, 360]}): "trajectory.radius",
+        raw(
+            trajectory={"kind": "waypoints", "points": [[1, 1], [5000, 1]], "speed": 5}
+        ): "trajectory.points[1]",
+        raw(
+            trajectory={"kind": "waypoints", "points": [[1, 1], [50, 1]], "speed": -5}
+        ): "trajectory.speed",
+        raw(
+            trajectory={"kind": "line", "start": [10, 10], "velocity": [10, 0]}, duration=1000
+        ): "trajectory.velocity",
+        raw(
+            trajectory={"kind": "circle", "center": [640, 360], "radius": 75, "omega": 0}
+        ): "trajectory.omega",
+        raw(cam="cam9"): "cam",
+        raw(colour="red"): "colour",
+        raw(trajectory=None): "trajectory",
+        raw(robots=[1, 1]): "robots",
+        raw(goto={"goals": [[1, 1], [2, 2]]}, trajectory=None): "goto.goals",
+        raw(
+            formation={"leader": CIRCLE, "offsets": [[900, 0]]}, trajectory=None
+        ): "formation.offsets[0]",
+        raw(start=1e10): "start",
+        b'{"robots": [1], "trajectory": {"kind": "hold", "point": [NaN, 3]}}': "trajectory.point[0]",
+    }
+    for payload, field in cases.items():
+        state = m.submit(payload, 10.0, key_id="bad")
+        assert state.status == "rejected", payload
+        assert field in fields(state), (payload, state.errors)
+        assert all(e.detail for e in state.errors)
+    assert m.states() == []  # rejected missions are not kept
+
+
+def test_every_error_is_reported_not_just_the_first():
+    state = mgr().submit(raw(robots=[1, 7, 8], cam="nope"), 1.0, key_id="x")
+    assert fields(state) == {"robots[1]", "robots[2]", "cam"}
+
+
+def test_duplicate_id_is_rejected_and_does_not_touch_the_original():
+    m = mgr()
+    m.submit(raw(), 1.0, key_id="m1")
+    m.tick(1.0)
+    dup = m.submit(raw(robots=[2]), 2.0, key_id="m1")
+    assert dup.status == "rejected" and dup.errors[0].code == "duplicate"
+    out = m.tick(2.0)
+    assert out.missions == []  # the rejection must not overwrite m1's latched state
+    assert m.state("m1").status == "underway"
+
+
+def test_missions_on_one_robot_run_in_order_and_others_in_parallel():
+    m = mgr()
+    first = m.submit(raw(duration=10), 0.0, key_id="a")
+    second = m.submit(raw(duration=5), 0.0, key_id="b")
+    other = m.submit(raw(robots=[2]), 0.0, key_id="c")
+    both = m.submit(raw(robots=[1, 2]), 0.0, key_id="d")
+    assert (first.status, second.status, other.status, both.status) == (
+        "underway",
+        "queued",
+        "underway",
+        "queued",
+    )
+    for r in (1, 2):
+        alive(m, r, 9.0)
+    m.tick(9.0)
+    assert m.state("b").status == "queued"
+    out = m.tick(10.0)
+    assert m.state("a").status == "completed" and m.state("b").status == "underway"
+    assert out.assignments[1].mission.id == "b"  # no gap: a's None was overwritten by b
+    alive(m, 1, 15.0)
+    alive(m, 2, 15.0)
+    m.tick(15.0)
+    assert m.state("b").status == "completed"
+    assert m.state("d").status == "queued"  # robot 2 is still on c
+    m.cancel("c", 16.0)
+    out = m.tick(16.0)
+    assert m.state("c").status == "canceled" and m.state("d").status == "underway"
+    assert out.assignments[1].mission.id == out.assignments[2].mission.id == "d"
+
+
+def test_start_in_the_future_waits():
+    m = mgr()
+    state = m.submit(raw(start=50.0), 10.0, key_id="later")
+    assert state.status == "queued"
+    m.tick(49.0)
+    assert m.state("later").status == "queued"
+    m.tick(50.5)
+    assert m.state("later").status == "underway" and m.state("later").t_start == 50.5
+
+
+def test_finite_mission_completes_when_every_robot_is_done():
+    m = mgr()
+    wp = {"kind": "waypoints", "points": [[100, 100], [200, 100]], "speed": 20}
+    m.submit(raw(robots=[1, 2], trajectory=wp), 0.0, key_id="w")
+    alive(m, 1, 5.0, mission_id="w", done=True)
+    alive(m, 2, 5.0, mission_id="w", done=False)
+    m.tick(5.0)
+    assert m.state("w").status == "underway"
+    alive(m, 2, 6.0, mission_id="other", done=True)  # done for another mission: no
+    m.tick(6.0)
+    assert m.state("w").status == "underway"
+    alive(m, 2, 7.0, mission_id="w", done=True)
+    out = m.tick(7.0)
+    assert m.state("w").status == "completed"
+    assert out.assignments == {1: None, 2: None}
+
+
+def test_infinite_mission_ignores_mission_done():
+    m = mgr()
+    m.submit(raw(), 0.0, key_id="c")
+    alive(m, 1, 5.0, mission_id="c", done=True)
+    m.tick(5.0)
+    assert m.state("c").status == "underway"
+
+
+def test_lost_robot_fails_its_mission_after_the_limit_but_not_before():
+    m = mgr(fail_after_s=10.0)
+    m.submit(raw(), 0.0, key_id="c")
+    m.submit(raw(robots=[2]), 0.0, key_id="safe")
+    alive(m, 1, 1.0, mode="lost")
+    for t in (2.0, 5.0, 10.9):
+        alive(m, 2, t)
+        alive(m, 1, t, mode="lost")
+        m.tick(t)
+    assert m.state("c").status == "underway"
+    alive(m, 2, 11.0)
+    out = m.tick(11.0)
+    c = m.state("c")
+    assert c.status == "failed" and c.errors[0].code == "robot_lost"
+    assert c.errors[0].field == "robots[0]" and out.assignments == {1: None}
+    assert m.state("safe").status == "underway"
+
+
+def test_recovery_resets_the_failure_clock():
+    m = mgr(fail_after_s=10.0)
+    m.submit(raw(), 0.0, key_id="c")
+    alive(m, 1, 0.0, mode="error")
+    alive(m, 1, 9.0, mode="tracking")
+    alive(m, 1, 10.0, mode="error")
+    alive(m, 1, 19.0, mode="error")
+    m.tick(19.0)
+    assert m.state("c").status == "underway"
+    m.tick(20.0)
+    assert m.state("c").status == "failed" and m.state("c").errors[0].code == "robot_error"
+
+
+def test_silent_robot_fails_its_mission():
+    m = mgr(fail_after_s=2.0)
+    m.submit(raw(), 0.0, key_id="c")
+    m.tick(1.9)
+    assert m.state("c").status == "underway"
+    m.tick(2.1)
+    assert m.state("c").errors[0].code == "robot_silent"
+
+
+def test_cancel_unknown_finished_and_queued():
+    m = mgr()
+    assert m.cancel("nope", 0.0) is None
+    m.submit(raw(duration=1), 0.0, key_id="a")
+    m.submit(raw(), 0.0, key_id="b")
+    assert m.cancel("b", 0.5).status == "canceled"
+    m.tick(2.0)
+    assert m.cancel("a", 3.0).status == "completed"  # finished: unchanged
+
+
+def test_shutdown_cancels_open_missions_and_unassigns():
+    m = mgr()
+    m.submit(raw(), 0.0, key_id="a")
+    m.submit(raw(), 0.0, key_id="b")
+    m.tick(0.0)
+    out = m.shutdown(1.0)
+    assert {s.id: s.status for s in out.missions} == {"a": "canceled", "b": "canceled"}
+    assert out.assignments == {1: None}
+
+
+def test_history_is_pruned_and_pruned_ids_are_forgotten():
+    m = mgr(keep_finished=2)
+    for i in range(4):
+        m.submit(raw(), float(i), key_id=f"m{i}")
+        m.cancel(f"m{i}", float(i))
+    out = m.tick(5.0)
+    assert out.forget == ["m0", "m1"] and m.state("m0") is None
+
+
+def test_fleet_state_marks_silent_robots_stale():
+    m = mgr()
+    alive(m, 1, 10.0)
+    alive(m, 2, 5.0)
+    fs = m.fleet_state(10.5)
+    assert set(fs.robots) == {1, 2} and fs.stale == [2, 3]
+    alive(m, 42, 10.0)  # not in the fleet: ignored
+    assert 42 not in m.fleet_state(10.5).robots and m.ignored_states == 1
+
+
+# ---------------------------------------------------------------------------- properties
+
+_json_values = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**6), 10**6)
+    | st.floats(allow_nan=True)
+    | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+_fields = st.sampled_from(
+    [
+        "robots",
+        "trajectory",
+        "id",
+        "start",
+        "duration",
+        "cam",
+        "gains",
+        "formation",
+        "goto",
+        "speed",
+    ]
+)
+
+
+@st.composite
+def malformed(draw):
+    """A valid mission with one field replaced by garbage, or raw garbage bytes."""
+    if draw(st.booleans()):
+        return draw(st.binary(max_size=64)), None
+    body = {"robots": [1], "trajectory": dict(CIRCLE)}
+    field = draw(_fields)
+    if field == "trajectory":
+        sub = draw(st.sampled_from(["kind", "center", "radius", "omega", "phase"]))
+        body["trajectory"][sub] = draw(_json_values)
+        where = "trajectory"
+    else:
+        body[field] = draw(_json_values)
+        where = field
+    return json.dumps(body).encode(), where
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(malformed())
+def test_malformed_missions_are_rejected_naming_a_field_and_others_keep_running(case):
+    payload, where = case
+    m = mgr()
+    m.submit(raw(robots=[2]), 0.0, key_id="good")
+    m.tick(0.0)
+    state = m.submit(payload, 1.0, key_id="bad")
+    if state.status != "rejected":
+        # garbage can be valid by chance (e.g. a new valid phase): then it is a real mission
+        assert state.status in ("underway", "queued") and state.id == "bad"
+        return
+    assert state.errors and all(e.field and e.detail and e.code for e in state.errors)
+    if where is not None and where != "id":
+        # the field named is the one that was broken (or a path below it); a second
+        # reference (formation/goto beside trajectory) is reported on "trajectory"
+        named = {e.field.split(".")[0].split("[")[0] for e in state.errors}
+        allowed = {where} | ({"trajectory"} if where in ("formation", "goto") else set())
+        assert named & allowed, (where, state.errors)
+    out = m.tick(2.0)
+    assert m.state("good").status == "underway"
+    assert "good" not in {s.id for s in out.missions}  # untouched
+    assert m.state("bad") is None
