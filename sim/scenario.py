@@ -35,7 +35,7 @@ class CameraSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     drop_rate: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
     mirrored: bool = False
     marker_height_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
-    marker_side_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.06
+    marker_side_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.08
 
 
 class ControllerSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

@@ -1,0 +1,117 @@
+"""The simulated-world component: simulated robots and the simulated camera, over zenoh.
+
+Takes wheel commands (``P/robot/<rid>/cmd``, latest wins; a command older than its
+``ttl_ms`` counts as stop, as robot firmware does), advances the physics in real time and
+publishes camera frames as JPEG on ``P/camera/<cam>/frame`` with ``{"t", "seq"}`` (capture
+time, sequence number) as the attachment, so vision can run on any machine against it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+import zenoh
+
+from fleet.bus import Bus
+from fleet.messages import WheelCommand
+from sim.world import SimWorld
+
+log = logging.getLogger("cellfleet.world")
+
+
+def frame_attachment(t: float, seq: int) -> bytes:
+    return json.dumps({"t": t, "seq": seq}).encode()
+
+
+class WorldService:
+    """Steps ``world`` at ``fps`` and publishes its frames."""
+
+    name = "world"
+
+    def __init__(
+        self,
+        bus: Bus,
+        world: SimWorld,
+        *,
+        cam: str = "cam0",
+        fps: float = 20.0,
+        jpeg_quality: int = 90,
+        clock: Callable[[], float] = time.time,
+        on_truth: Callable | None = None,
+        command_source: str = "zenoh",
+    ) -> None:
+        self.bus, self.world, self.cam, self.fps = bus, world, cam, fps
+        self.jpeg_quality = jpeg_quality
+        self.clock = clock
+        self.on_truth = on_truth  # called with each frame's ground truth (reports)
+        self.command_source = command_source  # "zenoh" | "external" (radio firmware)
+        self.seq = 0
+        self.stale_commands = 0
+
+    async def startup(self) -> None:
+        k = self.bus.keys
+        if self.command_source == "zenoh":
+            self.cmds = self.bus.latest(k.robot_cmd("*"), WheelCommand)
+        self._pub = self.bus._track(
+            self.bus.session.declare_publisher(
+                k.camera_frame(self.cam),
+                encoding=zenoh.Encoding.IMAGE_JPEG,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        )
+        self.bus.token("world", self.cam)
+
+    async def run(self) -> None:
+        period = 1.0 / self.fps
+        last = time.monotonic()
+        next_t = last
+        while True:
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            now_m = time.monotonic()
+            if now_m - next_t > period:  # fell behind: skip, never burst
+                next_t = now_m
+            if self.command_source == "zenoh":
+                self._apply_commands(now_m)
+            self.world.advance(now_m - last)
+            last = now_m
+            await self._capture()
+
+    async def shutdown(self) -> None:
+        self.world.stop()
+
+    def _apply_commands(self, now_m: float) -> None:
+        for rid in self.world.ids:
+            item = self.cmds.items.get(self.bus.keys.robot_cmd(rid))
+            if item is None:
+                self.world.stop(rid)
+                continue
+            cmd = item.value
+            if (now_m - item.t_recv) * 1e3 > cmd.ttl_ms:
+                self.world.stop(rid)
+                self.stale_commands += 1
+            else:
+                self.world.command(rid, cmd.u_left, cmd.u_right)
+
+    async def _capture(self) -> None:
+        t = self.clock()
+        self.seq += 1
+        truth = self.world.truth(t)
+        if self.on_truth is not None:
+            self.on_truth(truth)
+        ok, jpeg = await asyncio.to_thread(self._render_jpeg, t)
+        if not ok:  # pragma: no cover - OpenCV cannot fail on a valid uint8 image
+            log.error("JPEG encoding failed for frame %d", self.seq)
+            return
+        self._pub.put(jpeg, attachment=frame_attachment(t, self.seq))
+
+    def _render_jpeg(self, t: float) -> tuple[bool, bytes]:
+        image = self.world.frame(t)
+        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        return ok, np.asarray(jpeg).tobytes()

@@ -1,0 +1,96 @@
+"""The simulated world as one object: robots on the floor and the camera that watches them.
+
+Shared by the realtime simulated-world service and by anything that needs ground truth
+(tests, the demo report). Pure: time is an argument, randomness a seeded Generator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.camera import CameraGeometry, PinholeCamera
+from sim.physics import RobotDynamics, RobotPhysics
+
+
+@dataclass(frozen=True, slots=True)
+class Truth:
+    """Ground truth at one instant: image pose of each marker centre, floor pose."""
+
+    t: float
+    u: np.ndarray
+    v: np.ndarray
+    phi: np.ndarray
+    floor: np.ndarray  # (N, 3) x, y, theta
+
+
+class SimWorld:
+    """Robots ``ids`` with marker ids, wheel commands in, frames (or ideal poses) out."""
+
+    def __init__(
+        self,
+        geometry: CameraGeometry,
+        ids: Sequence[int],
+        floor_poses: np.ndarray,
+        *,
+        marker_ids: Sequence[int] | None = None,
+        dynamics: RobotDynamics | None = None,
+        obstacles_px: Sequence[tuple[float, float, float]] = (),
+        style: str = "aruco",
+        marker_height_m: float = 0.05,
+        render: bool = True,
+        seed: int = 0,
+    ) -> None:
+        self.ids = list(ids)
+        self.slot = {rid: i for i, rid in enumerate(self.ids)}
+        self.marker_ids = list(marker_ids) if marker_ids is not None else list(self.ids)
+        self.geometry = geometry
+        self.camera = PinholeCamera(geometry, plane_z=marker_height_m)
+        rng = np.random.default_rng(seed)
+        self.physics = RobotPhysics(floor_poses, dynamics, rng)
+        self.obstacles_px = [tuple(map(float, o)) for o in obstacles_px]
+        self.u = np.zeros((len(self.ids), 2))  # held wheel commands (left, right)
+        self.renderer = None
+        if render:
+            from sim.render import FrameRenderer
+
+            self.renderer = FrameRenderer(
+                geometry, style, seed=seed, marker_height_m=marker_height_m
+            )
+
+    @classmethod
+    def from_image_poses(cls, geometry: CameraGeometry, ids, image_poses, **kw) -> SimWorld:
+        """Robots placed where the camera should see them (px, px, image heading)."""
+        cam = PinholeCamera(geometry, plane_z=kw.get("marker_height_m", 0.05))
+        floor = np.array([cam.floor_pose(*p) for p in image_poses], float).reshape(-1, 3)
+        return cls(geometry, ids, floor, **kw)
+
+    def command(self, rid: int, u_left: float, u_right: float) -> None:
+        """Holds a wheel command for robot ``rid``; non-finite values stop it."""
+        i = self.slot[rid]
+        pair = np.array([u_left, u_right], float)
+        self.u[i] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
+
+    def stop(self, rid: int | None = None) -> None:
+        if rid is None:
+            self.u[:] = 0.0
+        else:
+            self.u[self.slot[rid]] = 0.0
+
+    def advance(self, dt: float, substeps: int = 4) -> None:
+        if dt > 0.0:
+            self.physics.step(self.u[:, 0], self.u[:, 1], dt, substeps)
+
+    def truth(self, t: float) -> Truth:
+        p = self.physics
+        u, v, phi, _, _ = self.camera.project_pose(p.x, p.y, p.theta)
+        return Truth(t, u, v, phi, p.poses())
+
+    def frame(self, t: float) -> np.ndarray:
+        """What the camera sees now (BGR uint8)."""
+        if self.renderer is None:
+            raise RuntimeError("this world was built without a renderer")
+        p = self.physics
+        return self.renderer.render(p.x, p.y, p.theta, self.marker_ids, self.obstacles_px, t)
