@@ -20,8 +20,8 @@ import os
 import signal
 import socket
 import threading
-from collections.abc import Callable, Sequence
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable, Iterator, Sequence
+from typing import Protocol, cast, runtime_checkable
 
 import zenoh
 
@@ -67,9 +67,16 @@ def sd_notify(state: str) -> bool:
 class Service:
     """Runs ``components`` on the current loop with a bounded, signal-driven shutdown."""
 
-    def __init__(self, components: Sequence[Component], *, bus: Bus | None = None,
-                 session: zenoh.Session | None = None, grace_s: float = 3.0,
-                 duration: float | None = None, name: str = "cellfleet") -> None:
+    def __init__(
+        self,
+        components: Sequence[Component],
+        *,
+        bus: Bus | None = None,
+        session: zenoh.Session | None = None,
+        grace_s: float = 3.0,
+        duration: float | None = None,
+        name: str = "cellfleet",
+    ) -> None:
         self.components = list(components)
         self.bus, self.session = bus, session
         self.grace_s, self.duration, self.name = grace_s, duration, name
@@ -81,6 +88,8 @@ class Service:
         self._watchdog: threading.Timer | None = None
         self._signals: list[int] = []
         self._run_tasks: list[asyncio.Future[None]] = []
+        self.ready = threading.Event()  # set once startup succeeded (readable from any thread)
+        self.settled = threading.Event()  # set once startup ended, successfully or not
 
     # -- signals ------------------------------------------------------------------------
 
@@ -91,14 +100,16 @@ class Service:
             self.exit_code = FORCED_EXIT_CODE
             self._force.set()
             if self._watchdog is None and sig is not None:  # real signal: guarantee the exit
-                self._watchdog = threading.Timer(FORCE_KILL_AFTER_S, os._exit,
-                                                 (FORCED_EXIT_CODE,))
+                self._watchdog = threading.Timer(FORCE_KILL_AFTER_S, os._exit, (FORCED_EXIT_CODE,))
                 self._watchdog.daemon = True
                 self._watchdog.start()
             log.warning("%s: forced exit", self.name)
         else:
-            log.info("%s: stopping (%s)", self.name,
-                     signal.Signals(sig).name if sig is not None else "requested")
+            log.info(
+                "%s: stopping (%s)",
+                self.name,
+                signal.Signals(sig).name if sig is not None else "requested",
+            )
             self.should_exit.set()
 
     def install_signal_handlers(self) -> None:
@@ -121,6 +132,12 @@ class Service:
     async def startup(self) -> bool:
         """Starts the components in order; False (and exit code 1) if one fails or a stop
         is requested meanwhile. Components started so far are shut down by ``shutdown``."""
+        try:
+            return await self._startup()
+        finally:
+            self.settled.set()
+
+    async def _startup(self) -> bool:
         for comp in self.components:
             task = asyncio.ensure_future(comp.startup())
             stop = asyncio.ensure_future(self.should_exit.wait())
@@ -135,12 +152,18 @@ class Service:
                 self.started.append(comp)  # it may hold half its resources: shut it down
                 return False
             if task.exception() is not None:
-                log.error("%s: startup of %s failed: %s", self.name, comp.name,
-                          task.exception(), exc_info=task.exception())
+                log.error(
+                    "%s: startup of %s failed: %s",
+                    self.name,
+                    comp.name,
+                    task.exception(),
+                    exc_info=task.exception(),
+                )
                 self.exit_code = 1
                 self.started.append(comp)
                 return False
             self.started.append(comp)
+        self.ready.set()
         sd_notify("READY=1")
         return True
 
@@ -160,8 +183,13 @@ class Service:
                 failed = [t for t in done if t in tasks and not t.cancelled() and t.exception()]
                 if failed:
                     for t in failed:
-                        log.error("%s: %s failed: %s", self.name, tasks[t].name, t.exception(),
-                                  exc_info=t.exception())
+                        log.error(
+                            "%s: %s failed: %s",
+                            self.name,
+                            tasks[t].name,
+                            t.exception(),
+                            exc_info=t.exception(),
+                        )
                     self.exit_code = 1
                     break
                 waiting -= done
@@ -177,8 +205,9 @@ class Service:
         """Awaits ``aw`` for at most ``budget`` s, or until forced; True if it finished."""
         force = asyncio.ensure_future(self._force.wait())
         try:
-            done, _ = await asyncio.wait({aw, force}, timeout=max(budget, 0.0),
-                                         return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(
+                {aw, force}, timeout=max(budget, 0.0), return_when=asyncio.FIRST_COMPLETED
+            )
         finally:
             force.cancel()
         return aw in done
@@ -201,11 +230,14 @@ class Service:
             task = asyncio.ensure_future(comp.shutdown())
             if not await self._bounded(task, deadline - loop.time()):
                 task.cancel()
-                log.warning("%s: shutdown of %s cut short (grace %.1f s)", self.name,
-                            comp.name, self.grace_s)
+                log.warning(
+                    "%s: shutdown of %s cut short (grace %.1f s)",
+                    self.name,
+                    comp.name,
+                    self.grace_s,
+                )
             elif task.exception() is not None:
-                log.error("%s: shutdown of %s failed: %s", self.name, comp.name,
-                          task.exception())
+                log.error("%s: shutdown of %s failed: %s", self.name, comp.name, task.exception())
         if self.bus is not None:
             self.bus.close()
         if self.session is not None:
@@ -221,9 +253,14 @@ class Service:
         return self.exit_code
 
 
-def run_components(settings: ZenohSettings, build: Callable[[Bus], Sequence[Component]], *,
-                   grace_s: float = 3.0, duration: float | None = None,
-                   name: str = "cellfleet") -> int:
+def run_components(
+    settings: ZenohSettings,
+    build: Callable[[Bus], Sequence[Component]],
+    *,
+    grace_s: float = 3.0,
+    duration: float | None = None,
+    name: str = "cellfleet",
+) -> int:
     """Opens the session, builds the components on a :class:`Bus`, serves them; exit code.
 
     This is the whole ``main`` of a service process; signals are handled here.
@@ -232,8 +269,9 @@ def run_components(settings: ZenohSettings, build: Callable[[Bus], Sequence[Comp
     async def main() -> int:
         with session(settings) as s:
             bus = Bus(s, settings.site)
-            service = Service(build(bus), bus=bus, session=s, grace_s=grace_s,
-                              duration=duration, name=name)
+            service = Service(
+                build(bus), bus=bus, session=s, grace_s=grace_s, duration=duration, name=name
+            )
             service.install_signal_handlers()
             try:
                 return await service.serve()
@@ -241,3 +279,59 @@ def run_components(settings: ZenohSettings, build: Callable[[Bus], Sequence[Comp
                 service.remove_signal_handlers()
 
     return asyncio.run(main())
+
+
+@contextlib.contextmanager
+def background(
+    settings: ZenohSettings,
+    build: Callable[[Bus], Sequence[Component]],
+    *,
+    grace_s: float = 2.0,
+    ready_timeout: float = 10.0,
+) -> Iterator[Service]:
+    """Runs components on their own loop, session and thread while the block runs.
+
+    For tests and scripts that drive a service from synchronous code (CLI handlers, plain
+    zenoh clients): the block starts once startup succeeded, and leaving it stops the
+    service the way a signal would, within the grace period.
+    """
+    box: dict[str, object] = {}
+    started = threading.Event()
+
+    def target() -> None:
+        async def main() -> int:
+            with session(settings) as s:
+                bus = Bus(s, settings.site)
+                service = Service(
+                    build(bus), bus=bus, session=s, grace_s=grace_s, name="background"
+                )
+                box["service"], box["loop"] = service, asyncio.get_running_loop()
+                started.set()
+                return await service.serve()
+
+        try:
+            box["rc"] = asyncio.run(main())
+        except BaseException as exc:  # reported to the caller, not lost in the thread
+            box["error"] = exc
+        finally:
+            started.set()
+
+    thread = threading.Thread(target=target, name="cellfleet-background", daemon=True)
+    thread.start()
+    started.wait(ready_timeout)
+    service = box.get("service")
+    if not isinstance(service, Service):
+        thread.join(ready_timeout)
+        raise RuntimeError(f"background service did not start: {box.get('error')!r}")
+    try:
+        service.settled.wait(ready_timeout)
+        if not service.ready.is_set():
+            raise RuntimeError("background service startup failed or timed out")
+        yield service
+    finally:
+        loop = cast(asyncio.AbstractEventLoop, box["loop"])
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(service.handle_exit)
+        thread.join(grace_s + 5.0)
+        if thread.is_alive():
+            raise RuntimeError("background service did not stop")

@@ -55,6 +55,22 @@ def embedded(port: int = DEFAULT_PORT, site: str = DEFAULT_SITE) -> ZenohSetting
     return ZenohSettings(mode="peer", listen=(f"tcp/127.0.0.1:{port}",), site=site)
 
 
+def loopback(endpoint: str, *, listen: bool, site: str = DEFAULT_SITE) -> ZenohSettings:
+    """Test settings: a peer listening on (or connecting to) one loopback endpoint.
+
+    ``scouting/delay`` 0: with multicast off a peer otherwise waits up to 0.5 s in ``open``
+    for scouted peers that cannot come; tests wait on liveliness/state instead.
+    """
+    ends = (endpoint,)
+    return ZenohSettings(
+        mode="peer",
+        listen=ends if listen else (),
+        connect=() if listen else ends,
+        site=site,
+        extra={"scouting/delay": 0},
+    )
+
+
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """A loopback endpoint on a currently free port (tests, ephemeral demos)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

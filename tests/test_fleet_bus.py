@@ -10,7 +10,7 @@ import pytest
 
 from fleet.bus import Bus, WaitTimeout, get_sync
 from fleet.messages import BadMessage, CameraInfo, Pose, RobotState, encode
-from fleet.session import ZenohSettings, free_tcp_endpoint, session
+from fleet.session import free_tcp_endpoint, loopback, session
 
 SITE = "bustest"
 
@@ -20,8 +20,8 @@ async def pair():
     """Two buses on two sessions: ``a`` listens on a free loopback port, ``b`` connects."""
     ep = free_tcp_endpoint()
     with (
-        session(ZenohSettings(listen=(ep,), site=SITE)) as sa,
-        session(ZenohSettings(connect=(ep,), site=SITE)) as sb,
+        session(loopback(ep, listen=True, site=SITE)) as sa,
+        session(loopback(ep, listen=False, site=SITE)) as sb,
     ):
         a, b = Bus(sa, SITE), Bus(sb, SITE)
         yield a, b
