@@ -40,8 +40,15 @@ class MissionService:
 
     name = "missions"
 
-    def __init__(self, bus: Bus, manager: MissionManager, *, instance: str = "0",
-                 clock: Callable[[], float] = time.time, tick_s: float = 0.1) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        manager: MissionManager,
+        *,
+        instance: str = "0",
+        clock: Callable[[], float] = time.time,
+        tick_s: float = 0.1,
+    ) -> None:
         self.bus, self.manager, self.instance = bus, manager, instance
         self.clock, self.tick_s = clock, tick_s
         self.fleet_period_s = spec("fleet_state").period_s or 0.2
@@ -51,8 +58,11 @@ class MissionService:
     @classmethod
     def from_config(cls, bus: Bus, cfg: fleet_config.FleetConfig, **kw: Any) -> MissionService:
         manager = MissionManager(
-            [r.id for r in cfg.robots], {cfg.camera.name: (cfg.camera.width, cfg.camera.height)},
-            fail_after_s=cfg.missions.fail_after_s, keep_finished=cfg.missions.keep_finished)
+            [r.id for r in cfg.robots],
+            {cfg.camera.name: (cfg.camera.width, cfg.camera.height)},
+            fail_after_s=cfg.missions.fail_after_s,
+            keep_finished=cfg.missions.keep_finished,
+        )
         return cls(bus, manager, **kw)
 
     # -- lifecycle ----------------------------------------------------------------------
@@ -102,7 +112,8 @@ class MissionService:
             log.info("cancel %s: %s", mid, state.status if state else "unknown mission")
         else:
             state = self.manager.submit(item.payload, now, key_id=mid)
-            log.info("mission %s: %s %s", mid, state.status, state.detail)
+            if state.status == "rejected":
+                log.info("mission %s rejected: %s", mid, state.detail)
         self._flush(now)
 
     def _on_robot_state(self, item: Received[RobotState]) -> None:
@@ -119,7 +130,8 @@ class MissionService:
         if not req.payload.strip():
             return self.manager.states()
         state = self.manager.submit(req.payload, now, auto_id=True)
-        log.info("mission %s (query): %s %s", state.id, state.status, state.detail)
+        if state.status == "rejected":
+            log.info("mission %s (query) rejected: %s", state.id, state.detail)
         self._flush(now)
         return state
 
@@ -146,6 +158,12 @@ class MissionService:
     def _publish(self, out: Outbox) -> None:
         k = self.bus.keys
         for state in out.missions:
+            log.info(
+                "mission %s: %s%s",
+                state.id,
+                state.status,
+                f" ({state.detail})" if state.detail else "",
+            )
             self.mission_states.put(k.mission_state(state.id), state)
         for rid, assignment in out.assignments.items():
             self.assignments.put(k.robot_assign(rid), assignment)
@@ -161,17 +179,27 @@ class MissionService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m fleet.mission_service",
-                                description="Run the mission manager of one site.")
+    p = argparse.ArgumentParser(
+        prog="python -m fleet.mission_service", description="Run the mission manager of one site."
+    )
     p.add_argument("--config", metavar="FILE", help="fleet config (TOML): robots, camera, site")
     p.add_argument("--robots", metavar="IDS", help="robot ids without a config, e.g. 1,2,3")
-    p.add_argument("--image", metavar="WxH", default="1280x720",
-                   help="image size of camera cam0 without a config (default 1280x720)")
-    p.add_argument("--fail-after", type=float, default=None, metavar="S",
-                   help=f"lost/error/silent time that fails a mission (default "
-                   f"{DEFAULT_FAIL_AFTER_S:g} s)")
-    p.add_argument("--grace", type=float, default=3.0, metavar="S",
-                   help="shutdown grace period (default 3 s)")
+    p.add_argument(
+        "--image",
+        metavar="WxH",
+        default="1280x720",
+        help="image size of camera cam0 without a config (default 1280x720)",
+    )
+    p.add_argument(
+        "--fail-after",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"lost/error/silent time that fails a mission (default {DEFAULT_FAIL_AFTER_S:g} s)",
+    )
+    p.add_argument(
+        "--grace", type=float, default=3.0, metavar="S", help="shutdown grace period (default 3 s)"
+    )
     add_zenoh_args(p)
     return p
 
@@ -191,8 +219,9 @@ def _components(args: argparse.Namespace) -> tuple[Any, Callable[[Bus], Sequence
     fail = args.fail_after if args.fail_after is not None else DEFAULT_FAIL_AFTER_S
     if not robots:
         raise BadInput("--robots: give robot ids (or --config)")
-    return args.site, lambda bus: [MissionService(
-        bus, MissionManager(robots, {"cam0": (w, h)}, fail_after_s=fail))]
+    return args.site, lambda bus: [
+        MissionService(bus, MissionManager(robots, {"cam0": (w, h)}, fail_after_s=fail))
+    ]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

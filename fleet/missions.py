@@ -8,7 +8,9 @@ mission states, changed robot assignments, and mission ids whose state is forgot
 Rules (DESIGN.md §4, and the choices made here):
 
 * Every field is validated; anything wrong gives a ``rejected`` state listing every error
-  found, each naming its field. Rejected missions are not kept: their id stays free.
+  found, each naming its field. Rejected missions are not kept: their id stays free. A
+  rejected PUT is also published on its state key (the submitter's only channel back) unless
+  that key belongs to a real mission; a rejected query is only answered.
 * The id in the key (``P/mission/<mid>``) wins: a JSON ``id`` that differs is rejected
   (field ``id``); a JSON without ``id`` takes the key's. An id already known (queued, underway
   or in the finished history) is rejected as a duplicate.
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -101,22 +104,26 @@ def is_finite(mission: Mission) -> bool:
     return isinstance(ref, PolynomialSpec) or (isinstance(ref, WaypointsSpec) and not ref.loop)
 
 
-def _ref_points(ref: TrajectorySpec, prefix: str,
-                duration: float | None) -> list[tuple[str, tuple[float, float]]]:
+def _ref_points(
+    ref: TrajectorySpec, prefix: str, duration: float | None
+) -> list[tuple[str, tuple[float, float]]]:
     """(field, pixel) pairs a reference passes through, for the image-bounds check."""
     match ref:
         case LineSpec():
             pts = [(f"{prefix}.start", ref.start)]
             if duration is not None:
-                end = (ref.start[0] + ref.velocity[0] * duration,
-                       ref.start[1] + ref.velocity[1] * duration)
+                end = (
+                    ref.start[0] + ref.velocity[0] * duration,
+                    ref.start[1] + ref.velocity[1] * duration,
+                )
                 pts.append((f"{prefix}.velocity", end))
             return pts
         case CircleSpec():
             cx, cy = ref.center
             r = ref.radius
             return [(f"{prefix}.center", ref.center)] + [
-                (f"{prefix}.radius", p) for p in ((cx - r, cy - r), (cx + r, cy + r))]
+                (f"{prefix}.radius", p) for p in ((cx - r, cy - r), (cx + r, cy + r))
+            ]
         case PolynomialSpec():
             return [(f"{prefix}.coeffs", p) for p in trajectory_points(ref)]
         case WaypointsSpec():
@@ -137,8 +144,10 @@ def image_errors(mission: Mission, width: float, height: float) -> list[MissionE
     def flag(name: str, p: tuple[float, float]) -> None:
         if not inside(p) and name not in errors:
             errors[name] = MissionError(
-                "out_of_image", name,
-                f"({p[0]:.0f}, {p[1]:.0f}) px is outside the {width:.0f}x{height:.0f} image")
+                "out_of_image",
+                name,
+                f"({p[0]:.0f}, {p[1]:.0f}) px is outside the {width:.0f}x{height:.0f} image",
+            )
 
     if mission.trajectory is not None:
         for name, p in _ref_points(mission.trajectory, "trajectory", mission.duration):
@@ -159,9 +168,14 @@ def image_errors(mission: Mission, width: float, height: float) -> list[MissionE
 class MissionManager:
     """Queues, starts, ends and rejects missions; see the module docstring for the rules."""
 
-    def __init__(self, robots: Iterable[int], cameras: Mapping[str, tuple[int, int]], *,
-                 fail_after_s: float = DEFAULT_FAIL_AFTER_S,
-                 keep_finished: int = DEFAULT_KEEP_FINISHED) -> None:
+    def __init__(
+        self,
+        robots: Iterable[int],
+        cameras: Mapping[str, tuple[int, int]],
+        *,
+        fail_after_s: float = DEFAULT_FAIL_AFTER_S,
+        keep_finished: int = DEFAULT_KEEP_FINISHED,
+    ) -> None:
         if not (fail_after_s > 0.0 and math.isfinite(fail_after_s)):
             raise ValueError("fail_after_s must be a positive number of seconds")
         self.robots = frozenset(robots)
@@ -175,6 +189,7 @@ class MissionManager:
         self._heard: dict[int, float] = {}  # rid -> `now` of its last state
         self._trouble: dict[int, float] = {}  # rid -> since when lost/error
         self._out = Outbox()
+        self._rejected_ids: deque[str] = deque()  # published rejections, oldest first
         self.rejected = 0
         self.ignored_states = 0
 
@@ -184,8 +199,9 @@ class MissionManager:
         """Image size of ``cam`` (from config, then from its latched ``camera/<cam>/info``)."""
         self.cameras[cam] = (width, height)
 
-    def submit(self, data: bytes | Mission, now: float, *, key_id: str | None = None,
-               auto_id: bool = False) -> MissionState:
+    def submit(
+        self, data: bytes | Mission, now: float, *, key_id: str | None = None, auto_id: bool = False
+    ) -> MissionState:
         """Validates and queues a mission; returns its state (rejected, queued or underway).
 
         ``key_id`` is the id from ``P/mission/<mid>``. ``auto_id``: a JSON without ``id``
@@ -202,18 +218,29 @@ class MissionManager:
             decoded = decode(Mission, data)
             if isinstance(decoded, BadMessage):
                 mid = key_id or given_id or ""
-                return self._reject(mid, [MissionError(decoded.code, decoded.field,
-                                                       decoded.detail)], now)
+                return self._reject(
+                    mid,
+                    [MissionError(decoded.code, decoded.field, decoded.detail)],
+                    now,
+                    publish=key_id is not None,
+                )
             mission = decoded
         errors: list[MissionError] = []
         mid = mission.id
         if key_id is not None:
             if not _valid_id(key_id):
-                return self._reject(key_id, [MissionError(
-                    "invalid", "id", f"{key_id!r} is not a valid mission id")], now)
+                return self._reject(
+                    key_id,
+                    [MissionError("invalid", "id", f"{key_id!r} is not a valid mission id")],
+                    now,
+                    publish=False,
+                )
             if given_id is not None and given_id != key_id:
-                errors.append(MissionError(
-                    "id_mismatch", "id", f"id {given_id!r} differs from the key's {key_id!r}"))
+                errors.append(
+                    MissionError(
+                        "id_mismatch", "id", f"id {given_id!r} differs from the key's {key_id!r}"
+                    )
+                )
             mid = key_id
         elif given_id is None and auto_id:
             mid = f"m-{int(now)}-{self._order + 1}"
@@ -221,16 +248,23 @@ class MissionManager:
             mission = msgspec.structs.replace(mission, id=mid)
         errors += self._check(mission, now)
         if errors:
-            return self._reject(mid, errors, now)
+            return self._reject(mid, errors, now, robots=mission.robots, publish=key_id is not None)
         self._order += 1
-        state = MissionState(id=mid, status="queued", robots=list(mission.robots),
-                             t_submit=now, detail="waiting for its robots")
+        state = MissionState(
+            id=mid,
+            status="queued",
+            robots=list(mission.robots),
+            t_submit=now,
+            detail="waiting for its robots",
+        )
         self._entries[mid] = _Entry(mission, state, self._order)
         self._out.missions.append(state)
         self._schedule(now)
         return self._entries[mid].state
 
-    def cancel(self, mid: str, now: float, detail: str = "canceled by request") -> MissionState | None:
+    def cancel(
+        self, mid: str, now: float, detail: str = "canceled by request"
+    ) -> MissionState | None:
         """Ends a queued/underway mission; the current state if already finished; None if unknown."""
         entry = self._entries.get(mid)
         if entry is None:
@@ -286,50 +320,93 @@ class MissionManager:
     def fleet_state(self, now: float, t: float | None = None) -> FleetState:
         """Every configured robot's last state; ``stale`` per the key table's limit."""
         stale_s = spec("robot_state").stale_s or math.inf
-        stale = sorted(r for r in self.robots
-                       if r not in self._heard or now - self._heard[r] > stale_s)
-        return FleetState(t=now if t is None else t,
-                          robots={r: self._last[r] for r in sorted(self._last)},
-                          stale=stale, missions=[e.state for e in self._open()])
+        stale = sorted(
+            r for r in self.robots if r not in self._heard or now - self._heard[r] > stale_s
+        )
+        return FleetState(
+            t=now if t is None else t,
+            robots={r: self._last[r] for r in sorted(self._last)},
+            stale=stale,
+            missions=[e.state for e in self._open()],
+        )
 
     # -- internals ----------------------------------------------------------------------
 
     def _open(self, status: str | None = None) -> list[_Entry]:
         wanted = OPEN if status is None else {status}
-        return sorted((e for e in self._entries.values() if e.state.status in wanted),
-                      key=lambda e: e.order)
+        return sorted(
+            (e for e in self._entries.values() if e.state.status in wanted), key=lambda e: e.order
+        )
 
-    def _reject(self, mid: str, errors: list[MissionError], now: float) -> MissionState:
+    def _reject(
+        self,
+        mid: str,
+        errors: list[MissionError],
+        now: float,
+        *,
+        robots: Iterable[int] = (),
+        publish: bool,
+    ) -> MissionState:
+        """A rejected state. Put submissions (``publish``) also get it on their state key,
+        their only channel back, unless that key belongs to a real mission; those latched
+        rejections are forgotten like finished missions. Query submitters have the reply."""
         self.rejected += 1
         detail = "; ".join(f"{e.field}: {e.detail}" for e in errors)
-        state = MissionState(id=mid, status="rejected", detail=detail, errors=errors,
-                             t_submit=now, t_end=now)
-        # A rejection is published only where it cannot hide a real mission's state.
-        if mid and _valid_id(mid) and mid not in self._entries:
+        state = MissionState(
+            id=mid,
+            status="rejected",
+            detail=detail,
+            errors=errors,
+            robots=list(robots),
+            t_submit=now,
+            t_end=now,
+        )
+        if publish and mid and _valid_id(mid) and mid not in self._entries:
             self._out.missions.append(state)
+            if mid in self._rejected_ids:
+                self._rejected_ids.remove(mid)
+            self._rejected_ids.append(mid)
+            while len(self._rejected_ids) > self.keep_finished:
+                old = self._rejected_ids.popleft()
+                if old not in self._entries:  # a real mission may have taken the id since
+                    self._out.forget.append(old)
         return state
 
     def _check(self, mission: Mission, now: float) -> list[MissionError]:
         errors: list[MissionError] = []
         if mission.id in self._entries:
-            errors.append(MissionError("duplicate", "id",
-                                       f"mission {mission.id!r} already exists "
-                                       f"({self._entries[mission.id].state.status})"))
+            errors.append(
+                MissionError(
+                    "duplicate",
+                    "id",
+                    f"mission {mission.id!r} already exists "
+                    f"({self._entries[mission.id].state.status})",
+                )
+            )
         for i, rid in enumerate(mission.robots):
             if rid not in self.robots:
                 known = ", ".join(map(str, sorted(self.robots))) or "none"
-                errors.append(MissionError("unknown_robot", f"robots[{i}]",
-                                           f"robot {rid} is not in the fleet (robots: {known})"))
+                errors.append(
+                    MissionError(
+                        "unknown_robot",
+                        f"robots[{i}]",
+                        f"robot {rid} is not in the fleet (robots: {known})",
+                    )
+                )
         size = self.cameras.get(mission.cam)
         if size is None:
             known = ", ".join(sorted(self.cameras)) or "none"
-            errors.append(MissionError("unknown_camera", "cam",
-                                       f"camera {mission.cam!r} is unknown (cameras: {known})"))
+            errors.append(
+                MissionError(
+                    "unknown_camera", "cam", f"camera {mission.cam!r} is unknown (cameras: {known})"
+                )
+            )
         else:
             errors += image_errors(mission, *size)
         if mission.start is not None and mission.start > now + MAX_START_AHEAD_S:
-            errors.append(MissionError("invalid", "start",
-                                       "start is more than 24 h ahead (UNIX time, s)"))
+            errors.append(
+                MissionError("invalid", "start", "start is more than 24 h ahead (UNIX time, s)")
+            )
         return errors
 
     def _schedule(self, now: float) -> None:
@@ -346,17 +423,28 @@ class MissionManager:
     def _start(self, entry: _Entry, now: float) -> None:
         t_start = max(now, entry.mission.start or now)
         entry.started_at = now
-        self._set(entry, msgspec.structs.replace(entry.state, status="underway", t_start=t_start,
-                                                 detail=""))
+        self._set(
+            entry,
+            msgspec.structs.replace(entry.state, status="underway", t_start=t_start, detail=""),
+        )
         for rid in entry.mission.robots:
-            self._out.assignments[rid] = Assignment(rid=rid, mission=entry.mission,
-                                                    t_start=t_start)
+            self._out.assignments[rid] = Assignment(rid=rid, mission=entry.mission, t_start=t_start)
 
-    def _finish(self, entry: _Entry, status: str, now: float, detail: str,
-                errors: list[MissionError] | None = None) -> None:
+    def _finish(
+        self,
+        entry: _Entry,
+        status: str,
+        now: float,
+        detail: str,
+        errors: list[MissionError] | None = None,
+    ) -> None:
         was_underway = entry.state.status == "underway"
-        self._set(entry, msgspec.structs.replace(entry.state, status=status, t_end=now,
-                                                 detail=detail, errors=errors or []))
+        self._set(
+            entry,
+            msgspec.structs.replace(
+                entry.state, status=status, t_end=now, detail=detail, errors=errors or []
+            ),
+        )
         if was_underway:
             for rid in entry.mission.robots:
                 self._out.assignments[rid] = None  # a following mission may overwrite it
@@ -387,13 +475,23 @@ class MissionManager:
             heard = self._heard.get(rid, started)
             silent_for = now - max(heard, started)
             if silent_for > self.fail_after_s:
-                errors.append(MissionError("robot_silent", f"robots[{i}]",
-                                           f"no state from robot {rid} for {silent_for:.1f} s"))
+                errors.append(
+                    MissionError(
+                        "robot_silent",
+                        f"robots[{i}]",
+                        f"no state from robot {rid} for {silent_for:.1f} s",
+                    )
+                )
                 continue
             since = self._trouble.get(rid)
             if since is not None and now - max(since, started) >= self.fail_after_s:
                 mode = self._last[rid].mode
-                errors.append(MissionError(f"robot_{mode}", f"robots[{i}]",
-                                           f"robot {rid} {mode} for {now - max(since, started):.1f} s"))
+                errors.append(
+                    MissionError(
+                        f"robot_{mode}",
+                        f"robots[{i}]",
+                        f"robot {rid} {mode} for {now - max(since, started):.1f} s",
+                    )
+                )
         if errors:
             self._finish(entry, "failed", now, "; ".join(e.detail for e in errors), errors)

@@ -100,6 +100,21 @@ def test_rejections_name_the_field():
     assert m.states() == []  # rejected missions are not kept
 
 
+def test_put_rejections_are_published_and_pruned_query_rejections_only_answered():
+    m = mgr(keep_finished=2)
+    m.submit(raw(robots=[9]), 1.0, auto_id=True)
+    assert m.tick(1.0).missions == []
+    for i in range(3):
+        state = m.submit(raw(robots=[9]), 1.0, key_id=f"r{i}")
+        assert state.robots == [9]
+    out = m.tick(2.0)
+    assert [s.id for s in out.missions] == ["r0", "r1", "r2"] and out.forget == ["r0"]
+    m.submit(raw(), 3.0, key_id="r1")  # the id is free: a valid mission takes it
+    for i in range(3, 5):
+        m.submit(raw(robots=[9]), 4.0, key_id=f"r{i}")
+    assert "r1" not in m.tick(4.0).forget  # never forget a real mission's state
+
+
 def test_every_error_is_reported_not_just_the_first():
     state = mgr().submit(raw(robots=[1, 7, 8], cam="nope"), 1.0, key_id="x")
     assert fields(state) == {"robots[1]", "robots[2]", "cam"}
