@@ -29,6 +29,7 @@ from radio.codec import (
     DownFrame,
     Frame,
     FrameDecoder,
+    StopAll,
     Telemetry,
     encode,
     u_from_pwm,
@@ -104,6 +105,8 @@ class RadioGateway:
         self._frames_dropped = 0
         self._bytes_queued = 0
         self._stop_all_frames = 0
+        self._frames_superseded = 0
+        self._superseded: dict[int, int] = {}  # per address
         self._session_losses = 0
         self._shutdown_written: bool | None = None
         self._stats_errors = 0
@@ -138,13 +141,20 @@ class RadioGateway:
         """Caller holds _lock. Stop-all frames replace anything still queued for the port."""
         frames = self.scheduler.stop_all(self._stop_all_repeats)
         data = b"".join(encode(f) for f in frames)
-        ok = self.link.send(data, replace=True)
-        if ok:
-            self._stop_all_frames += len(frames)
-            self._bytes_queued += len(data)
-        else:
+        dropped = self.link.replace(data)
+        if dropped is None:
             self._frames_dropped += len(frames)
-        return ok
+            return False
+        self._stop_all_frames += len(frames)
+        self._bytes_queued += len(data)
+        for chunk in dropped:  # frames the stop-all overtook never reach the air: count them
+            self._bytes_queued -= len(chunk)
+            for frame in FrameDecoder().feed(chunk):
+                self._frames_sent -= 1
+                self._frames_superseded += 1
+                if not isinstance(frame, StopAll):
+                    self._superseded[frame.addr] = self._superseded.get(frame.addr, 0) + 1
+        return True
 
     # -- the loop ----------------------------------------------------------------------
     async def run(self, stop_event: asyncio.Event) -> None:
@@ -182,8 +192,14 @@ class RadioGateway:
         return written
 
     def _tick(self) -> float:
+        """Hands the due frames to the link. While the port is down nothing is scheduled:
+        frames that cannot leave are not "lost on air", and the per-robot seq the firmware
+        checks keeps counting only frames that were really sent."""
         with self._lock:
             now = self._clock()
+            if not self.link.connected:
+                self._sample(now)
+                return now
             frames: list[DownFrame] = self.scheduler.due(now)
             if frames:
                 data = b"".join(encode(f) for f in frames)
@@ -249,6 +265,8 @@ class RadioGateway:
         now = self._clock()
         with self._lock:
             robots = self.scheduler.robot_states(now)
+            for robot in robots.values():
+                robot["superseded"] = self._superseded.get(robot["addr"], 0)
             counters = self.scheduler.counters()
             out: dict[str, Any] = {
                 "radio": self.name,
@@ -265,6 +283,7 @@ class RadioGateway:
                 "frames_dropped": self._frames_dropped,
                 "bytes_queued": self._bytes_queued,
                 "stop_all_frames": self._stop_all_frames,
+                "frames_superseded": self._frames_superseded,
                 "session_losses": self._session_losses,
                 "shutdown_stop_all_written": self._shutdown_written,
                 "uptime_s": now - self._started,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -137,26 +138,34 @@ class SerialLink:
         return out
 
     # -- writing ------------------------------------------------------------------------
-    def send(self, data: bytes, *, replace: bool = False) -> bool:
-        """Queues ``data`` for the writer; ``replace`` first drops everything still queued
-        (a stop-all must not be followed by wheel frames queued before it).
-
-        Returns False (and counts it) when the port is down or the queue is full: the
-        caller's bytes are then lost, as on a radio out of range.
-        """
+    def send(self, data: bytes) -> bool:
+        """Queues ``data`` for the writer. Returns False (and counts it) when the port is
+        down or the queue is full: the bytes are then lost, as on a radio out of range."""
         with self._cond:
             if self._port is None or self._closing:
                 self._stats["dropped_offline"] += 1
                 return False
-            if replace:
-                self._stats["dropped_superseded"] += sum(1 for chunk in self._queue if chunk)
-                self._queue.clear()
-            elif len(self._queue) >= self._queue_limit:
+            if len(self._queue) >= self._queue_limit:
                 self._stats["dropped_overflow"] += 1
                 return False
             self._queue.append(data)
             self._cond.notify_all()
             return True
+
+    def replace(self, data: bytes) -> list[bytes] | None:
+        """Drops everything still queued and queues ``data`` (a stop-all must go first, and
+        no wheel frame queued before it may follow it). Returns the dropped chunks so the
+        caller can account for them, or None if the port is down (nothing queued)."""
+        with self._cond:
+            if self._port is None or self._closing:
+                self._stats["dropped_offline"] += 1
+                return None
+            dropped = [chunk for chunk in self._queue if chunk != RESYNC]
+            self._stats["dropped_superseded"] += len(dropped)
+            self._queue.clear()
+            self._queue.append(data)
+            self._cond.notify_all()
+            return dropped
 
     def flush(self, timeout: float) -> bool:
         """Waits until every queued byte was handed to the OS; False on timeout or if the
@@ -290,5 +299,16 @@ class SerialLink:
 
 
 def _close_quietly(port: Any) -> None:
+    # pyserial 3.5's socket:// close() skips socket.close() when shutdown() fails (the peer
+    # already hung up) and leaks the socket: close it ourselves as well.
+    # spy:// never closes the log file it opened: close it too (not stderr/stdout).
+    sock = getattr(port, "_socket", None)
+    log = getattr(getattr(port, "formatter", None), "output", None)
     with contextlib.suppress(serial.SerialException, OSError, ValueError):
         port.close()
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            sock.close()
+    if log is not None and log not in (sys.stderr, sys.stdout, sys.__stderr__, sys.__stdout__):
+        with contextlib.suppress(OSError, ValueError):
+            log.close()

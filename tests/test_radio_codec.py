@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from radio.codec import (
+    MAX_ENCODED,
     MAX_WIRE,
     RADIO_PAYLOAD,
     Ack,
@@ -208,8 +209,11 @@ def test_encode_refuses_non_frames():
 
 def test_decoder_buffer_is_bounded():
     decoder = FrameDecoder()
-    assert decoder.feed(b"\x01" * 100_000) == []
-    assert len(decoder._buf) == 0 and decoder.stats.overflows == 1
+    longest = 0
+    for _ in range(1000):
+        assert decoder.feed(b"\x01" * 7) == []
+        longest = max(longest, len(decoder._buf))
+    assert longest <= MAX_ENCODED and decoder.stats.overflows == 1
     # the next frame after the delimiter comes through
     assert decoder.feed(b"\x00" + encode(StopAll(9))) == [StopAll(9)]
 
