@@ -1,0 +1,341 @@
+"""What the simulated camera sees: robots with markers on a textured, unevenly lit floor.
+
+The renderer draws through the same pinhole model as the ground truth (``sim.camera``), so a
+detector's error against ``PinholeCamera(geometry, plane_z=marker_height_m).project_pose`` is
+the detector's own. Everything costly is done once at construction (floor texture and its
+lighting, marker patches, a bank of sensor noise); a frame is a copy of the floor, a few
+convex polygons and one small perspective warp per robot, and a random window of the noise
+bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
+times the resolution, then box-filter down), which is what sub-pixel detection relies on.
+
+Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.camera import CameraGeometry, PinholeCamera
+
+STYLES = ("aruco", "colorbars")
+ARUCO_DICTIONARY = cv2.aruco.DICT_4X4_50
+
+
+@dataclass(frozen=True, slots=True)
+class RenderStyle:
+    """Looks of the scene; every length in metres, colours BGR."""
+
+    style: str = "aruco"  # "aruco" | "colorbars"
+    marker_side_m: float = 0.08  # ArUco side incl. its black border; colour-bar square side
+    marker_height_m: float = 0.05  # top face of the body, where the marker lies
+    body_size_m: float = 0.10  # side of a square body, diameter of a disc body
+    body_shape: str = "square"  # "square" | "disc"
+    body_bgr: tuple[int, int, int] = (60, 60, 70)
+    top_bgr: tuple[int, int, int] = (235, 235, 235)  # marker paper / top plate
+    front_bgr: tuple[int, int, int] = (40, 40, 210)  # colour bars: red at the front
+    back_bgr: tuple[int, int, int] = (200, 110, 20)  # and blue at the back
+    bar_length_frac: float = 0.8  # bar length across the robot, fraction of marker side
+    obstacle_bgr: tuple[int, int, int] = (50, 160, 40)  # green discs
+    noise_std: float = 2.0  # sensor noise, grey levels
+    exposure_s: float = 0.0  # > 0: motion blur over this exposure time
+    supersample: int = 4
+
+    def __post_init__(self) -> None:
+        if self.style not in STYLES:
+            raise ValueError(f"style: expected one of {STYLES}, got {self.style!r}")
+        if self.body_shape not in ("square", "disc"):
+            raise ValueError(f"body_shape: expected 'square' or 'disc', got {self.body_shape!r}")
+        if not 0.0 < self.marker_side_m <= self.body_size_m:
+            raise ValueError("marker_side_m: must be positive and fit on the body")
+        if self.marker_height_m < 0.0:
+            raise ValueError("marker_height_m: must be >= 0")
+        if self.noise_std < 0.0 or self.exposure_s < 0.0:
+            raise ValueError("noise_std, exposure_s: must be >= 0")
+        if not 1 <= self.supersample <= 8:
+            raise ValueError("supersample: must be in 1..8")
+
+
+# Pixels per cell of the pre-rendered marker patches (the warp only ever shrinks them).
+_PATCH_CELL_PX = 16
+
+
+def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
+    """Premultiplied BGRA image of a robot's top face, front (robot +x) at the top.
+
+    The top face is ``body_size_m`` square (the paper around the marker is the white quiet
+    zone ArUco needs); the marker proper is ``marker_side_m`` in its middle.
+    """
+    cells = 6  # DICT_4X4: 4 data bits + 1 border bit each side
+    px_per_m = cells * _PATCH_CELL_PX / style.marker_side_m
+    side = round(style.body_size_m * px_per_m)
+    patch = np.empty((side, side, 4), np.uint8)
+    patch[..., :3] = style.top_bgr
+    patch[..., 3] = 255
+    m = cells * _PATCH_CELL_PX
+    o = (side - m) // 2
+    if style.style == "aruco":
+        d = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARY)
+        img = cv2.aruco.generateImageMarker(d, int(marker_id), m, borderBits=1)
+        dark = img < 128
+        paper = np.array(style.top_bgr, np.uint8)
+        block = np.where(dark[..., None], np.uint8(20), paper[None, None, :])
+        patch[o : o + m, o : o + m, :3] = block
+    else:
+        # Front bar in the front third of the marker square, back bar in the back third.
+        third = m // 3
+        margin = round(m * (1.0 - style.bar_length_frac) / 2.0)  # symmetric about the axis
+        c0, bl = o + margin, m - 2 * margin
+        patch[o : o + third, c0 : c0 + bl, :3] = style.front_bgr
+        patch[o + m - third : o + m, c0 : c0 + bl, :3] = style.back_bgr
+    if style.body_shape == "disc":
+        yy, xx = np.mgrid[0:side, 0:side]
+        r = side / 2.0
+        outside = (xx + 0.5 - r) ** 2 + (yy + 0.5 - r) ** 2 > r * r
+        patch[outside] = 0  # premultiplied alpha: transparent texels carry no colour
+    return patch
+
+
+def _floor_texture(rng: np.random.Generator, size_px: int) -> np.ndarray:
+    """Concrete-like grey with a faint warm tint and tile joints (low saturation, no dark
+    squares that could pass for markers)."""
+    small = rng.normal(0.0, 1.0, (size_px // 16, size_px // 16)).astype(np.float32)
+    mid = rng.normal(0.0, 1.0, (size_px // 4, size_px // 4)).astype(np.float32)
+    fine = rng.normal(0.0, 1.0, (size_px, size_px)).astype(np.float32)
+    tex = (
+        cv2.resize(small, (size_px, size_px), interpolation=cv2.INTER_CUBIC) * 10.0
+        + cv2.resize(mid, (size_px, size_px), interpolation=cv2.INTER_LINEAR) * 5.0
+        + fine * 3.0
+        + 150.0
+    )
+    tile = size_px // 8
+    tex[::tile, :] -= 25.0
+    tex[:, ::tile] -= 25.0
+    bgr = np.stack([tex * 0.95, tex * 1.0, tex * 1.06], axis=-1)
+    return np.clip(bgr, 0, 255).astype(np.uint8)
+
+
+def _lighting(width: int, height: int) -> np.ndarray:
+    """Multiplicative gain (H, W): a lamp off-centre, vignetting, a gradient (0.6..1.15)."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    xn, yn = xx / width - 0.5, yy / height - 0.5
+    lamp = np.exp(-((xn - 0.18) ** 2 + (yn + 0.12) ** 2) / 0.08)
+    vignette = 1.0 - 0.35 * (xn**2 + yn**2)
+    gain = (0.72 + 0.35 * lamp - 0.12 * xn) * vignette
+    return np.clip(gain, 0.55, 1.2).astype(np.float32)
+
+
+class FrameRenderer:
+    """Renders camera frames of robots (poses on the floor) and image-plane obstacle discs."""
+
+    def __init__(
+        self,
+        geometry: CameraGeometry,
+        style: RenderStyle | str = "aruco",
+        *,
+        rng: np.random.Generator | None = None,
+        seed: int = 0,
+        floor_extent_m: float = 12.0,
+        **style_overrides: object,
+    ) -> None:
+        if isinstance(style, str):
+            style = RenderStyle(style=style, **style_overrides)  # type: ignore[arg-type]
+        elif style_overrides:
+            raise TypeError("pass style overrides only with a style name")
+        self.geometry = geometry
+        self.style = style
+        self.width, self.height = geometry.width, geometry.height
+        self.rng = rng if rng is not None else np.random.default_rng(seed)
+        self.camera = PinholeCamera(geometry)  # floor plane, for the texture
+        self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
+        self._patches: dict[int, np.ndarray] = {}
+        self._gain = _lighting(self.width, self.height)
+        self._base = self._render_floor(floor_extent_m)
+        pad = 64
+        self._pad = pad
+        if style.noise_std > 0.0:
+            n = self.rng.normal(0.0, style.noise_std, (self.height + pad, self.width + pad, 3))
+            n = np.rint(n).clip(-255, 255)
+            self._noise_pos = np.clip(n, 0, 255).astype(np.uint8)
+            self._noise_neg = np.clip(-n, 0, 255).astype(np.uint8)
+        self._prev: tuple[float, np.ndarray] | None = None
+        half = style.body_size_m / 2.0
+        if style.body_shape == "square":
+            ring = np.array([[half, half], [-half, half], [-half, -half], [half, -half]])
+        else:
+            a = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+            ring = half * np.stack([np.cos(a), np.sin(a)], axis=-1)
+        self._ring = ring  # body outline, robot frame (x forward, y left)
+        # Top-face corners (robot frame) in patch order: front-left, front-right,
+        # back-right, back-left = patch top-left, top-right, bottom-right, bottom-left.
+        self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
+
+    # --- one-off -------------------------------------------------------------------------
+    def _render_floor(self, extent_m: float) -> np.ndarray:
+        size_px = 2048
+        tex = _floor_texture(self.rng, size_px)
+        s = size_px / extent_m  # texture px per metre, texture centred on the origin
+        tex_from_floor = np.array(
+            [[s, 0.0, size_px / 2.0], [0.0, -s, size_px / 2.0], [0.0, 0.0, 1.0]]
+        )
+        img_from_tex = self.camera.H @ np.linalg.inv(tex_from_floor)
+        floor = cv2.warpPerspective(
+            tex,
+            img_from_tex,
+            (self.width, self.height),
+            flags=cv2.INTER_AREA,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(110, 110, 110),
+        )
+        return np.clip(floor.astype(np.float32) * self._gain[..., None], 0, 255).astype(np.uint8)
+
+    def _patch(self, marker_id: int) -> np.ndarray:
+        p = self._patches.get(marker_id)
+        if p is None:
+            p = self._patches[marker_id] = marker_patch(marker_id, self.style)
+        return p
+
+    @property
+    def floor(self) -> np.ndarray:
+        """The empty, lit floor (read-only view), e.g. as a detector background."""
+        v = self._base.view()
+        v.flags.writeable = False
+        return v
+
+    # --- per frame -----------------------------------------------------------------------
+    def render(
+        self,
+        x: Sequence[float] | np.ndarray,
+        y: Sequence[float] | np.ndarray,
+        theta: Sequence[float] | np.ndarray,
+        marker_ids: Sequence[int] | np.ndarray,
+        obstacles_px: Sequence[tuple[float, float, float]] = (),
+        t: float = 0.0,
+    ) -> np.ndarray:
+        """One BGR uint8 frame (height, width, 3) of robots at floor poses (m, m, rad).
+
+        ``t`` (s) only matters for motion blur, which needs the previous call's poses.
+        """
+        x = np.atleast_1d(np.asarray(x, float))
+        y = np.atleast_1d(np.asarray(y, float))
+        theta = np.atleast_1d(np.asarray(theta, float))
+        ids = np.atleast_1d(np.asarray(marker_ids, int))
+        if not (x.shape == y.shape == theta.shape == ids.shape) or x.ndim != 1:
+            raise ValueError("x, y, theta, marker_ids: expected equal-length 1-D sequences")
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(np.isfinite(theta))):
+            raise ValueError("x, y, theta: must be finite")
+        img = self._base.copy()
+        st = self.style
+        for cx, cy, r in obstacles_px:
+            gain = self._gain_at(cx, cy)
+            color = tuple(float(c) * gain for c in st.obstacle_bgr)
+            cv2.circle(
+                img, (round(cx * 16), round(cy * 16)), round(r * 16), color, -1, cv2.LINE_AA, 4
+            )
+        if len(x):
+            velocities = self._image_velocities(x, y, theta, t)
+            order = np.argsort(-self._depths(x, y))  # far robots first, near ones on top
+            for i in order:
+                self._draw_robot(img, x[i], y[i], theta[i], int(ids[i]), velocities[i])
+        if st.noise_std > 0.0:
+            ox, oy = self.rng.integers(0, self._pad, 2)
+            sl = (slice(oy, oy + self.height), slice(ox, ox + self.width))
+            cv2.add(img, self._noise_pos[sl], dst=img)
+            cv2.subtract(img, self._noise_neg[sl], dst=img)
+        return img
+
+    def _depths(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        pts = np.stack([x, y, np.full_like(x, self.style.marker_height_m)], axis=-1)
+        return self.marker_camera.project_3d(pts)[1]
+
+    def _image_velocities(
+        self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, t: float
+    ) -> np.ndarray:
+        """Image displacement (px) of each robot during the exposure (zeros without blur)."""
+        uv = self.marker_camera.project(np.stack([x, y], axis=-1))
+        out = np.zeros_like(uv)
+        if self.style.exposure_s > 0.0 and self._prev is not None:
+            t0, uv0 = self._prev
+            if uv0.shape == uv.shape and t > t0:
+                out = (uv - uv0) * (self.style.exposure_s / (t - t0))
+        self._prev = (t, uv)
+        return out
+
+    def _gain_at(self, u: float, v: float) -> float:
+        iu = min(max(int(u), 0), self.width - 1)
+        iv = min(max(int(v), 0), self.height - 1)
+        return float(self._gain[iv, iu])
+
+    def _draw_robot(
+        self, img: np.ndarray, x: float, y: float, th: float, marker_id: int, blur: np.ndarray
+    ) -> None:
+        st = self.style
+        c, s = np.cos(th), np.sin(th)
+        rot = np.array([[c, -s], [s, c]])
+        ring = self._ring @ rot.T + (x, y)
+        h = st.marker_height_m
+        pts3 = np.concatenate(
+            [
+                np.column_stack([ring, np.zeros(len(ring))]),
+                np.column_stack([ring, np.full(len(ring), h)]),
+            ]
+        )
+        uv, depth = self.marker_camera.project_3d(pts3)
+        if np.any(depth <= 0.0):
+            return
+        top3 = np.column_stack([self._top @ rot.T + (x, y), np.full(4, h)])
+        top_uv, _ = self.marker_camera.project_3d(top3)
+        lo = np.floor(uv.min(axis=0)).astype(int) - 2
+        hi = np.ceil(uv.max(axis=0)).astype(int) + 3
+        spread = np.abs(blur)
+        lo -= np.ceil(spread).astype(int)
+        hi += np.ceil(spread).astype(int)
+        x0, y0 = max(lo[0], 0), max(lo[1], 0)
+        x1, y1 = min(hi[0], self.width), min(hi[1], self.height)
+        if x1 <= x0 or y1 <= y0:
+            return
+        ss = st.supersample
+        bw, bh = x1 - x0, y1 - y0
+        roi = img[y0:y1, x0:x1]
+        gain = self._gain_at(*uv.mean(axis=0))
+        # Body silhouette (sides + top outline), anti-aliased at 1/16 px.
+        hull = cv2.convexHull(np.round((uv - (x0, y0)) * 16).astype(np.int32))
+        cv2.fillConvexPoly(roi, hull, tuple(float(v) * gain for v in st.body_bgr), cv2.LINE_AA, 4)
+        # Top face: warp the premultiplied BGRA patch at ss x resolution, box-filter down.
+        patch = self._patch(marker_id)
+        n = patch.shape[0]
+        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
+        dst = (top_uv - (x0, y0) + 0.5) * ss - 0.5  # pixel-centre convention both ways
+        m = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+        warped = cv2.warpPerspective(
+            patch, m, (bw * ss, bh * ss), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        )
+        small = cv2.resize(warped, (bw, bh), interpolation=cv2.INTER_AREA).astype(np.float32)
+        a = small[..., 3:4] * (1.0 / 255.0)
+        comp = roi.astype(np.float32) * (1.0 - a) + small[..., :3] * gain
+        if np.any(spread > 0.25):
+            comp = self._motion_blur(comp, blur)
+        roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
+
+    @staticmethod
+    def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Box blur along the displacement ``d`` (px) over the exposure, centred at mid-exposure
+        (the reported pose is the frame's time stamp; the blur trails both ways)."""
+        length = max(int(np.ceil(np.hypot(*d))) | 1, 3)
+        k = np.zeros((length, length), np.float32)
+        cpt = (length - 1) / 2.0
+        a = d / max(np.hypot(*d), 1e-9) * cpt
+        cv2.line(
+            k,
+            (round((cpt - a[0]) * 16), round((cpt - a[1]) * 16)),
+            (round((cpt + a[0]) * 16), round((cpt + a[1]) * 16)),
+            1.0,
+            1,
+            cv2.LINE_AA,
+            4,
+        )
+        k /= k.sum()
+        return cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REPLICATE)

@@ -1,0 +1,767 @@
+"""Robot and obstacle detectors on camera frames: ArUco markers and the paper's colour bars.
+
+Both detectors share one interface, ``detect(image, roi=None) -> list[Detection]``, with
+positions in full-frame pixels (origin top-left, y down) and the coherent heading of
+DESIGN.md §5, ``phi = atan2(-dy, dx)`` of the robot's forward direction as the picture is seen.
+``roi`` is one window ``(x0, y0, x1, y1)`` or a list of them; a list is packed into one small
+mosaic image so that OpenCV runs once per frame instead of once per robot (the ROI tracker's
+fast path).
+
+- ``aruco``: ``cv2.aruco.ArucoDetector`` finds and decodes the markers; the four corners are
+  then refined by fitting straight lines to the marker's outer edges (sub-pixel edge points
+  along each edge's normal; a projected square keeps straight edges), because the corner
+  refinements built into OpenCV are off by 0.5–1 px on markers only 12–20 px wide. The centre
+  is the intersection of the diagonals — exactly the image of the marker centre under
+  perspective — and the heading is the derivative, at that centre, of the homography from the
+  marker square to the image. A marker seen through a mirrored view does not decode; in
+  ``mirror="auto"`` mode the detector then tries the flipped picture, and reports
+  ``mirrored`` from the corner order (counter-clockwise in the image = mirrored).
+- ``colorbars`` (the paper): HSV segmentation of a front and a back colour bar, centre of
+  mass of the bars, heading from the back bar's centroid to the front bar's. Colour bars carry
+  no identity (``marker_id = -1``); the tracker keeps identities. Centroids use a soft weight
+  (chroma, linear in how much of a pixel the bar covers) rather than the binary mask, which is
+  what makes them sub-pixel.
+
+Pure: arrays in, lists out, no I/O and no clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+Roi = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), full-frame pixels
+HsvRange = tuple[tuple[int, int, int], tuple[int, int, int]]  # (lo, hi), OpenCV H in 0..180
+
+# Default colours, matching sim.render.RenderStyle (red front, blue back, green obstacles).
+FRONT_HSV: tuple[HsvRange, ...] = (
+    ((0, 100, 45), (10, 255, 255)),
+    ((170, 100, 45), (180, 255, 255)),
+)
+BACK_HSV: tuple[HsvRange, ...] = (((95, 100, 45), (125, 255, 255)),)
+OBSTACLE_HSV: tuple[HsvRange, ...] = (((40, 90, 35), (85, 255, 255)),)
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """One robot seen in one frame.
+
+    ``marker_id`` is -1 when the detector cannot tell robots apart (colour bars). ``size`` is
+    the apparent marker side in px (square root of the marker's image area; for colour bars
+    the bar spacing times ``spacing_to_side``). ``quality`` is a 0..1 heuristic (contrast and
+    size for ArUco, balance of the two bars for colour bars).
+    """
+
+    marker_id: int
+    x: float
+    y: float
+    phi: float
+    size: float
+    quality: float
+    mirrored: bool
+
+
+class Detector(Protocol):
+    kind: str
+    anonymous: bool  # True: detections carry no identity (marker_id == -1)
+
+    def detect(
+        self, image: np.ndarray, roi: Roi | Sequence[Roi] | None = None
+    ) -> list[Detection]: ...
+
+
+# --- input checks and windows ----------------------------------------------------------------
+
+
+def check_image(image: object, name: str = "image") -> np.ndarray:
+    """A non-empty BGR uint8 frame, or ValueError naming what is wrong."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{name}: expected dtype uint8, got {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"{name}: expected shape (H, W, 3), got {image.shape}")
+    if image.shape[0] < 8 or image.shape[1] < 8:
+        raise ValueError(f"{name}: frame too small ({image.shape[1]}x{image.shape[0]})")
+    return image
+
+
+def _clip_rois(rois: Sequence[Roi], width: int, height: int) -> list[Roi]:
+    out = []
+    for r in rois:
+        if len(r) != 4 or not all(math.isfinite(v) for v in r):
+            raise ValueError(f"roi: expected finite (x0, y0, x1, y1), got {r!r}")
+        x0, y0 = max(int(r[0]), 0), max(int(r[1]), 0)
+        x1, y1 = min(math.ceil(r[2]), width), min(math.ceil(r[3]), height)
+        if x1 - x0 >= 8 and y1 - y0 >= 8:
+            out.append((x0, y0, x1, y1))
+    return out
+
+
+def _as_roi_list(roi: Roi | Sequence[Roi] | None, width: int, height: int) -> list[Roi] | None:
+    if roi is None:
+        return None
+    if len(roi) == 4 and all(isinstance(v, int | float | np.integer | np.floating) for v in roi):
+        roi = [roi]  # type: ignore[list-item]
+    return _clip_rois(roi, width, height)  # type: ignore[arg-type]
+
+
+@dataclass(slots=True)
+class Mosaic:
+    """Windows of a frame shelf-packed into one image, then enlarged ``scale`` times."""
+
+    image: np.ndarray
+    rois: list[Roi]
+    scale: int
+    origin: np.ndarray  # (T, 2) top-left of each window in the mosaic, before scaling
+    rects: np.ndarray  # (T, 4) x0, y0, x1, y1 of each window in the (scaled) mosaic
+
+    def tile_of(self, pts: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Index of the window each mosaic point (..., 2) lies in, at least ``margin``
+        mosaic px inside it (-1: in a gap or too close to a window's edge)."""
+        p = pts.reshape(-1, 1, 2)
+        r = self.rects[None, :, :].astype(np.float64)
+        inside = (
+            (p[..., 0] >= r[..., 0] - 0.5 + margin)
+            & (p[..., 0] <= r[..., 2] - 0.5 - margin)
+            & (p[..., 1] >= r[..., 1] - 0.5 + margin)
+            & (p[..., 1] <= r[..., 3] - 0.5 - margin)
+        )
+        idx = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+        return idx.reshape(pts.shape[:-1])
+
+    def to_frame(self, idx: int, pts: np.ndarray) -> np.ndarray:
+        """Mosaic points of window ``idx`` -> frame pixels (pixel-centre convention)."""
+        x0, y0 = self.rois[idx][:2]
+        return (pts + 0.5) / self.scale - 0.5 - self.origin[idx] + (x0, y0)
+
+
+def build_mosaic(
+    image: np.ndarray,
+    rois: list[Roi],
+    *,
+    code: int | None,
+    scale: int = 1,
+    gap: int = 4,
+    fill: int = 255,
+) -> Mosaic:
+    """Copies the windows into one image (shelf-packed in rows, ``gap`` px apart), then
+    converts it with ``cv2.cvtColor(code)`` unless None and enlarges it ``scale`` times
+    (bicubic): one conversion and one resize per frame, whatever the number of windows."""
+    n = len(rois)
+    sizes = np.array([[r[2] - r[0], r[3] - r[1]] for r in rois])
+    target = max(
+        int(sizes[:, 0].max()), int(math.sqrt(float((sizes + gap).prod(axis=1).sum())) * 1.2)
+    )
+    order = np.argsort(-sizes[:, 1], kind="stable")
+    origin = np.zeros((n, 2), int)
+    x = y = row_h = 0
+    for i in order:
+        w, h = sizes[i]
+        if x > 0 and x + w > target:
+            x, y, row_h = 0, y + row_h + gap, 0
+        origin[i] = (x, y)
+        x += w + gap
+        row_h = max(row_h, h)
+    height, width = y + row_h, int((origin[:, 0] + sizes[:, 0]).max())
+    mos = np.full((height, width, image.shape[2]), fill, np.uint8)
+    for i, (x0, y0, x1, y1) in enumerate(rois):
+        ox, oy = origin[i]
+        mos[oy : oy + (y1 - y0), ox : ox + (x1 - x0)] = image[y0:y1, x0:x1]
+    if code is not None:
+        mos = cv2.cvtColor(mos, code)
+    if scale > 1:
+        mos = cv2.resize(mos, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+    rects = np.concatenate([origin, origin + sizes], axis=1) * scale
+    return Mosaic(mos, list(rois), int(scale), origin, rects)
+
+
+# --- ArUco -----------------------------------------------------------------------------------
+
+_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299], np.float32)  # BGR, as cv2.COLOR_BGR2GRAY
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+
+
+def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Image poses of square markers from their corners (M, 4, 2) in marker order (top-left,
+    top-right, bottom-right, bottom-left of the printed marker, whose top is the robot's
+    front).
+
+    Returns ``x, y, phi, size, mirrored`` (each (M,)): the image of the square's centre, the
+    coherent heading of the image of the marker's "up" at that centre (both from the
+    square-to-quad homography, Heckbert's closed form), sqrt(area), and whether the corners
+    run counter-clockwise on the picture.
+    """
+    c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+    x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
+    y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
+    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    det = dx1 * dy2 - dx2 * dy1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(det != 0, (dx3 * dy2 - dx2 * dy3) / det, 0.0)
+        h = np.where(det != 0, (dx1 * dy3 - dx3 * dy1) / det, 0.0)
+    # Unit square (u, v) -> image: x = (a u + b v + c) / (g u + h v + 1), likewise y.
+    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
+    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+    w = 0.5 * (g + h) + 1.0  # at the centre u = v = 1/2
+    nx, ny = 0.5 * (a + b) + x0, 0.5 * (d + e) + y0
+    x, y = nx / w, ny / w
+    # Forward is -v (towards the top edge): derivative of the projection w.r.t. v.
+    fx = -(b * w - nx * h) / (w * w)
+    fy = -(e * w - ny * h) / (w * w)
+    area2 = _shoelace(c) * 2.0
+    return x, y, np.arctan2(-fy, fx), np.sqrt(np.abs(area2) / 2.0), area2 < 0.0
+
+
+def quad_pose(corners: np.ndarray) -> tuple[float, float, float, float, bool]:
+    """``quad_poses`` for one marker (4, 2)."""
+    x, y, phi, size, mirrored = quad_poses(np.asarray(corners)[None])
+    return float(x[0]), float(y[0]), float(phi[0]), float(size[0]), bool(mirrored[0])
+
+
+def _shoelace(c: np.ndarray) -> np.ndarray:
+    """Signed areas of quads (M, 4, 2): positive when the corners run clockwise on the
+    picture (y down)."""
+    x, y = c[..., 0], c[..., 1]
+    return 0.5 * np.sum(x * y[..., _NEXT] - x[..., _NEXT] * y, axis=-1)
+
+
+def _sample_gray(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear grey levels of a BGR image at float points (..., 2)."""
+    shape = pts.shape[:-1]
+    m = pts.reshape(-1, 1, 2).astype(np.float32, copy=False)
+    s = cv2.remap(image, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(shape)
+
+
+def refine_corners(
+    image: np.ndarray,
+    corners: np.ndarray,
+    *,
+    samples: int = 10,
+    widths_cells: Sequence[float] = (0.9, 0.55),
+    steps: int = 8,
+    cells: int = 6,
+    t_margin: float = 0.12,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel corners of dark quads on a bright surround, for many quads at once.
+
+    ``corners`` (M, 4, 2) in either orientation, ``image`` BGR. Along each edge, ``samples``
+    grey profiles across the edge locate the dark-to-bright step (centroid of the rising
+    gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
+    Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
+    refinement moves a corner by more than 1.5 px keeps its input corners (a bad fit is worse
+    than none).
+    """
+    c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+    c = c0.copy()
+    contrast = np.zeros(len(c))
+    if len(c) == 0:
+        return c, contrast
+    t = np.linspace(t_margin, 1.0 - t_margin, samples)[None, None, :, None]
+    side = np.sqrt(np.abs(_shoelace(c0)))
+    u = np.linspace(-1.0, 1.0, steps + 1)
+    um = 0.5 * (u[:-1] + u[1:])
+    # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
+    # fine: wide enough for the initial corner error, then narrow enough to stay clear of
+    # the next edges (the black border is one cell wide, the quiet zone often less).
+    for width in widths_cells:
+        half = np.clip(width * side / cells, 0.9, 2.0)[:, None, None, None]  # (M,1,1,1)
+        a, b = c, c[:, _NEXT]
+        d = b - a
+        d /= np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)[..., None]
+        nrm = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (M, 4, 2)
+        out = np.sum((0.5 * (a + b) - c.mean(axis=1, keepdims=True)) * nrm, -1)
+        nrm *= np.where(out < 0.0, -1.0, 1.0)[..., None]  # outward
+        base = a[:, :, None, :] + t * (b - a)[:, :, None, :]  # (M, 4, S, 2)
+        offs = (half * u).astype(np.float32)  # (M, 1, 1, K)
+        pts = (
+            base.astype(np.float32)[..., None, :]
+            + offs[..., None] * nrm.astype(np.float32)[:, :, None, None, :]
+        )
+        prof = _sample_gray(image, pts)  # (M, 4, S, K)
+        grad = np.clip(np.diff(prof, axis=-1), 0.0, None)
+        wsum = grad.sum(-1)
+        off = (grad @ um) / np.maximum(wsum, 1e-9) * half[..., 0]  # (M, 4, S)
+        ep = base + off[..., None] * nrm[:, :, None, :]  # edge points (M, 4, S, 2)
+        mu = ep.mean(axis=2)  # (M, 4, 2)
+        q = ep - mu[:, :, None, :]
+        sxx, syy = (q[..., 0] ** 2).sum(-1), (q[..., 1] ** 2).sum(-1)
+        sxy = (q[..., 0] * q[..., 1]).sum(-1)
+        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
+        nx, ny = -np.sin(ang), np.cos(ang)  # line normals
+        cc = -(nx * mu[..., 0] + ny * mu[..., 1])
+        # corner k = intersection of edge k-1 and edge k
+        px, py, pc = nx[:, _PREV], ny[:, _PREV], cc[:, _PREV]
+        den = px * ny - py * nx
+        with np.errstate(divide="ignore", invalid="ignore"):
+            new = np.stack([(py * cc - pc * ny) / den, (pc * nx - px * cc) / den], axis=-1)
+        ok = np.all(np.isfinite(new), axis=(1, 2)) & (wsum.min(axis=(1, 2)) > 0)
+        c = np.where(ok[:, None, None], new, c)
+    contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
+    moved = np.hypot(*(c - c0).transpose(2, 0, 1)).max(axis=-1)
+    c = np.where((moved <= 1.5)[:, None, None], c, c0)
+    return c, contrast
+
+
+_DICTS = {
+    name: getattr(cv2.aruco, name)
+    for name in ("DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_5X5_50", "DICT_6X6_50")
+}
+
+
+class ArucoMarkerDetector:
+    """ArUco markers (default DICT_4X4_50) down to ~10 px a side; see the module docstring.
+
+    Window search (``roi`` given): the windows go into one mosaic, small ones (<=
+    ``upscale_below_px``) enlarged ``roi_upscale`` x: markers of 10-12 px then decode
+    reliably (about 95 % instead of 65 % at the far side of a 45-degree view) and the
+    decoder's corners start closer to the truth. Full-frame search: decode at native
+    resolution, then re-read every decoded marker and every undecoded square candidate of
+    marker size through the window search, so both paths give the same accuracy and small
+    markers missed at native resolution are rescued.
+
+    Mirrored views (``mirror="auto"``): some markers of a mirrored view decode as other ids,
+    so the orientation is decided by votes: the first full-frame scans decode both the
+    picture and its mirror image and keep the one with more markers; once three scans agree
+    the orientation is settled and re-checked every ``recheck_every`` full scans.
+    """
+
+    kind = "aruco"
+    anonymous = False
+
+    def __init__(
+        self,
+        dictionary: str = "DICT_4X4_50",
+        *,
+        mirror: str = "auto",
+        refine: bool = True,
+        min_side_px: float = 7.0,
+        roi_upscale: int = 2,
+        upscale_below_px: int = 64,
+        marker_ids: Sequence[int] | None = None,
+        recheck_every: int = 20,
+    ) -> None:
+        if dictionary not in _DICTS:
+            raise ValueError(f"dictionary: expected one of {sorted(_DICTS)}, got {dictionary!r}")
+        if mirror not in ("auto", "never", "always"):
+            raise ValueError(f"mirror: expected 'auto', 'never' or 'always', got {mirror!r}")
+        if not min_side_px > 0:
+            raise ValueError("min_side_px: must be positive")
+        if roi_upscale not in (1, 2, 3):
+            raise ValueError("roi_upscale: expected 1, 2 or 3")
+        if recheck_every < 1:
+            raise ValueError("recheck_every: must be >= 1")
+        self.dictionary = cv2.aruco.getPredefinedDictionary(_DICTS[dictionary])
+        self.mirror = mirror
+        self.refine = refine
+        self.min_side_px = float(min_side_px)
+        self.roi_upscale = int(roi_upscale)
+        self.upscale_below_px = int(upscale_below_px)
+        self.marker_ids = None if marker_ids is None else frozenset(int(i) for i in marker_ids)
+        self.recheck_every = int(recheck_every)
+        self.mosaic_thresholds = (7, 7, 10)
+        self.flipped = mirror == "always"  # current belief about the view
+        self.settled = mirror != "auto"
+        self._votes = [0, 0]  # full scans won by the unflipped / flipped reading
+        self._full_scans = 0
+        self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
+
+    # --- OpenCV --------------------------------------------------------------------------
+    def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
+        # minMarkerPerimeterRate is relative to the image's larger side: keep the absolute
+        # limit (4 * min_side_px) whatever the window or mosaic size.
+        key = (max(img.shape[:2]), mosaic)
+        det = self._detectors.get(key)
+        if det is None:
+            p = cv2.aruco.DetectorParameters()
+            p.minMarkerPerimeterRate = min(0.9, 4.0 * self.min_side_px / key[0])
+            p.maxMarkerPerimeterRate = 4.0
+            p.minCornerDistanceRate = 0.05
+            p.minDistanceToBorder = 1
+            # Default 0.125 of the perimeter: would drop one of two robots side by side (and
+            # neighbouring windows of a mosaic).
+            p.minMarkerDistanceRate = 0.02
+            if mosaic:  # markers of ~20-40 px
+                lo, hi, step = self.mosaic_thresholds
+                p.adaptiveThreshWinSizeMin = lo
+                p.adaptiveThreshWinSizeMax = hi
+                p.adaptiveThreshWinSizeStep = step
+            else:  # small markers need a small window, large ones a larger one
+                p.adaptiveThreshWinSizeMin = 5
+                p.adaptiveThreshWinSizeMax = 15
+                p.adaptiveThreshWinSizeStep = 10
+            p.polygonalApproxAccuracyRate = 0.05
+            p.perspectiveRemovePixelPerCell = 6
+            p.perspectiveRemoveIgnoredMarginPerCell = 0.15
+            p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+            det = self._detectors[key] = cv2.aruco.ArucoDetector(self.dictionary, p)
+        return det
+
+    def _find(
+        self, gray: np.ndarray, flipped: bool, mosaic: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Corners (marker order, in ``gray``'s pixels), ids and undecoded square
+        candidates of ``gray``, decoded from its mirror image if ``flipped``."""
+        img = cv2.flip(gray, 1) if flipped else gray
+        corners, ids, rejected = self._detector_for(img, mosaic).detectMarkers(img)
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        r = np.asarray(rejected, np.float64).reshape(-1, 4, 2)
+        ids = np.zeros(0, int) if ids is None else ids.reshape(-1).astype(int)
+        if flipped:  # back to the unflipped picture: x -> W - 1 - x (pixel centres)
+            c[..., 0] = gray.shape[1] - 1 - c[..., 0]
+            r[..., 0] = gray.shape[1] - 1 - r[..., 0]
+        if self.marker_ids is not None and len(ids):
+            keep = np.array([i in self.marker_ids for i in ids], bool)
+            c, ids = c[keep], ids[keep]
+        return c, ids, r
+
+    # --- searches ------------------------------------------------------------------------
+    def detect(self, image: np.ndarray, roi: Roi | Sequence[Roi] | None = None) -> list[Detection]:
+        image = check_image(image)
+        h, w = image.shape[:2]
+        rois = _as_roi_list(roi, w, h)
+        if rois is None:
+            return self._detect_full(image)
+        corners, ids = self._search_windows(image, rois)
+        return self._finish(image, corners, ids)
+
+    def _search_windows(self, image: np.ndarray, rois: list[Roi]) -> tuple[np.ndarray, np.ndarray]:
+        if not rois:
+            return np.zeros((0, 4, 2)), np.zeros(0, int)
+        small = [r for r in rois if max(r[2] - r[0], r[3] - r[1]) <= self.upscale_below_px]
+        large = [r for r in rois if max(r[2] - r[0], r[3] - r[1]) > self.upscale_below_px]
+        orientations = [self.flipped, not self.flipped] if self.mirror == "auto" else [self.flipped]
+        cs, ids = [np.zeros((0, 4, 2))], [np.zeros(0, int)]
+        for group, scale in ((small, self.roi_upscale), (large, 1)):
+            if not group:
+                continue
+            mosaic = build_mosaic(image, group, code=cv2.COLOR_BGR2GRAY, scale=scale)
+            for flipped in orientations:  # the other reading only when this one finds none
+                c, i, _ = self._find(mosaic.image, flipped, mosaic=True)
+                if len(i):
+                    c, i = _mosaic_to_frame(mosaic, c, i)
+                    cs.append(c)
+                    ids.append(i)
+                    break
+        return np.concatenate(cs), np.concatenate(ids)
+
+    def _detect_full(self, image: np.ndarray) -> list[Detection]:
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        self._full_scans += 1
+        both = not self.settled or self._full_scans % self.recheck_every == 0
+        c, ids, rej = self._find(gray, self.flipped)
+        if both:
+            c2, ids2, rej2 = self._find(gray, not self.flipped)
+            if len(ids2) > len(ids):
+                self._votes[int(not self.flipped)] += 1
+                self.flipped = not self.flipped
+                c, ids, rej = c2, ids2, rej2
+            elif len(ids) > len(ids2):
+                self._votes[int(self.flipped)] += 1
+            if self.mirror == "auto" and max(self._votes) >= 3:
+                self.settled = True
+        h, w = gray.shape
+        windows: list[Roi] = []
+        queued: list[tuple[float, float, float]] = []
+        for quad in np.concatenate([c, rej]):
+            side = math.sqrt(abs(float(_shoelace(quad))))
+            cx, cy = quad.mean(axis=0)
+            if not self.min_side_px - 1.0 <= side <= 2.0 * self.upscale_below_px:
+                continue
+            if any(math.hypot(cx - ox, cy - oy) < 0.6 * os_ for ox, oy, os_ in queued):
+                continue  # inside a marker already queued (the inner squares of markers)
+            half = 0.9 * side + 4.0
+            queued.append((cx, cy, side))
+            windows.append((int(cx - half), int(cy - half), int(cx + half) + 1, int(cy + half) + 1))
+        found_c, found_ids = self._search_windows(image, _clip_rois(windows, w, h))
+        # A marker decoded at native resolution but not re-read in its window keeps its
+        # native corners.
+        centres = found_c.mean(axis=1) if len(found_c) else np.zeros((0, 2))
+        extra = [
+            k
+            for k, (q, i) in enumerate(zip(c, ids, strict=True))
+            if not np.any((found_ids == i) & (np.hypot(*(centres - q.mean(axis=0)).T) < 4.0))
+        ]
+        if extra:
+            found_c = np.concatenate([found_c, c[extra]])
+            found_ids = np.concatenate([found_ids, ids[extra]])
+        return self._finish(image, found_c, found_ids)
+
+    def _finish(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> list[Detection]:
+        if len(ids) == 0:
+            return []
+        contrast = np.full(len(ids), 100.0)
+        if self.refine:
+            corners, contrast = refine_corners(image, corners)
+        xs, ys, phis, sizes, mirrored = quad_poses(corners)
+        quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
+            sizes / (2.0 * self.min_side_px), 0.0, 1.0
+        )
+        out = [
+            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m))
+            for i, x, y, p, s, q, m in zip(ids, xs, ys, phis, sizes, quality, mirrored, strict=True)
+            if math.isfinite(x) and math.isfinite(y) and math.isfinite(p)
+        ]
+        return _dedupe(out)
+
+
+def _mosaic_to_frame(
+    mosaic: Mosaic, corners: np.ndarray, ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frame coordinates of quads found in a mosaic. Quads not wholly inside one window (at
+    least one mosaic px from its edges: a marker cut by the window) are dropped."""
+    tiles = mosaic.tile_of(corners, margin=1.0)  # (M, 4)
+    keep = np.all(tiles == tiles[:, :1], axis=1) & (tiles[:, 0] >= 0)
+    out = [mosaic.to_frame(int(tiles[k, 0]), corners[k]) for k in np.flatnonzero(keep)]
+    if not out:
+        return np.zeros((0, 4, 2)), np.zeros(0, int)
+    return np.stack(out), ids[keep]
+
+
+def _dedupe(dets: list[Detection]) -> list[Detection]:
+    """One detection per robot: overlapping windows see the same marker more than once (two
+    robots' markers are never closer than a marker side, so that is the merge radius)."""
+    out: list[Detection] = []
+    for d in sorted(dets, key=lambda d: -d.quality):
+        if not any(
+            o.marker_id == d.marker_id and math.hypot(o.x - d.x, o.y - d.y) < max(o.size, 4.0)
+            for o in out
+        ):
+            out.append(d)
+    return out
+
+
+# --- colour bars -----------------------------------------------------------------------------
+
+
+def _in_ranges(hsv: np.ndarray, ranges: Sequence[HsvRange]) -> np.ndarray:
+    mask = np.zeros(hsv.shape[:2], np.uint8)
+    for lo, hi in ranges:
+        m = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+        mask = cv2.bitwise_or(mask, m)
+    return mask
+
+
+def _check_ranges(name: str, ranges: Sequence[HsvRange]) -> tuple[HsvRange, ...]:
+    try:
+        out = tuple(
+            (tuple(int(v) for v in lo), tuple(int(v) for v in hi))  # type: ignore[misc]
+            for lo, hi in ranges
+        )
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a list of ((h, s, v), (h, s, v)) ranges") from None
+    if not out or any(len(lo) != 3 or len(hi) != 3 for lo, hi in out):
+        raise ValueError(f"{name}: expected a non-empty list of ((h, s, v), (h, s, v)) ranges")
+    return out  # type: ignore[return-value]
+
+
+@dataclass(slots=True)
+class _Blobs:
+    """Components of one colour mask: chroma-weighted centroids and soft areas (px)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    area: np.ndarray
+    tile: np.ndarray  # window each component lies in
+
+
+def _soft_blobs(mask: np.ndarray, chroma: np.ndarray, mosaic: Mosaic, min_area: float) -> _Blobs:
+    """Chroma-weighted centroids of the components of ``mask`` (frame pixels).
+
+    The weight (chroma above the floor level) is linear in how much of a pixel the bar
+    covers, so the rim of partly covered pixels, reached by growing each component by one
+    pixel, moves the centroid by fractions of a pixel. Components touching their window's
+    edge are cut by it and dropped; so are those smaller than ``min_area``.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    empty = _Blobs(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int))
+    if n <= 1:
+        return empty
+    x, y, w, h, area = (stats[1:, k] for k in range(5))
+    tiles = mosaic.tile_of(np.stack([x + 0.5 * (w - 1), y + 0.5 * (h - 1)], axis=-1))
+    r = mosaic.rects[np.maximum(tiles, 0)]
+    ok = (
+        (area >= min_area)
+        & (tiles >= 0)
+        & (x > r[:, 0])
+        & (y > r[:, 1])
+        & (x + w < r[:, 2])
+        & (y + h < r[:, 3])
+    )
+    if not np.any(ok):
+        return empty
+    grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
+    sel = grown > 0
+    lab = grown[sel]
+    wgt = chroma[sel].astype(np.float64)
+    ys, xs = np.nonzero(sel)
+    m00 = np.bincount(lab, wgt, minlength=n)[1:]
+    m10 = np.bincount(lab, wgt * xs, minlength=n)[1:]
+    m01 = np.bincount(lab, wgt * ys, minlength=n)[1:]
+    core = labels > 0
+    peak = np.bincount(labels[core], chroma[core].astype(np.float64), minlength=n)[1:]
+    peak = peak / np.maximum(area, 1)
+    ok &= m00 > 0
+    idx = np.flatnonzero(ok)
+    fx = np.empty(len(idx))
+    fy = np.empty(len(idx))
+    for j, k in enumerate(idx):
+        fx[j], fy[j] = mosaic.to_frame(int(tiles[k]), np.array([m10[k], m01[k]]) / m00[k])
+    soft_area = m00[idx] / np.maximum(peak[idx], 1.0) / float(mosaic.scale) ** 2
+    return _Blobs(fx, fy, soft_area, tiles[idx])
+
+
+class ColorBarDetector:
+    """The paper's robots: a front and a back colour bar (defaults red and blue).
+
+    Window search: the windows are packed into one mosaic, converted to HSV once,
+    segmented with ``cv2.inRange`` and measured with one connected-components pass per
+    colour. Full-frame search: one coarse segmentation of the whole frame finds the front
+    bars, then windows around them go through the window search (same accuracy both ways).
+    """
+
+    kind = "colorbars"
+    anonymous = True
+
+    def __init__(
+        self,
+        front_hsv: Sequence[HsvRange] = FRONT_HSV,
+        back_hsv: Sequence[HsvRange] = BACK_HSV,
+        *,
+        min_area_px: float = 6.0,
+        spacing_to_side: float = 1.5,
+        spacing_per_sqrt_area: float = 1.29,
+        chroma_floor: int = 10,
+    ) -> None:
+        self.front_hsv = _check_ranges("front_hsv", front_hsv)
+        self.back_hsv = _check_ranges("back_hsv", back_hsv)
+        if not min_area_px > 0 or not spacing_to_side > 0 or not spacing_per_sqrt_area > 0:
+            raise ValueError("min_area_px, spacing_to_side, spacing_per_sqrt_area: must be > 0")
+        self.min_area_px = float(min_area_px)
+        # size = bar spacing * spacing_to_side (renderer: bar centres 2/3 of the side apart)
+        self.spacing_to_side = float(spacing_to_side)
+        # Bar centre spacing expected from a bar's area (renderer: bars 0.8 x 1/3 of the
+        # marker side, centres 2/3 of the side apart -> spacing = 1.29 * sqrt(area)).
+        self.spacing_per_sqrt_area = float(spacing_per_sqrt_area)
+        self.chroma_floor = int(chroma_floor)
+
+    def detect(self, image: np.ndarray, roi: Roi | Sequence[Roi] | None = None) -> list[Detection]:
+        image = check_image(image)
+        h, w = image.shape[:2]
+        rois = _as_roi_list(roi, w, h)
+        if rois is None:
+            rois = self._candidate_windows(image)
+        if not rois:
+            return []
+        mosaic = build_mosaic(image, rois, code=None)
+        hsv = cv2.cvtColor(mosaic.image, cv2.COLOR_BGR2HSV)
+        front = _in_ranges(hsv, self.front_hsv)
+        if not np.any(front):
+            return []
+        back = _in_ranges(hsv, self.back_hsv)
+        b, g, r = cv2.split(mosaic.image)
+        chroma = cv2.subtract(
+            cv2.subtract(cv2.max(cv2.max(b, g), r), cv2.min(cv2.min(b, g), r)), self.chroma_floor
+        )
+        fb = _soft_blobs(front, chroma, mosaic, self.min_area_px)
+        bb = _soft_blobs(back, chroma, mosaic, self.min_area_px)
+        return _dedupe(self._pair(fb, bb))
+
+    def _candidate_windows(self, image: np.ndarray) -> list[Roi]:
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        front = _in_ranges(hsv, self.front_hsv)
+        n, _, stats, cents = cv2.connectedComponentsWithStats(front, connectivity=8)
+        h, w = front.shape
+        wins = []
+        for k in range(1, n):
+            area = float(stats[k, cv2.CC_STAT_AREA])
+            if area < self.min_area_px:
+                continue
+            half = 2.5 * self.spacing_per_sqrt_area * math.sqrt(area) + 4.0
+            cx, cy = cents[k]
+            wins.append((int(cx - half), int(cy - half), int(cx + half) + 1, int(cy + half) + 1))
+        return _clip_rois(wins, w, h)
+
+    def _pair(self, f: _Blobs, b: _Blobs) -> list[Detection]:
+        """Greedy pairing of front and back bars of one window, by how well the spacing of
+        their centres matches the bars' size."""
+        if len(f.x) == 0 or len(b.x) == 0:
+            return []
+        dx = f.x[:, None] - b.x[None, :]
+        dy = f.y[:, None] - b.y[None, :]
+        d = np.hypot(dx, dy)
+        expect = self.spacing_per_sqrt_area * np.sqrt(0.5 * (f.area[:, None] + b.area[None, :]))
+        ratio = d / np.maximum(expect, 1e-9)
+        ok = (ratio > 0.6) & (ratio < 1.6) & (f.tile[:, None] == b.tile[None, :])
+        cost = np.where(ok, np.abs(np.log(np.maximum(ratio, 1e-9))), np.inf)
+        out = []
+        while np.isfinite(cost).any():
+            i, j = np.unravel_index(np.argmin(cost), cost.shape)
+            cost[i, :] = np.inf
+            cost[:, j] = np.inf
+            af, ab = float(f.area[i]), float(b.area[j])
+            # The robot centre between the bars' centres of mass. Perspective makes the
+            # nearer bar bigger; the image of the midpoint divides the segment in the ratio
+            # w_back / w_front of the homography's depths, and areas scale as w^-3. (The
+            # area-weighted centre of mass of both bars is pulled the other way, towards the
+            # near bar, by up to ~0.3 px at 2.5 m.)
+            rho = (af / ab) ** (1.0 / 3.0)
+            x = (f.x[i] + rho * b.x[j]) / (1.0 + rho)
+            y = (f.y[i] + rho * b.y[j]) / (1.0 + rho)
+            phi = math.atan2(-(f.y[i] - b.y[j]), f.x[i] - b.x[j])
+            quality = min(af, ab) / max(af, ab)
+            size = float(d[i, j]) * self.spacing_to_side
+            out.append(Detection(-1, float(x), float(y), phi, size, quality, False))
+        return out
+
+
+# --- obstacles and the factory ---------------------------------------------------------------
+
+
+def detect_obstacles(
+    image: np.ndarray,
+    hsv_range: HsvRange | Sequence[HsvRange] = OBSTACLE_HSV,
+    *,
+    min_area_px: float = 30.0,
+) -> list[tuple[float, float, float]]:
+    """Discs of one colour -> image-plane circles ``(cx, cy, r)`` in px (centroid, and the
+    radius of the disc with the same area). Robots in front of a disc shrink it."""
+    image = check_image(image)
+    if (
+        len(hsv_range) == 2
+        and len(hsv_range[0]) == 3
+        and isinstance(hsv_range[0][0], int | np.integer)
+    ):
+        ranges = _check_ranges("hsv_range", [hsv_range])  # type: ignore[list-item]
+    else:
+        ranges = _check_ranges("hsv_range", hsv_range)  # type: ignore[arg-type]
+    hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    mask = _in_ranges(hsv, ranges)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    out = []
+    for k in range(1, n):
+        area = float(stats[k, cv2.CC_STAT_AREA])
+        if area >= min_area_px:
+            out.append((float(cents[k, 0]), float(cents[k, 1]), math.sqrt(area / math.pi)))
+    return out
+
+
+def make_detector(kind: str, **params: object) -> Detector:
+    """``make_detector("aruco", dictionary=..., mirror=...)`` or ``make_detector("colorbars",
+    front_hsv=..., back_hsv=...)``; unknown kinds and parameters are a ValueError."""
+    factories = {"aruco": ArucoMarkerDetector, "colorbars": ColorBarDetector}
+    if kind not in factories:
+        raise ValueError(f"detector: expected one of {sorted(factories)}, got {kind!r}")
+    try:
+        return factories[kind](**params)  # type: ignore[arg-type]
+    except TypeError as exc:
+        raise ValueError(f"detector.{kind}: {exc}") from None
