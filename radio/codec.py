@@ -62,7 +62,7 @@ class FrameType(enum.IntEnum):
 class Status(enum.IntFlag):
     """Robot status bits in ACK and TELEMETRY replies."""
 
-    TIMED_OUT = 0x01  # the firmware stopped the robot itself: no valid frame for 500 ms
+    TIMED_OUT = 0x01  # the robot stopped itself (no valid frame for 500 ms) since its last reply
     LOW_BATTERY = 0x02
 
 

@@ -102,6 +102,7 @@ class FirmwareCore:
         self.lost = np.zeros(N_ADDR, dtype=np.int64)  # gaps in the per-address seq
         self.timeouts = np.zeros(N_ADDR, dtype=np.int64)
         self.stop_alls = 0
+        self._unreported_timeout = np.zeros(N_ADDR, dtype=bool)  # TIMED_OUT for the next reply
         self._last_seq = np.full(N_ADDR, -1, dtype=np.int64)
         self._reply_seq = np.zeros(N_ADDR, dtype=np.int64)
         self.log_events = log_events
@@ -143,7 +144,8 @@ class FirmwareCore:
     def _reply(self, addr: int, acked_seq: int) -> UpFrame:
         seq = int(self._reply_seq[addr])
         self._reply_seq[addr] = (seq + 1) & 0xFF
-        status = int(Status.TIMED_OUT) if self.timed_out[addr] else 0
+        status = int(Status.TIMED_OUT) if self._unreported_timeout[addr] else 0
+        self._unreported_timeout[addr] = False
         if self.reply == "ack":
             return Ack(addr, seq, acked_seq, status)
         left, right = (int(v) for v in self.pwm[addr])
@@ -158,6 +160,7 @@ class FirmwareCore:
             self.pwm[expired] = 0
             self.wheels[expired] = 0.0
             self.timed_out[expired] = True
+            self._unreported_timeout[expired] = True
             self.timeouts[expired] += 1
             for addr in addrs:
                 self._log(now, addr, "timeout")

@@ -39,8 +39,15 @@ async def eventually(predicate, timeout: float, step: float = 0.005) -> bool:
 
 def command(rid, seq, u_left, u_right, ttl_ms=300.0):
     now = time.time()
-    return {"rid": rid, "seq": seq, "t": now, "t_frame": now - 0.02, "u_left": u_left,
-            "u_right": u_right, "ttl_ms": ttl_ms}  # fmt: skip
+    return {
+        "rid": rid,
+        "seq": seq,
+        "t": now,
+        "t_frame": now - 0.02,
+        "u_left": u_left,
+        "u_right": u_right,
+        "ttl_ms": ttl_ms,
+    }
 
 
 def u_of(rid):
@@ -83,9 +90,14 @@ async def test_16_robots_50hz_115200_no_frame_lost(radio):
     addresses = {rid: rid - 1 for rid in range(1, 17)}
     published = []
     gw = RadioGateway(
-        "radio0", radio.host_port, addresses, baud=115200, rate_hz=50.0,
-        on_stats=published.append, stats_period_s=0.25,
-    )  # fmt: skip
+        "radio0",
+        radio.host_port,
+        addresses,
+        baud=115200,
+        rate_hz=50.0,
+        on_stats=published.append,
+        stats_period_s=0.25,
+    )
     with SimFirmware(radio.robot_port, baud=115200, log_events=False) as fw:
         async with running(gw) as _:
             stop_driver = asyncio.Event()
@@ -250,9 +262,12 @@ async def test_non_finite_command_never_reaches_the_wire(raw_pty):
 async def test_reconnects_after_the_port_vanishes_and_robots_resume(radio):
     addresses = {1: 0, 2: 1, 3: 2}
     gw = RadioGateway(
-        "radio0", radio.host_port, addresses, rate_hz=50.0,
+        "radio0",
+        radio.host_port,
+        addresses,
+        rate_hz=50.0,
         link_options={"backoff_initial": 0.02, "backoff_max": 0.2},
-    )  # fmt: skip
+    )
     expected = {addr: u_of(rid) for rid, addr in addresses.items()}
 
     def driven(core):
@@ -297,9 +312,12 @@ async def test_socket_port_that_never_opens_then_appears():
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     gw = RadioGateway(
-        "radio0", f"socket://127.0.0.1:{port}", {5: 5}, rate_hz=50.0,
+        "radio0",
+        f"socket://127.0.0.1:{port}",
+        {5: 5},
+        rate_hz=50.0,
         link_options={"backoff_initial": 0.02, "backoff_max": 0.1},
-    )  # fmt: skip
+    )
     stop = asyncio.Event()
     task = asyncio.create_task(gw.run(stop))
     try:

@@ -51,7 +51,7 @@ class Motor:
 
 
 def battery_mv(adc):
-    return adc.read_u16() * 3300 * BATTERY_DIVIDER // 65535
+    return min(0xFFFF, int(adc.read_u16() * 3300 * BATTERY_DIVIDER) // 65535)
 
 
 def main():
@@ -64,6 +64,7 @@ def main():
     pwm = [0, 0]
     last_valid = time.ticks_ms()
     timed_out = True
+    unreported_timeout = False  # TIMED_OUT goes in the next reply, then clears
     reply_seq = 0
     while True:
         data = uart.read()
@@ -85,6 +86,9 @@ def main():
                 if reply and kind != p.T_STOP_ALL:
                     mv = battery_mv(adc)
                     status = p.ST_LOW_BATTERY if mv < LOW_BATTERY_MV else 0
+                    if unreported_timeout:
+                        status |= p.ST_TIMED_OUT
+                        unreported_timeout = False
                     values = (pwm[0], pwm[1], mv, status)
                     uart.write(p.encode(p.T_TELEMETRY, addr, reply_seq, values))
                     reply_seq = (reply_seq + 1) & 0xFF
@@ -93,7 +97,7 @@ def main():
             left.set(0)
             right.set(0)
             led.value(0)
-            timed_out = True
+            timed_out = unreported_timeout = True
         time.sleep_ms(1)  # the UART FIFO + IRQ buffer hold ~1 frame per ms at 115200 baud
 
 
