@@ -35,6 +35,19 @@ log = logging.getLogger("cellfleet.controller")
 
 
 @dataclass(frozen=True, slots=True)
+class StepRecord:
+    """What one fleet step saw and did (for reports and plots; arrays by robot slot)."""
+
+    t_frame: float
+    ref_p: np.ndarray  # NaN where the robot has no mission
+    jv: np.ndarray
+    jw: np.ndarray
+    psi: np.ndarray
+    force: np.ndarray
+    u: np.ndarray  # (N, 2) left, right
+
+
+@dataclass(frozen=True, slots=True)
 class RobotSetup:
     rid: int
     jv0: float | None = None
@@ -57,8 +70,10 @@ class ControllerService:
         arrive_tol_px: float = 5.0,
         instance: str = "0",
         clock: Callable[[], float] = time.time,
+        on_step: Callable[[StepRecord], None] | None = None,
     ) -> None:
         self.bus = bus
+        self.on_step = on_step
         self.robots = [r.rid for r in robots]
         self.slot = {rid: i for i, rid in enumerate(self.robots)}
         self.params = params or ControllerParams()
@@ -183,11 +198,25 @@ class ControllerService:
         self._last_frame_t = frame_t
         self._last_seq = seq
         vel = v[:, None] * heading_vector(phi)  # a unicycle moves along its image heading
-        ref_p, ref_v, ref_a, active, finished = self._references(pos, now)
+        # The reference is sampled at the capture time: error and measurement must agree.
+        ref_p, ref_v, ref_a, active, finished = self._references(pos, frame_t)
         meas = Measurement(pos, vel, phi, omega, size, fresh, lost)
         cmd = self.ctrl.step(meas, Targets(ref_p, ref_v, ref_a, active), self._obstacle_array(), dt)
         self.steps += 1
         t_sent = self.clock()
+        if self.on_step is not None:
+            c = self.ctrl
+            self.on_step(
+                StepRecord(
+                    frame_t,
+                    np.where(active[:, None], ref_p, np.nan),
+                    c.jv.copy(),
+                    c.jw.copy(),
+                    c.avoid.psi.copy(),
+                    c.avoid.force.copy(),
+                    np.column_stack([cmd.u_left, cmd.u_right]),
+                )
+            )
         for i, r in enumerate(self.robots):
             if lost[i]:
                 continue  # the watchdog owns lost robots

@@ -1,40 +1,101 @@
-"""``cellfleet demo``: the whole fleet in simulation.
+"""``cellfleet demo``: the whole fleet in simulation on an embedded zenoh session.
 
-Until the fleet service lands this runs the lockstep fleet scenario (N robots on circles)
-and writes its report and plots.
+Simulated world (robots + camera rendering real frames), vision (ArUco, ROI tracker,
+alpha-beta filters), the controller, the mission manager — each a component on the bus, in
+one process, nothing else to start. Missions are submitted as an operator would (a put on
+``P/mission/<mid>``). Other machines may connect with ``--listen`` and watch
+(``cellfleet status --connect ...``). At the end: ``report.json`` and paper-style plots.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
+import sys
+import time
 from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    demo = sub.add_parser("demo", help="the whole fleet in simulation", description=__doc__)
+    demo = sub.add_parser(
+        "demo", help="the whole fleet in simulation (embedded zenoh)", description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
     demo.add_argument("--robots", type=int, default=4, help="number of robots (default 4)")
     demo.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
-    demo.add_argument("--headless", action="store_true", help="no live terminal display")
+    demo.add_argument("--headless", action="store_true", help="no live table, log lines only")
+    demo.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT",
+        help="zenoh endpoint to listen on (default tcp/127.0.0.1 on a free port)",
+    )  # fmt: skip
+    demo.add_argument("--site", default="lab", help="site name (key prefix cellfleet/<site>)")
+    demo.add_argument(
+        "--fps", type=float, default=20.0, help="camera rate (default 20, as the paper)"
+    )
     demo.add_argument("--out", type=Path, default=Path("demo-report"), help="report folder")
+    demo.add_argument("--dashboard-port", type=int, default=None, help=argparse.SUPPRESS)
+    demo.add_argument("--no-dashboard", action="store_true", help="(there is no dashboard yet)")
     demo.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from fleet.errors import BadInput
-    from sim.cli import _summary, _with_progress
-    from sim.fleet_scenarios import circles_scenario
-    from sim.plots import write_plots
-    from sim.runner import run_scenario
+    from fleet.session import ZenohSettings, free_tcp_endpoint
 
-    if not 1 <= args.robots <= 64:
-        raise BadInput("--robots: must be between 1 and 64")
+    if not 1 <= args.robots <= 16:
+        raise BadInput("--robots: must be between 1 and 16")
     if not args.duration > 0:
         raise BadInput("--duration: must be positive")
-    scn = circles_scenario(args.robots, duration=args.duration)
-    result = _with_progress(run_scenario, scn, args.headless)
+    if not 1.0 <= args.fps <= 60.0:
+        raise BadInput("--fps: must be between 1 and 60")
+    listen = tuple(args.listen) or (free_tcp_endpoint(),)
+    settings = ZenohSettings(mode="peer", listen=listen, site=args.site)
+    return asyncio.run(_demo(args, settings))
+
+
+async def _demo(args, settings) -> int:
+    from fleet.bus import Bus
+    from fleet.lifecycle import Service
+    from fleet.realtime import MissionSubmitter, build_fleet, realtime_report
+    from fleet.session import session
+    from fleet.status_view import StatusView
+    from sim.fleet_scenarios import demo_scenario
+
+    scn = demo_scenario(args.robots, args.duration)
+    wall0 = time.perf_counter()
+    with session(settings) as s:
+        bus = Bus(s, settings.site)
+        fleet = build_fleet(bus, scn, fps=args.fps)
+        submitter = MissionSubmitter(bus, fleet, scn)
+        view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless,
+                          title=f"cellfleet demo — listening on {', '.join(settings.listen)}")  # fmt: skip
+        service = Service(
+            [*fleet.components, submitter, view], bus=bus, session=s,
+            duration=args.duration, name="demo",
+        )  # fmt: skip
+        service.install_signal_handlers()
+        try:
+            code = await service.serve()
+        finally:
+            service.remove_signal_handlers()
+    if not submitter.started.is_set():
+        print("cellfleet: error: the fleet never started its missions", file=sys.stderr)
+        return 1
+    states = {st.id: st for st in fleet.missions.manager.states()}
+    report, _ = realtime_report(scn, fleet, states, time.perf_counter() - wall0)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "report.json").write_text(json.dumps(result.report, indent=2) + "\n")
-    write_plots(result, args.out)
-    _summary(result.report, args.out)
-    return 0
+    (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    import numpy as np
+
+    from sim.cli import _summary
+    from sim.plots import write_plots
+    from sim.runner import RunResult
+
+    obstacles = np.array([[*o.center, o.radius] for o in scn.obstacles], float).reshape(-1, 3)
+    h = fleet.recorder.history()
+    write_plots(
+        RunResult(scn, h, report, fleet.recorder.ids, obstacles, report["wall_s"]), args.out
+    )
+    _summary(report, args.out)
+    return code

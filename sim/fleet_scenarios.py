@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 
 from control.specs import CircleSpec, Mission
@@ -32,4 +33,37 @@ def circles_scenario(
     return Scenario(
         name=f"circles-{n}", robots=robots, missions=missions, duration=duration, seed=seed,
         settle=min(20.0, duration / 2), camera=CameraSection(tilt_deg=tilt_deg, yaw_deg=20.0),
+    )  # fmt: skip
+
+
+def demo_scenario(n: int = 4, duration: float = 60.0, seed: int = 1) -> Scenario:
+    """The demo: two robots sharing a circle, a loop around an obstacle, a polynomial sweep
+    that crosses it (robots avoid each other), then more circles for fleets beyond four."""
+    from control.specs import PolynomialSpec, WaypointsSpec
+    from sim.scenario import ObstacleSection
+
+    designed = [
+        (RobotSection(id=1, image_pose=(425.0, 360.0, 1.6)),
+         Mission(id="circle-a", robots=[1], trajectory=CircleSpec(center=(330.0, 360.0), radius=95.0, omega=0.2))),
+        (RobotSection(id=2, image_pose=(235.0, 360.0, -1.6)),
+         Mission(id="circle-b", robots=[2], trajectory=CircleSpec(center=(330.0, 360.0), radius=95.0, omega=0.2, phase=3.14159))),
+        (RobotSection(id=3, image_pose=(760.0, 250.0, 0.0)),
+         Mission(id="loop", robots=[3], trajectory=WaypointsSpec(
+             points=[(760.0, 250.0), (1060.0, 250.0), (1060.0, 470.0), (760.0, 470.0)], speed=16.0, loop=True))),
+        (RobotSection(id=4, image_pose=(630.0, 612.0, 0.75)),
+         Mission(id="sweep", robots=[4], trajectory=PolynomialSpec(
+             coeffs=[1421.76, -1.668, 0.0006], x_start=640.0, x_end=1180.0, speed=12.0))),
+    ]  # fmt: skip
+    robots = [r for r, _ in designed[:n]]
+    missions = [m for _, m in designed[:n]]
+    if n > len(designed):
+        extra = circles_scenario(n - len(designed), duration, seed)
+        for r, m in zip(extra.robots, extra.missions, strict=True):
+            rid = r.id + len(designed)
+            robots.append(msgspec.structs.replace(r, id=rid))
+            missions.append(msgspec.structs.replace(m, id=f"circle-{rid}", robots=[rid]))
+    return Scenario(
+        name="demo", robots=robots, missions=missions, duration=duration, seed=seed,
+        settle=min(20.0, duration / 2), camera=CameraSection(tilt_deg=45.0, yaw_deg=30.0),
+        obstacles=[ObstacleSection(center=(910.0, 360.0), radius=30.0)] if n >= 3 else [],
     )  # fmt: skip

@@ -24,6 +24,10 @@ class Truth:
     v: np.ndarray
     phi: np.ndarray
     floor: np.ndarray  # (N, 3) x, y, theta
+    v_img: np.ndarray  # px/s along the heading
+    w_img: np.ndarray  # rad/s
+    jv: np.ndarray  # true Jacobians times the robots' gains (what Ĵ estimates)
+    jw: np.ndarray
 
 
 class SimWorld:
@@ -85,8 +89,9 @@ class SimWorld:
 
     def truth(self, t: float) -> Truth:
         p = self.physics
-        u, v, phi, _, _ = self.camera.project_pose(p.x, p.y, p.theta)
-        return Truth(t, u, v, phi, p.poses())
+        u, v, phi, jv, jw = self.camera.project_pose(p.x, p.y, p.theta)
+        d = p.dyn
+        return Truth(t, u, v, phi, p.poses(), p.v * jv, p.w * jw, jv * d.K_v, jw * d.K_w)
 
     def frame(self, t: float) -> np.ndarray:
         """What the camera sees now (BGR uint8)."""

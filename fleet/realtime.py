@@ -1,0 +1,204 @@
+"""A scenario run in real time as zenoh components: world, vision, missions, controller.
+
+The same ``Scenario`` the lockstep runner takes (robots, camera, obstacles, missions) is
+turned into live components on one bus; missions are submitted the way an operator would, by
+a put on ``P/mission/<mid>``; a :class:`Recorder` joins the world's ground truth with the
+controller's references frame by frame, so the realtime run yields the same ``report.json``
+and plots as ``cellfleet sim run``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+
+from fleet.bus import Bus
+from fleet.controller_service import ControllerService, RobotSetup, StepRecord
+from fleet.messages import MissionState, Pose
+from fleet.mission_service import MissionService
+from fleet.missions import MissionManager
+from fleet.vision_service import VisionService
+from fleet.world_service import WorldService
+from sim.runner import camera_geometry, controller_params
+from sim.scenario import Scenario
+from sim.world import SimWorld, Truth
+from vision.estimation import EstimatorConfig
+
+log = logging.getLogger("cellfleet.realtime")
+
+
+@dataclass
+class Recorder:
+    """Frame-by-frame ground truth and controller records of a realtime run."""
+
+    ids: list[int]
+    truth: dict[float, Truth] = field(default_factory=dict)
+    steps: dict[float, StepRecord] = field(default_factory=dict)
+    done: dict[int, list[tuple[object, float]]] = field(default_factory=dict)
+    t0: float | None = None
+
+    def on_truth(self, truth: Truth) -> None:
+        self.truth[truth.t] = truth
+
+    def on_step(self, rec: StepRecord) -> None:
+        self.steps[rec.t_frame] = rec
+
+    def history(self) -> dict[str, np.ndarray]:
+        """Arrays in the lockstep runner's layout, over frames that have both records."""
+        ts = sorted(t for t in self.truth if t in self.steps)
+        if not ts:
+            raise RuntimeError("no frame reached the controller: nothing to report")
+        t0 = self.t0 if self.t0 is not None else ts[0]
+        tr = [self.truth[t] for t in ts]
+        st = [self.steps[t] for t in ts]
+        h = {
+            "t": np.array(ts) - t0,
+            "true_pos": np.array([np.column_stack([x.u, x.v]) for x in tr]),
+            "floor_xy": np.array([x.floor[:, :2] for x in tr]),
+            "ref_pos": np.array([s.ref_p for s in st]),
+            "jv": np.array([s.jv for s in st]),
+            "jw": np.array([s.jw for s in st]),
+            "psi": np.array([s.psi for s in st]),
+            "force": np.array([s.force for s in st]),
+            "u": np.array([s.u for s in st]),
+        }
+        h["meas_pos"] = h["true_pos"]
+        h["v_img"] = np.array([x.v_img for x in tr])
+        h["w_img"] = np.array([x.w_img for x in tr])
+        h["jv_true"] = np.array([x.jv for x in tr])
+        h["jw_true"] = np.array([x.jw for x in tr])
+        h["active"] = np.isfinite(h["ref_pos"][..., 0])
+        return h
+
+
+@dataclass
+class Fleet:
+    """The live components of a realtime scenario and their handles."""
+
+    components: list
+    world: WorldService
+    vision: VisionService
+    controller: ControllerService
+    missions: MissionService
+    recorder: Recorder
+
+
+def build_fleet(bus: Bus, scn: Scenario, *, fps: float = 20.0, cam: str = "cam0") -> Fleet:
+    """Components for ``scn`` on ``bus`` (world -> missions -> controller -> vision)."""
+    geom = camera_geometry(scn)
+    ids = [r.id for r in scn.robots]
+    markers = {r.id: (r.marker_id if r.marker_id is not None else r.id) for r in scn.robots}
+    world = SimWorld.from_image_poses(
+        geom, ids, [r.image_pose for r in scn.robots], marker_ids=[markers[i] for i in ids],
+        dynamics=scn.dynamics, obstacles_px=[(*o.center, o.radius) for o in scn.obstacles],
+        style="aruco" if scn.detector == "aruco" else "colorbars",
+        marker_height_m=scn.camera.marker_height_m, seed=scn.seed,
+    )  # fmt: skip
+    recorder = Recorder(ids)
+    world_svc = WorldService(bus, world, cam=cam, fps=fps, on_truth=recorder.on_truth)
+    est_cfg = EstimatorConfig(
+        dt=1.0 / fps, pos_noise_px=0.3, pos_accel_px_s2=scn.tracking.pos_accel_px_s2,
+        heading_noise_rad=np.radians(1.0), heading_accel_rad_s2=scn.tracking.heading_accel_rad_s2,
+        lost_after_s=scn.tracking.lost_after_s,
+    )  # fmt: skip
+    vision = VisionService(
+        bus, markers, cam=cam, detector=scn.detector, fps=fps, width=geom.width,
+        height=geom.height, estimator=est_cfg,
+    )  # fmt: skip
+    controller = ControllerService(
+        bus, [RobotSetup(r.id, r.jv0, r.jw0) for r in scn.robots], controller_params(scn),
+        measurement_gains=vision.measurement_gains, on_step=recorder.on_step,
+        arrive_tol_px=scn.arrive_tol_px,
+    )  # fmt: skip
+    manager = MissionManager(ids, {cam: (geom.width, geom.height)})
+    missions = MissionService(bus, manager)
+    comps = [world_svc, missions, controller, vision]
+    return Fleet(comps, world_svc, vision, controller, missions, recorder)
+
+
+async def submit_missions(bus: Bus, scn: Scenario, timeout: float = 5.0) -> list[MissionState]:
+    """Puts every mission of ``scn`` on ``P/mission/<mid>`` and waits for its state."""
+    states = bus.latest(bus.keys.mission_state("*"), MissionState)
+    try:
+        for i, m in enumerate(scn.missions):
+            mid = m.id if m.id != "m" else f"m{i + 1}"
+            bus.session.put(
+                bus.keys.mission(mid), msgspec.json.encode(msgspec.structs.replace(m, id=mid))
+            )
+        wanted = [bus.keys.mission_state(m.id if m.id != "m" else f"m{i + 1}")
+                  for i, m in enumerate(scn.missions)]  # fmt: skip
+        await states.wait_for(
+            lambda: all(states.get(k) is not None for k in wanted), timeout, "mission states"
+        )
+        return [states.get(k) for k in wanted]
+    finally:
+        states.close()
+
+
+class MissionSubmitter:
+    """Lifecycle component: waits for the fleet to be alive, then submits the missions."""
+
+    name = "operator"
+
+    def __init__(self, bus: Bus, fleet: Fleet, scn: Scenario) -> None:
+        self.bus, self.fleet, self.scn = bus, fleet, scn
+        self.accepted: list[MissionState] = []
+        self.started = asyncio.Event()
+
+    async def startup(self) -> None:
+        for comp, name in (("world", "cam0"), ("vision", "cam0"), ("controller", "0"),
+                           ("missions", "0")):  # fmt: skip
+            await self.bus.wait_alive(comp, name, timeout=10.0)
+
+    async def run(self) -> None:
+        # Let vision lock on to every robot before the clocks of the missions start.
+        poses = self.bus.latest(self.bus.keys.robot_pose("*"), Pose)
+        try:
+            await poses.wait_for(lambda: len(poses.items) >= len(self.scn.robots), 10.0, "poses")
+        finally:
+            poses.close()
+        self.fleet.recorder.t0 = time.time()
+        self.accepted = await submit_missions(self.bus, self.scn)
+        self.started.set()
+        await asyncio.Event().wait()
+
+    async def shutdown(self) -> None:
+        return None
+
+
+class PlanRecord:
+    """What ``sim.report`` needs of a robot's missions: (mission, completion time) pairs."""
+
+    def __init__(self, done: list[tuple[object, float]]) -> None:
+        self.done = done
+
+
+def realtime_report(scn: Scenario, fleet: Fleet, states: dict[str, MissionState], wall_s: float):
+    """``report.json`` of a realtime run, computed like the lockstep one."""
+    from sim.report import build_report
+
+    rec = fleet.recorder
+    h = rec.history()
+    t0 = rec.t0 or 0.0
+    plans = []
+    for rid in rec.ids:
+        done = []
+        for m in scn.missions:
+            st = states.get(m.id)
+            if rid in m.robots and st is not None and st.status == "completed" and st.t_end:
+                done.append((m, st.t_end - t0))
+        plans.append(PlanRecord(done))
+    obstacles = np.array([[*o.center, o.radius] for o in scn.obstacles], float).reshape(-1, 3)
+    report = build_report(scn, h, rec.ids, obstacles, plans, wall_s)
+    lat = np.array(fleet.controller.frame_latency_ms)
+    report["latency_ms"] = (
+        {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)}
+        if len(lat) else None
+    )  # fmt: skip
+    report["vision"] = {"frames": fleet.vision.frames, "corrupt": fleet.vision.corrupt}
+    return report, h
