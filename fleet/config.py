@@ -19,6 +19,7 @@ from control.params import Avoidance, Gains, Model
 from fleet.errors import BadInput, describe_validation_error
 from fleet.keys import DEFAULT_SITE
 from fleet.missions import DEFAULT_FAIL_AFTER_S
+from fleet.session import ZenohSettings
 
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
@@ -54,8 +55,11 @@ class RobotConfig(_Cfg):
 
     def model(self, defaults: Model) -> Model:
         """The controller model of this robot: its own constants over the fleet defaults."""
-        own = {k: getattr(self, k) for k in ("T_v", "T_w", "jv0", "jw0")
-               if getattr(self, k) is not None}
+        own = {
+            k: getattr(self, k)
+            for k in ("T_v", "T_w", "jv0", "jw0")
+            if getattr(self, k) is not None
+        }
         return msgspec.structs.replace(defaults, **own)
 
 
@@ -71,11 +75,22 @@ class RadioConfig(_Cfg):
 class ZenohConfig(_Cfg):
     """How components reach each other; ``config_file`` carries TLS / auth / ACL."""
 
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: Literal["peer", "client", "router"] | None = None  # None: config_file's, or peer
     connect: list[str] = []
     listen: list[str] = []
     config_file: str | None = None
     multicast: bool = False
+
+    def settings(self, site: str) -> ZenohSettings:
+        """Session settings for ``fleet.session.session``; command-line flags may override."""
+        return ZenohSettings(
+            mode=self.mode or (None if self.config_file else "peer"),
+            connect=tuple(self.connect),
+            listen=tuple(self.listen),
+            config_file=self.config_file,
+            multicast=self.multicast,
+            site=site,
+        )
 
 
 class MissionsConfig(_Cfg):
@@ -93,6 +108,9 @@ class FleetConfig(_Cfg):
     radios: list[RadioConfig] = []
     zenoh: ZenohConfig = ZenohConfig()
     missions: MissionsConfig = MissionsConfig()
+
+    def zenoh_settings(self) -> ZenohSettings:
+        return self.zenoh.settings(self.site)
 
     def robot(self, rid: int) -> RobotConfig:
         for r in self.robots:
@@ -127,8 +145,9 @@ def check(cfg: FleetConfig) -> FleetConfig:
     for i, robot in enumerate(cfg.robots):
         if robot.radio is not None and robot.radio not in names:
             raise BadInput(f"robots[{i}].radio: no radio named {robot.radio!r}")
-    i = _dupes([(cfg.robot_radio(r).name if cfg.robot_radio(r) else None, r.address)
-                for r in cfg.robots])
+    i = _dupes(
+        [(cfg.robot_radio(r).name if cfg.robot_radio(r) else None, r.address) for r in cfg.robots]
+    )
     if i is not None:
         raise BadInput(f"robots[{i}].address: {cfg.robots[i].address} is used twice on its radio")
     return cfg
@@ -142,7 +161,10 @@ def parse(text: str | bytes, source: str = "config") -> FleetConfig:
         raise BadInput(f"{source}: {describe_validation_error(exc)}") from exc
     except (msgspec.DecodeError, tomllib.TOMLDecodeError) as exc:
         raise BadInput(f"{source}: not valid TOML: {exc}") from exc
-    return check(cfg)
+    try:
+        return check(cfg)
+    except BadInput as exc:
+        raise BadInput(f"{source}: {exc}") from exc
 
 
 def load(path: str | Path) -> FleetConfig:

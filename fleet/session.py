@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import socket
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -38,7 +39,7 @@ class SessionError(RuntimeError):
 class ZenohSettings:
     """Everything needed to open a session; ``config_file`` is applied first, flags on top."""
 
-    mode: Mode = "peer"
+    mode: Mode | None = "peer"  # None: the config file's mode
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
     config_file: str | None = None
@@ -87,26 +88,39 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         try:
             config = zenoh.Config.from_file(str(path))
         except zenoh.ZError as exc:
-            raise BadInput(f"--zenoh-config: {path}: {exc}") from exc
+            raise BadInput(f"--zenoh-config: {path}: {_clean(exc)}") from exc
     else:
         config = zenoh.Config()
-    try:
-        config.insert_json5("mode", json.dumps(settings.mode))
-        if settings.connect:
-            config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-        if settings.listen:
-            config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-        elif not settings.config_file and settings.mode == "peer":
-            # zenoh's default listens on every interface; cellfleet's peers listen on loopback
-            # (a random port, so peers of one host still mesh through gossip). Multi-host
-            # peers pass --listen on the lab interface, or run as clients of a router.
-            config.insert_json5("listen/endpoints", json.dumps([LOOPBACK_ANY]))
-        config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast))
-        for path_, value in settings.extra.items():
-            config.insert_json5(path_, json.dumps(value))
-    except zenoh.ZError as exc:
-        raise BadInput(f"zenoh settings: {exc}") from exc
+    mode = settings.mode or ("peer" if not settings.config_file else None)
+    if mode is not None:
+        _insert(config, "mode", mode, "--mode")
+    if settings.connect:
+        _insert(config, "connect/endpoints", list(settings.connect), "--connect")
+    if settings.listen:
+        _insert(config, "listen/endpoints", list(settings.listen), "--listen")
+    elif not settings.config_file and mode == "peer":
+        # zenoh's default listens on every interface; cellfleet's peers listen on loopback
+        # (a random port, so peers of one host still mesh through gossip). Multi-host
+        # peers pass --listen on the lab interface, or run as clients of a router.
+        _insert(config, "listen/endpoints", [LOOPBACK_ANY], "--listen")
+    _insert(config, "scouting/multicast/enabled", settings.multicast, "--multicast")
+    for path_, value in settings.extra.items():
+        _insert(config, path_, value, path_)
     return config
+
+
+def _clean(exc: zenoh.ZError) -> str:
+    """zenoh's message without the Rust source locations."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc))
+    m = re.search(r'msg: "([^"]*)"', text)
+    return (m.group(1) if m else text).strip()
+
+
+def _insert(config: zenoh.Config, path: str, value: object, label: str) -> None:
+    try:
+        config.insert_json5(path, json.dumps(value))
+    except zenoh.ZError as exc:
+        raise BadInput(f"{label}: {_clean(exc)}") from exc
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
@@ -116,7 +130,9 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         where = ", ".join(settings.connect or settings.listen) or "the configured endpoints"
-        raise SessionError(f"cannot open zenoh session ({settings.mode}, {where}): {exc}") from exc
+        raise SessionError(
+            f"cannot open zenoh session ({settings.mode}, {where}): {_clean(exc)}"
+        ) from exc
 
 
 @contextlib.contextmanager
@@ -165,9 +181,10 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, mode: Mode = "peer") -> N
     group.add_argument(
         "--mode",
         choices=("peer", "client", "router"),
-        default=mode,
-        help=f"zenoh mode (default {mode})",
+        default=None,
+        help=f"zenoh mode (default {mode}, or the --zenoh-config file's)",
     )
+    parser.set_defaults(zenoh_default_mode=mode)
     group.add_argument(
         "--multicast", action="store_true", help="enable multicast scouting (off by default)"
     )
@@ -190,8 +207,11 @@ def settings_from_args(
     connect = tuple(args.connect)
     if not connect and not args.zenoh_config:
         connect = tuple(default_connect)
+    mode = args.mode
+    if mode is None and not args.zenoh_config:
+        mode = getattr(args, "zenoh_default_mode", "peer")
     return ZenohSettings(
-        mode=args.mode,
+        mode=mode,
         connect=connect,
         listen=tuple(args.listen),
         config_file=args.zenoh_config,

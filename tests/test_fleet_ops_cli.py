@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -17,7 +18,7 @@ from fleet.lifecycle import background
 from fleet.messages import MissionState
 from fleet.mission_service import MissionService
 from fleet.missions import MissionManager
-from fleet.session import free_tcp_endpoint, loopback, session
+from fleet.session import ZenohSettings, free_tcp_endpoint, loopback, session
 
 SITE = "ops"
 
@@ -225,3 +226,56 @@ def test_over_zenoh_malformed_missions_never_disturb_a_running_one(client, case)
         client.delete(keys.mission(state.id))
     (keeper,) = get_sync(client, keys.mission_state("keeper"), MissionState)
     assert keeper.value.status == "underway"
+
+
+ROUTER_SCRIPT = """
+import argparse, sys
+from fleet import ops_cli
+p = argparse.ArgumentParser(prog="cellfleet")
+ops_cli.register(p.add_subparsers(dest="command", required=True))
+args = p.parse_args(sys.argv[1:])
+sys.exit(args.func(args))
+"""
+
+
+def test_router_routes_between_clients_and_stops_on_sigterm():
+    import os
+    import queue
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    ep = free_tcp_endpoint()
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, "-c", ROUTER_SCRIPT, "router", "--listen", ep, "--site", SITE]
+    with subprocess.Popen(
+        cmd, cwd=root, env=env, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    ) as proc:
+        try:
+            assert proc.stdout.readline().startswith(f"cellfleet router: listening on {ep}")
+            clients = [ZenohSettings(mode="client", connect=(ep,), site=SITE)] * 2
+            with session(clients[0]) as a, session(clients[1]) as b:
+                got: queue.Queue = queue.Queue()
+                b.declare_subscriber("cellfleet/ops/x", lambda s: got.put(s.payload.to_bytes()))
+                token = b.liveliness().declare_token("@cellfleet_lv/ops/test/b")  # noqa: F841
+
+                def tokens() -> list[str]:
+                    replies = a.liveliness().get("@cellfleet_lv/ops/**", timeout=2.0)
+                    return [str(r.ok.key_expr) for r in replies if r.ok]
+
+                assert any(t.startswith("@cellfleet_lv/ops/router/") for t in tokens())
+                # b's token and subscription travel in order: once a sees one, it has both
+                deadline = time.monotonic() + 5.0
+                while "@cellfleet_lv/ops/test/b" not in tokens():
+                    assert time.monotonic() < deadline, "b never appeared through the router"
+                a.put("cellfleet/ops/x", b"through the router")
+                assert got.get(timeout=5.0) == b"through the router"
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(5.0) == 0
+            assert "stopped" in proc.stdout.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.communicate(timeout=5.0)
