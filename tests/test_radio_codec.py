@@ -426,3 +426,29 @@ def test_reply_bit_every_nth_frame():
     sched = Scheduler({1: 0}, rate_hz=10.0, reply_every=3)
     frames = [sched.due(k * 0.1)[0] for k in range(6)]
     assert [f.reply for f in frames] == [False, False, True, False, False, True]
+
+
+# -- bench ------------------------------------------------------------------------------------
+def test_bench_radio_reports_the_contract_keys():
+    import argparse
+
+    from fleet.bench_radio import run
+
+    result = run(argparse.Namespace(robots=20, duration=1.0, baud=115200, rate_hz=50.0))
+    assert {"robots", "baud", "rate_hz_per_robot", "link_utilisation", "frames_per_s"} <= set(
+        result
+    )
+    assert result["robots"] == 20 and result["radios"] == 2
+    assert result["link_utilisation"] == pytest.approx(16 * 50 * 11 * 10 / 115200, abs=0.01)
+    assert result["frames"] == result["frames_decoded"] and result["decode_mismatches"] == 0
+    assert result["frames_per_s"] > 0
+
+
+def test_bench_radio_refuses_an_overloaded_link():
+    import argparse
+
+    from fleet.bench_radio import run
+    from fleet.errors import BadInput
+
+    with pytest.raises(BadInput, match="baud"):
+        run(argparse.Namespace(robots=16, duration=1.0, baud=9600, rate_hz=50.0))

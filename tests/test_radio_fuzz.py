@@ -38,7 +38,7 @@ _spec = importlib.util.spec_from_file_location(
 cfproto = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(cfproto)
 
-STREAMS = {"random": 0, "mutated": 0, "binary": 0}  # streams fuzzed, per kind
+STREAMS = {"random": 0, "mutated": 0, "binary": 0, "crc_collisions": 0}  # streams fuzzed
 
 FUZZ = settings(
     derandomize=True,
@@ -187,19 +187,27 @@ def mutate(
     max_mut=st.integers(1, 4),
 )
 def fuzz_mutated_streams(frames, seed, max_mut):
-    """1000 mutants per example of a valid stream: only original frames come out, in
-    order, and every frame the mutations did not touch is recovered."""
+    """1000 mutants per example of a valid stream: original frames come out in order, every
+    frame the mutations did not touch is recovered, and nothing else comes out except a
+    damaged frame whose damage CRC-16 cannot see (the mutation wrote a valid encoding):
+    those are confirmed by the independent firmware decoder and counted."""
     rng = np.random.default_rng(seed)
     wires = [encode(f) for f in frames]
     stream = b"".join(wires)
     spans_end = list(np.cumsum([len(w) for w in wires]) - 1)  # index of each delimiter
+    originals = set(frames)
     for k in range(1000):
         mutant, touched = mutate(stream, spans_end, rng, int(rng.integers(1, max_mut + 1)))
         decoder = FrameDecoder()
         got = feed_in_pieces(decoder, mutant, rng)
-        # only original frames, in their order (a subsequence of the originals)
+        assert_no_fabrication(mutant, got)
+        foreign = [g for g in got if g not in originals]
+        if foreign:
+            STREAMS["crc_collisions"] += len(foreign)
+            assert firmware_frames(mutant) == got  # a real collision, not a decoder bug
+        # original frames in their order (a subsequence of the originals)
         it = iter(frames)
-        assert all(any(g == f for f in it) for g in got), (mutant.hex(), got)
+        assert all(any(g == f for f in it) for g in got if g in originals), (mutant.hex(), got)
         # resynchronisation: untouched frames all survive
         kept = set(got)
         for i, f in enumerate(frames):
@@ -230,7 +238,11 @@ def test_garbage_with_embedded_frames():
 
 
 def test_mutated_streams():
+    before = STREAMS["crc_collisions"]
     _run(fuzz_mutated_streams, "mutated", 50 * 1000)
+    # CRC-16 + the layout checks let through ~2e-6 of multi-byte corruptions (measured on
+    # 10^6); a decoder that skipped a check would let through orders of magnitude more.
+    assert STREAMS["crc_collisions"] - before <= 5, STREAMS
 
 
 def test_hypothesis_binary_streams():
