@@ -229,12 +229,8 @@ class FrameRenderer:
             raise ValueError("x, y, theta: must be finite")
         img = self._base.copy()
         st = self.style
-        for cx, cy, r in obstacles_px:
-            gain = self._gain_at(cx, cy)
-            color = tuple(float(c) * gain for c in st.obstacle_bgr)
-            cv2.circle(
-                img, (round(cx * 16), round(cy * 16)), round(r * 16), color, -1, cv2.LINE_AA, 4
-            )
+        for disc in obstacles_px:
+            self._draw_disc(img, *disc)
         if len(x):
             velocities = self._image_velocities(x, y, theta, t)
             order = np.argsort(-self._depths(x, y))  # far robots first, near ones on top
@@ -246,6 +242,21 @@ class FrameRenderer:
             cv2.add(img, self._noise_pos[sl], dst=img)
             cv2.subtract(img, self._noise_neg[sl], dst=img)
         return img
+
+    def _draw_disc(self, img: np.ndarray, cx: float, cy: float, r: float) -> None:
+        """A flat disc, anti-aliased by pixel coverage (1-px ramp across the rim), so its
+        area is right to a fraction of a pixel (cv2.circle's LINE_AA draws ~0.5 px wide)."""
+        if not (np.isfinite(cx) and np.isfinite(cy) and np.isfinite(r)) or r <= 0.0:
+            raise ValueError("obstacles_px: expected finite (cx, cy, r) with r > 0")
+        x0, y0 = max(int(cx - r - 2), 0), max(int(cy - r - 2), 0)
+        x1, y1 = min(int(cx + r + 3), self.width), min(int(cy + r + 3), self.height)
+        if x1 <= x0 or y1 <= y0:
+            return
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        cover = np.clip(r - np.hypot(xx - cx, yy - cy) + 0.5, 0.0, 1.0)[..., None]
+        color = np.array(self.style.obstacle_bgr, np.float32) * self._gain_at(cx, cy)
+        roi = img[y0:y1, x0:x1]
+        roi[...] = np.clip(roi * (1.0 - cover) + color * cover + 0.5, 0, 255).astype(np.uint8)
 
     def _depths(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         pts = np.stack([x, y, np.full_like(x, self.style.marker_height_m)], axis=-1)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import cv2
@@ -64,6 +64,9 @@ class Detection:
     size: float
     quality: float
     mirrored: bool
+    # ArUco: the marker's corners (4, 2) in marker order, frame px (lets the tracker follow
+    # the marker from frame to frame without decoding it again).
+    corners: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 class Detector(Protocol):
@@ -236,7 +239,8 @@ def _shoelace(c: np.ndarray) -> np.ndarray:
 def _sample_gray(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear grey levels of a BGR image at float points (..., 2)."""
     shape = pts.shape[:-1]
-    m = pts.reshape(-1, 1, 2).astype(np.float32, copy=False)
+    # A 2-D map (rows of the last axis): remap's per-row overhead dominates an N x 1 map.
+    m = pts.reshape(-1, shape[-1], 2).astype(np.float32, copy=False)
     s = cv2.remap(image, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(shape)
 
@@ -250,6 +254,7 @@ def refine_corners(
     steps: int = 8,
     cells: int = 6,
     t_margin: float = 0.12,
+    max_move: float = 1.5,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel corners of dark quads on a bright surround, for many quads at once.
 
@@ -257,8 +262,8 @@ def refine_corners(
     grey profiles across the edge locate the dark-to-bright step (centroid of the rising
     gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
     Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
-    refinement moves a corner by more than 1.5 px keeps its input corners (a bad fit is worse
-    than none).
+    refinement moves a corner by more than ``max_move`` px keeps its input corners (a bad
+    fit is worse than none).
     """
     c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
     c = c0.copy()
@@ -307,7 +312,7 @@ def refine_corners(
         c = np.where(ok[:, None, None], new, c)
     contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
     moved = np.hypot(*(c - c0).transpose(2, 0, 1)).max(axis=-1)
-    c = np.where((moved <= 1.5)[:, None, None], c, c0)
+    c = np.where((moved <= max_move)[:, None, None], c, c0)
     return c, contrast
 
 
@@ -373,6 +378,7 @@ class ArucoMarkerDetector:
         self._votes = [0, 0]  # full scans won by the unflipped / flipped reading
         self._full_scans = 0
         self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
+        self._bit_cache: dict[int, np.ndarray] = {}
 
     # --- OpenCV --------------------------------------------------------------------------
     def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
@@ -501,16 +507,87 @@ class ArucoMarkerDetector:
         contrast = np.full(len(ids), 100.0)
         if self.refine:
             corners, contrast = refine_corners(image, corners)
+        return _dedupe(self._detections(corners, ids, contrast))
+
+    def _detections(
+        self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
+    ) -> list[Detection]:
         xs, ys, phis, sizes, mirrored = quad_poses(corners)
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
         )
-        out = [
-            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m))
-            for i, x, y, p, s, q, m in zip(ids, xs, ys, phis, sizes, quality, mirrored, strict=True)
+        return [
+            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m), c)
+            for i, x, y, p, s, q, m, c in zip(
+                ids, xs, ys, phis, sizes, quality, mirrored, corners, strict=True
+            )
             if math.isfinite(x) and math.isfinite(y) and math.isfinite(p)
         ]
-        return _dedupe(out)
+
+    # --- following known markers ---------------------------------------------------------
+    def track(
+        self, image: np.ndarray, priors: Sequence[tuple[int, np.ndarray]]
+    ) -> list[Detection | None]:
+        """Follows markers already identified: for each ``(marker_id, corners)`` (corners
+        predicted for this frame, marker order), fits the marker's edges near the prediction
+        and checks the marker's own bit pattern through the fitted homography. No decoding:
+        the cheap path of the tracker. ``None`` where the marker is not (verifiably) there."""
+        image = check_image(image)
+        if not priors:
+            return []
+        ids = np.array([int(i) for i, _ in priors])
+        c0 = np.stack([np.asarray(c, np.float64).reshape(4, 2) for _, c in priors])
+        if not np.all(np.isfinite(c0)):
+            raise ValueError("priors: corners must be finite")
+        corners, contrast = refine_corners(image, c0, widths_cells=(1.2, 0.8, 0.55), max_move=4.0)
+        area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
+        ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
+        ok &= self.verify(image, corners, ids)
+        dets = self._detections(corners, ids, contrast)
+        by_id = {d.marker_id: d for d in dets}
+        return [by_id.get(int(i)) if good else None for i, good in zip(ids, ok, strict=True)]
+
+    def _bits(self, marker_id: int) -> np.ndarray:
+        """(36,) True where the 6 x 6 cells of marker ``marker_id`` are white (row-major)."""
+        b = self._bit_cache.get(marker_id)
+        if b is None:
+            img = cv2.aruco.generateImageMarker(self.dictionary, int(marker_id), 6, borderBits=1)
+            b = self._bit_cache[marker_id] = img.reshape(-1) > 127
+        return b
+
+    def verify(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """Whether each quad shows its marker: the grey level at every cell centre, mapped
+        through the quad's homography, is on the right side of the midpoint between the
+        marker's dark and bright cells (at most one wrong cell of 36)."""
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        if len(c) == 0:
+            return np.zeros(0, bool)
+        x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
+        y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
+        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+        det = dx1 * dy2 - dx2 * dy1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = (dx3 * dy2 - dx2 * dy3) / det
+            h = (dx1 * dy3 - dx3 * dy1) / det
+        a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
+        d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+        uu = (np.arange(36) % 6 + 0.5) / 6.0  # cell centres on the unit square
+        vv = (np.arange(36) // 6 + 0.5) / 6.0
+        w = g[:, None] * uu + h[:, None] * vv + 1.0
+        px = (a[:, None] * uu + b[:, None] * vv + x0[:, None]) / w
+        py = (d[:, None] * uu + e[:, None] * vv + y0[:, None]) / w
+        pts = np.stack([px, py], axis=-1)
+        if not np.all(np.isfinite(pts)):
+            return np.isfinite(pts).all(axis=(1, 2)) & False
+        vals = _sample_gray(image, pts)  # (M, 36)
+        bits = np.stack([self._bits(int(i)) for i in ids])
+        n_white = bits.sum(axis=1)
+        white = np.sum(vals * bits, axis=1) / np.maximum(n_white, 1)
+        dark = np.sum(vals * ~bits, axis=1) / np.maximum(36 - n_white, 1)
+        thr = 0.5 * (white + dark)
+        wrong = np.sum((vals > thr[:, None]) != bits, axis=1)
+        return (wrong <= 1) & (white - dark > 10.0)
 
 
 def _mosaic_to_frame(

@@ -44,7 +44,8 @@ class TrackerStats:
     frames: int = 0  # update() calls
     corrupt_frames: int = 0  # skipped: not a usable frame
     full_scans: int = 0  # whole-frame searches
-    window_searches: int = 0  # frames searched through windows
+    window_searches: int = 0  # frames with a decoding search through windows
+    followed: int = 0  # sightings from following a known marker (no decoding)
     losses: int = 0  # tracking -> lost transitions
     reacquisitions: int = 0  # lost -> tracking transitions
     detections: int = 0  # robot sightings returned
@@ -61,6 +62,7 @@ class Track:
     t: float = math.nan  # time of the last sighting
     vx: float = 0.0  # px/s, smoothed
     vy: float = 0.0
+    omega: float = 0.0  # rad/s, smoothed
     missed: int = 0  # frames in a row without a sighting
     last: Detection | None = None
 
@@ -80,8 +82,8 @@ class Tracker:
 
     detector: Detector
     marker_ids: Iterable[int] | None
-    window_scale: float = 0.75  # window half-size = window_scale * size + window_margin_px
-    window_margin_px: float = 3.0
+    window_scale: float = 0.9  # window half-size = window_scale * size + window_margin_px
+    window_margin_px: float = 4.0
     window_growth_px: float = 8.0  # per missed frame
     min_half_px: float = 12.0
     max_half_px: float = 96.0
@@ -125,34 +127,36 @@ class Tracker:
             self.stats.corrupt_frames += 1
             return {}
         preds = self._predictions(t, predicted or {})
-        windows = {rid: _window(p) for rid, p in preds.items()}
+        # 1. Markers seen last frame: follow their edges and check their bits (no decoding).
+        dets = self._follow(image, t, preds)
+        done = {d.marker_id for d in dets}
+        # 2. The whole frame, when due.
         lost_any = self.open_set or any(tr.state != "tracking" for tr in self.tracks.values())
         self._since_full += 1
         full = self._since_full >= self.full_scan_every or (
             lost_any and self._since_full >= self.lost_scan_every
         )
-        dets: list[Detection] = []
-        from_full = set()
+        from_full: set[int] = set()
         if full:
             self._since_full = 0
             self.stats.full_scans += 1
-            dets = self.detector.detect(image)
-            from_full = {id(d) for d in dets}
-            # Robots the full scan did not see still get their window (small markers decode
-            # more reliably there).
+            scan = self.detector.detect(image)
+            from_full = {id(d) for d in scan}
+            dets = dets + scan
             if self.detector.anonymous:
-                missing = [
+                done |= {
                     rid
                     for rid, p in preds.items()
-                    if not any(math.hypot(d.x - p.x, d.y - p.y) < p.half for d in dets)
-                ]
+                    if any(math.hypot(d.x - p.x, d.y - p.y) < p.half for d in scan)
+                }
             else:
-                seen = {d.marker_id for d in dets}
-                missing = [rid for rid in preds if rid not in seen]
-            windows = {rid: windows[rid] for rid in missing}
+                done |= {d.marker_id for d in scan}
+        # 3. Windows around the predictions of everyone else, decoded there (small markers
+        # decode more reliably in a window than in the full scan).
+        windows = [_window(p) for rid, p in preds.items() if rid not in done]
         if windows:
             self.stats.window_searches += 1
-            dets = dets + self.detector.detect(image, list(windows.values()))
+            dets = dets + self.detector.detect(image, windows)
         if self.detector.anonymous:
             matched = self._match_anonymous(dets, preds)
         else:
@@ -173,6 +177,29 @@ class Tracker:
         if self.frame_shape is None:
             self.frame_shape = (img.shape[0], img.shape[1])
         return img if (img.shape[0], img.shape[1]) == self.frame_shape else None
+
+    def _follow(self, image: np.ndarray, t: float, preds: dict[int, _Pred]) -> list[Detection]:
+        """Robots tracked last frame, followed by their corners (detectors with ``track``)."""
+        follow = getattr(self.detector, "track", None)
+        if follow is None:
+            return []
+        priors = []
+        for rid, p in preds.items():
+            tr = self.tracks[rid]
+            if tr.state != "tracking" or tr.last is None or tr.last.corners is None:
+                continue
+            # Last corners turned by the expected heading change (CCW as seen: y is down)
+            # and moved to the predicted centre.
+            a = tr.omega * (t - tr.t)
+            c, s = math.cos(a), math.sin(a)
+            rel = tr.last.corners - (tr.x, tr.y)
+            turned = rel @ np.array([[c, -s], [s, c]])
+            priors.append((rid, turned + np.array([p.x, p.y])))
+        if not priors:
+            return []
+        found = [d for d in follow(image, priors) if d is not None]
+        self.stats.followed += len(found)
+        return found
 
     def _predictions(
         self, t: float, predicted: Mapping[int, tuple[float, float]]
@@ -285,15 +312,16 @@ class Tracker:
                 tr.missed += 1
                 if tr.state == "tracking" and tr.missed >= self.lost_after:
                     tr.state = "lost"
-                    tr.vx = tr.vy = 0.0
+                    tr.vx = tr.vy = tr.omega = 0.0
                     self.stats.losses += 1
                 continue
             if tr.state == "tracking" and t > tr.t:
                 dt = t - tr.t
                 tr.vx = (1 - a) * tr.vx + a * (d.x - tr.x) / dt
                 tr.vy = (1 - a) * tr.vy + a * (d.y - tr.y) / dt
+                tr.omega = (1 - a) * tr.omega + a * math.remainder(d.phi - tr.phi, math.tau) / dt
             else:
-                tr.vx = tr.vy = 0.0
+                tr.vx = tr.vy = tr.omega = 0.0
             if tr.state == "lost":
                 self.stats.reacquisitions += 1
             tr.state = "tracking"

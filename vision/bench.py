@@ -1,0 +1,184 @@
+"""``cellfleet bench vision``: detection + tracking per frame, N robots, W x H (DESIGN.md §7).
+
+One run renders a short clip of N robots driving small circles (the simulated camera of
+``sim.render``, default 45-degree tilt), then times, frame by frame and interleaved so that
+a noisy shared machine affects all of them alike:
+
+- ``track``: the ROI tracker (ArUco, windows around the predictions),
+- ``full``: this project's full-frame ArUco search (native decode + window re-read),
+- ``baseline_aruco``: plain ``cv2.aruco.ArucoDetector`` with default parameters on the
+  whole grey frame (what a lab would run out of the box),
+
+and the same tracker on a colour-bar clip (``colorbars_*`` keys). Medians in ms; ``speedup``
+is baseline / track. Accuracy against the renderer's ground truth and detection rates are
+reported too, so a fast but blind tracker shows up as such.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+
+from sim.camera import CameraGeometry, PinholeCamera
+from sim.render import FrameRenderer
+from vision.detect import make_detector
+from vision.tracker import Tracker
+
+
+def _scene(robots: int, frames: int, fps: float, seed: int) -> tuple[np.ndarray, ...]:
+    """Floor poses (frames, robots) of robots circling on a grid around the optical axis."""
+    rng = np.random.default_rng(seed)
+    cols = math.ceil(math.sqrt(robots))
+    rows = math.ceil(robots / cols)
+    gx = np.linspace(-1.5, 1.5, cols) if cols > 1 else np.zeros(1)
+    gy = np.linspace(-1.1, 1.3, rows) if rows > 1 else np.zeros(1)
+    cx, cy = (a.ravel()[:robots] for a in np.meshgrid(gx, gy))
+    spacing = min(3.0 / max(cols - 1, 1), 2.4 / max(rows - 1, 1))
+    radius = min(0.2, 0.3 * spacing)
+    phase = rng.uniform(0.0, 2.0 * np.pi, robots)
+    omega = rng.choice([-1.0, 1.0], robots) * rng.uniform(0.4, 0.8, robots)  # rad/s
+    t = np.arange(frames)[:, None] / fps
+    a = phase + omega * t
+    x = cx + radius * np.cos(a)
+    y = cy + radius * np.sin(a)
+    theta = a + np.sign(omega) * np.pi / 2.0
+    return t[:, 0], x, y, theta
+
+
+def _ms(samples: list[float]) -> float:
+    return round(float(np.median(samples)) * 1e3, 3)
+
+
+def bench_vision(
+    robots: int = 16,
+    width: int = 1280,
+    height: int = 720,
+    *,
+    frames: int = 120,
+    fps: float = 30.0,
+    seed: int = 1,
+    warmup: int = 5,
+) -> dict[str, object]:
+    """The bench dict; see the module docstring for the keys."""
+    if robots < 1 or width < 64 or height < 64 or frames <= warmup:
+        raise ValueError("robots >= 1, width/height >= 64, frames > warmup")
+    # Keep the field of view of the default 1280 px camera at any resolution.
+    geometry = CameraGeometry(width=width, height=height, focal_px=900.0 * width / 1280.0)
+    truth_cam = PinholeCamera(geometry, plane_z=0.05)
+    t, x, y, theta = _scene(robots, frames, fps, seed)
+    ids = np.arange(robots) % 50  # DICT_4X4_50
+    out: dict[str, object] = {"robots": robots, "width": width, "height": height}
+
+    aruco_renderer = FrameRenderer(geometry, "aruco", seed=seed)
+    render_s: list[float] = []
+    clip = []
+    for k in range(frames):
+        t0 = time.perf_counter()
+        clip.append(aruco_renderer.render(x[k], y[k], theta[k], ids, [(80.0, 80.0, 20.0)], t[k]))
+        render_s.append(time.perf_counter() - t0)
+    u, v, phi, _, _ = truth_cam.project_pose(x, y, theta)
+
+    tracker = Tracker(make_detector("aruco"), ids.tolist())
+    full_detector = make_detector("aruco")
+    baseline = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+    )
+    track_s, full_s, base_s = [], [], []
+    seen = full_seen = base_seen = 0
+    pos_err: list[float] = []
+    head_err: list[float] = []
+    for k, img in enumerate(clip):
+        first = (
+            {int(i): (float(u[k, j]), float(v[k, j])) for j, i in enumerate(ids)}
+            if k == 0
+            else None
+        )
+        t0 = time.perf_counter()
+        found = tracker.update(img, float(t[k]), first)
+        t1 = time.perf_counter()
+        full = full_detector.detect(img)
+        t2 = time.perf_counter()
+        _, base_ids, _ = baseline.detectMarkers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+        t3 = time.perf_counter()
+        if k < warmup:
+            continue
+        track_s.append(t1 - t0)
+        full_s.append(t2 - t1)
+        base_s.append(t3 - t2)
+        seen += len(found)
+        full_seen += len({d.marker_id for d in full})
+        base_seen += 0 if base_ids is None else len(set(base_ids.ravel().tolist()))
+        for j, i in enumerate(ids):
+            d = found.get(int(i))
+            if d is not None:
+                pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+                head_err.append(math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau))))
+    n = (frames - warmup) * robots
+    track = _ms(track_s)
+    base = _ms(base_s)
+    out.update(
+        track_ms_median=track,
+        full_ms_median=_ms(full_s),
+        baseline_aruco_ms_median=base,
+        speedup=round(base / track, 2) if track > 0 else None,
+        frames=frames - warmup,
+        track_ms_p90=round(float(np.percentile(track_s, 90)) * 1e3, 3),
+        detection_rate=round(seen / n, 4),
+        full_detection_rate=round(full_seen / n, 4),
+        baseline_detection_rate=round(base_seen / n, 4),
+        pos_rms_px=round(math.sqrt(float(np.mean(np.square(pos_err)))), 4) if pos_err else None,
+        heading_rms_deg=round(math.sqrt(float(np.mean(np.square(head_err)))), 4)
+        if head_err
+        else None,
+        full_scans=tracker.stats.full_scans,
+        render_ms_median=_ms(render_s),
+        render_fps=round(1.0 / float(np.median(render_s)), 1),
+    )
+
+    # The paper's colour bars, same scene.
+    bars_renderer = FrameRenderer(geometry, "colorbars", seed=seed)
+    bars = Tracker(make_detector("colorbars"), ids.tolist())
+    bars_full = make_detector("colorbars")
+    bt, bf = [], []
+    bseen = 0
+    bpos: list[float] = []
+    for k in range(frames):
+        img = bars_renderer.render(x[k], y[k], theta[k], ids, [(80.0, 80.0, 20.0)], t[k])
+        first = (
+            {int(i): (float(u[k, j]), float(v[k, j])) for j, i in enumerate(ids)}
+            if k == 0
+            else None
+        )
+        t0 = time.perf_counter()
+        found = bars.update(img, float(t[k]), first)
+        t1 = time.perf_counter()
+        bars_full.detect(img)
+        t2 = time.perf_counter()
+        if k < warmup:
+            continue
+        bt.append(t1 - t0)
+        bf.append(t2 - t1)
+        bseen += len(found)
+        for j, i in enumerate(ids):
+            d = found.get(int(i))
+            if d is not None:
+                bpos.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+    out.update(
+        colorbars_track_ms_median=_ms(bt),
+        colorbars_full_ms_median=_ms(bf),
+        colorbars_detection_rate=round(bseen / n, 4),
+        colorbars_pos_rms_px=round(math.sqrt(float(np.mean(np.square(bpos)))), 4) if bpos else None,
+        colorbars_identity_swaps=sum(
+            1 for rid, tr in bars.tracks.items() if tr.last is not None and _far(tr, u, v, ids, rid)
+        ),
+    )
+    return out
+
+
+def _far(tr: object, u: np.ndarray, v: np.ndarray, ids: np.ndarray, rid: int) -> bool:
+    """A colour-bar track that ended away from its robot's true position (identity swap)."""
+    j = int(np.flatnonzero(ids == rid)[0])
+    return math.hypot(tr.x - u[-1, j], tr.y - v[-1, j]) > 10.0  # type: ignore[attr-defined]
