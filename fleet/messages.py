@@ -225,7 +225,7 @@ class BadMessage:
 _decoders: dict[Any, msgspec.json.Decoder] = {}
 # "<word> must ..." in a __post_init__ message names the field below the error's path.
 _LEADING_FIELD = re.compile(r"^([a-z_][a-z0-9_.]*) (must|needs|and)\b")
-_UNKNOWN_FIELD = re.compile(r"unknown field `([^`]+)`")
+_UNKNOWN_FIELD = re.compile(r"(?:unknown|missing required) field `([^`]+)`")
 
 
 def _refine(path: str, message: str) -> str:

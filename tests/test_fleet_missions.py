@@ -85,6 +85,8 @@ def test_rejections_name_the_field():
         raw(colour="red"): "colour",
         raw(trajectory=None): "trajectory",
         raw(robots=[1, 1]): "robots",
+        raw(robots=None): "robots",
+        raw(trajectory={"kind": "circle", "center": [640, 360], "omega": 1}): "trajectory.radius",
         raw(goto={"goals": [[1, 1], [2, 2]]}, trajectory=None): "goto.goals",
         raw(
             formation={"leader": CIRCLE, "offsets": [[900, 0]]}, trajectory=None
