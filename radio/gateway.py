@@ -150,9 +150,11 @@ class RadioGateway:
         for chunk in dropped:  # frames the stop-all overtook never reach the air: count them
             self._bytes_queued -= len(chunk)
             for frame in FrameDecoder().feed(chunk):
-                self._frames_sent -= 1
                 self._frames_superseded += 1
-                if not isinstance(frame, StopAll):
+                if isinstance(frame, StopAll):  # an earlier stop-all still queued
+                    self._stop_all_frames -= 1
+                else:
+                    self._frames_sent -= 1
                     self._superseded[frame.addr] = self._superseded.get(frame.addr, 0) + 1
         return True
 
@@ -172,6 +174,8 @@ class RadioGateway:
                     self._publish_stats()
                 wake = min(self.scheduler.next_due(), next_stats if self._on_stats else math.inf)
                 delay = max(self._tick_s, wake - self._clock())
+                if not self.link.connected:  # nothing to schedule: look again in 20 ms
+                    delay = max(delay, 0.02)
                 await asyncio.wait({stop_wait}, timeout=delay)
         finally:
             stop_wait.cancel()
@@ -288,6 +292,7 @@ class RadioGateway:
                 "shutdown_stop_all_written": self._shutdown_written,
                 "uptime_s": now - self._started,
                 "stats_errors": self._stats_errors,
+                "last_stats_error": self._last_stats_error,
                 "commands": counters,
                 "link": link,
             }
