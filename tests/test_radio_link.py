@@ -15,6 +15,7 @@ import socket
 import threading
 import time
 import tty
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -415,3 +416,62 @@ def test_capacity_refused_at_start(tmp_path):
         RadioGateway("radio0", port, {1: 0, 2: 0})
     assert info.value.field == "addresses.2"
     assert not os.path.exists(port)
+
+
+GATEWAY_PROCESS = """
+import asyncio, signal, sys, time
+from radio.gateway import RadioGateway
+
+async def main():
+    gw = RadioGateway("radio0", sys.argv[1], {1: 0, 2: 1}, rate_hz=50.0)
+    stop = asyncio.Event()
+    asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+    task = asyncio.create_task(gw.run(stop))
+    await gw.wait_connected(3.0)
+    now = time.time()
+    for rid in (1, 2):
+        gw.submit({"rid": rid, "seq": 1, "t": now, "t_frame": now, "u_left": 0.7,
+                   "u_right": 0.7, "ttl_ms": 60000.0})
+    print("ready", flush=True)
+    await task
+
+asyncio.run(main())
+"""
+
+
+async def test_process_exit_on_sigterm_leaves_stop_all_on_the_wire(raw_pty):
+    """The whole process: SIGTERM -> stop event -> stop-all written -> exit 0."""
+    import signal
+    import sys
+
+    master, path = raw_pty
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-c",
+        GATEWAY_PROCESS,
+        path,
+        stdout=asyncio.subprocess.PIPE,
+        cwd=Path(__file__).resolve().parents[1],  # the repository root: radio is importable
+    )
+    try:
+        line = await asyncio.wait_for(proc.stdout.readline(), 10.0)
+        assert line.strip() == b"ready"
+        decoder, frames = FrameDecoder(), []
+        while sum(isinstance(f, Wheels) for f in frames) < 4:  # the robots are driven
+            assert await eventually(lambda: bool(select_readable(master)), 2.0)
+            frames += decoder.feed(read_all(master))
+        proc.send_signal(signal.SIGTERM)
+        assert await asyncio.wait_for(proc.wait(), 5.0) == 0
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    frames += decoder.feed(read_all(master))  # what the process left in the pty
+    assert frames[-3:] == [StopAll(0), StopAll(1), StopAll(2)]
+    assert {f.addr for f in frames if isinstance(f, Wheels) and f.left == pwm_from_u(0.7)} == {0, 1}
+
+
+def select_readable(fd: int) -> bool:
+    import select
+
+    return bool(select.select([fd], [], [], 0)[0])
