@@ -193,8 +193,8 @@ class Service:
                     self.exit_code = 1
                     break
                 waiting -= done
-                if not any(t in waiting for t in tasks):
-                    break  # every component finished its work
+                if tasks and not any(t in waiting for t in tasks):
+                    break  # every component finished its work (none: wait for a stop)
         finally:
             stop.cancel()
             if timer is not None:

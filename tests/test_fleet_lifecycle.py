@@ -107,6 +107,12 @@ async def test_components_that_finish_end_the_service_and_duration_bounds_it():
     assert 0.15 < time.monotonic() - t0 < 1.5
 
 
+async def test_no_components_waits_for_a_stop_like_a_router():
+    t0 = time.monotonic()
+    assert await asyncio.wait_for(Service([], duration=0.2).serve(), 2.0) == 0
+    assert time.monotonic() - t0 >= 0.15
+
+
 async def test_a_hanging_shutdown_is_cut_at_the_grace_period():
     log: list[str] = []
     service = Service([Recorder("a", log), Recorder("b", log, hang_shutdown=True)], grace_s=0.3)
