@@ -22,7 +22,6 @@ import numpy as np
 from sim.camera import CameraGeometry, PinholeCamera
 
 STYLES = ("aruco", "colorbars")
-ARUCO_DICTIONARY = cv2.aruco.DICT_4X4_50
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,6 +29,7 @@ class RenderStyle:
     """Looks of the scene; every length in metres, colours BGR."""
 
     style: str = "aruco"  # "aruco" | "colorbars"
+    dictionary: str = "DICT_4X4_50"  # ArUco dictionary of the markers
     marker_side_m: float = 0.08  # ArUco side incl. its black border; colour-bar square side
     marker_height_m: float = 0.05  # top face of the body, where the marker lies
     body_size_m: float = 0.10  # side of a square body, diameter of a disc body
@@ -47,10 +47,15 @@ class RenderStyle:
     def __post_init__(self) -> None:
         if self.style not in STYLES:
             raise ValueError(f"style: expected one of {STYLES}, got {self.style!r}")
+        if not self.dictionary.startswith("DICT_4X4_") or not hasattr(cv2.aruco, self.dictionary):
+            raise ValueError(
+                f"dictionary: expected a DICT_4X4_* ArUco dictionary, got {self.dictionary!r}"
+            )
         if self.body_shape not in ("square", "disc"):
             raise ValueError(f"body_shape: expected 'square' or 'disc', got {self.body_shape!r}")
-        if not 0.0 < self.marker_side_m <= self.body_size_m:
-            raise ValueError("marker_side_m: must be positive and fit on the body")
+        room = self.body_size_m / (np.sqrt(2.0) if self.body_shape == "disc" else 1.0)
+        if not 0.0 < self.marker_side_m <= room:
+            raise ValueError("marker_side_m: must be positive and fit on the body's top")
         if self.marker_height_m < 0.0:
             raise ValueError("marker_height_m: must be >= 0")
         if self.noise_std < 0.0 or self.exposure_s < 0.0:
@@ -78,7 +83,7 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     m = cells * _PATCH_CELL_PX
     o = (side - m) // 2
     if style.style == "aruco":
-        d = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARY)
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, style.dictionary))
         img = cv2.aruco.generateImageMarker(d, int(marker_id), m, borderBits=1)
         dark = img < 128
         paper = np.array(style.top_bgr, np.uint8)

@@ -69,10 +69,11 @@ def bench_vision(
     geometry = CameraGeometry(width=width, height=height, focal_px=900.0 * width / 1280.0)
     truth_cam = PinholeCamera(geometry, plane_z=0.05)
     t, x, y, theta = _scene(robots, frames, fps, seed)
-    ids = np.arange(robots) % 50  # DICT_4X4_50
+    dictionary = next(f"DICT_4X4_{n}" for n in (50, 100, 250, 1000) if robots <= n)
+    ids = np.arange(robots)
     out: dict[str, object] = {"robots": robots, "width": width, "height": height}
 
-    aruco_renderer = FrameRenderer(geometry, "aruco", seed=seed)
+    aruco_renderer = FrameRenderer(geometry, "aruco", seed=seed, dictionary=dictionary)
     render_s: list[float] = []
     clip = []
     for k in range(frames):
@@ -81,10 +82,11 @@ def bench_vision(
         render_s.append(time.perf_counter() - t0)
     u, v, phi, _, _ = truth_cam.project_pose(x, y, theta)
 
-    tracker = Tracker(make_detector("aruco"), ids.tolist())
-    full_detector = make_detector("aruco")
+    tracker = Tracker(make_detector("aruco", dictionary=dictionary), ids.tolist())
+    full_detector = make_detector("aruco", dictionary=dictionary)
     baseline = cv2.aruco.ArucoDetector(
-        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), cv2.aruco.DetectorParameters()
+        cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
+        cv2.aruco.DetectorParameters(),
     )
     track_s, full_s, base_s = [], [], []
     seen = full_seen = base_seen = 0

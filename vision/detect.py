@@ -318,7 +318,7 @@ def refine_corners(
 
 _DICTS = {
     name: getattr(cv2.aruco, name)
-    for name in ("DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_5X5_50", "DICT_6X6_50")
+    for name in ("DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000")
 }
 
 
@@ -373,6 +373,7 @@ class ArucoMarkerDetector:
         self.marker_ids = None if marker_ids is None else frozenset(int(i) for i in marker_ids)
         self.recheck_every = int(recheck_every)
         self.mosaic_thresholds = (7, 7, 10)
+        self.follow_widths: tuple[float, ...] = (1.0, 0.55)
         self.flipped = mirror == "always"  # current belief about the view
         self.settled = mirror != "auto"
         self._votes = [0, 0]  # full scans won by the unflipped / flipped reading
@@ -507,7 +508,7 @@ class ArucoMarkerDetector:
         contrast = np.full(len(ids), 100.0)
         if self.refine:
             corners, contrast = refine_corners(image, corners)
-        return _dedupe(self._detections(corners, ids, contrast))
+        return dedupe(self._detections(corners, ids, contrast))
 
     def _detections(
         self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
@@ -539,7 +540,7 @@ class ArucoMarkerDetector:
         c0 = np.stack([np.asarray(c, np.float64).reshape(4, 2) for _, c in priors])
         if not np.all(np.isfinite(c0)):
             raise ValueError("priors: corners must be finite")
-        corners, contrast = refine_corners(image, c0, widths_cells=(1.2, 0.8, 0.55), max_move=4.0)
+        corners, contrast = refine_corners(image, c0, widths_cells=self.follow_widths, max_move=4.0)
         area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
         ok &= self.verify(image, corners, ids)
@@ -603,28 +604,36 @@ def _mosaic_to_frame(
     return np.stack(out), ids[keep]
 
 
-def _dedupe(dets: list[Detection]) -> list[Detection]:
-    """One detection per robot: overlapping windows see the same marker more than once (two
-    robots' markers are never closer than a marker side, so that is the merge radius)."""
-    out: list[Detection] = []
-    for d in sorted(dets, key=lambda d: -d.quality):
-        if not any(
-            o.marker_id == d.marker_id and math.hypot(o.x - d.x, o.y - d.y) < max(o.size, 4.0)
-            for o in out
-        ):
-            out.append(d)
-    return out
+def dedupe(dets: list[Detection]) -> list[Detection]:
+    """One detection per robot: overlapping windows see the same marker more than once, at
+    the same place to a fraction of a pixel. (Two robots side by side can be closer than a
+    marker side on a tilted picture, so the merge radius is well below that.)"""
+    if len(dets) < 2:
+        return dets
+    dets = sorted(dets, key=lambda d: -d.quality)
+    xy = np.array([(d.x, d.y) for d in dets])
+    mid = np.array([d.marker_id for d in dets])
+    radius = 0.25 * np.maximum([d.size for d in dets], 8.0)
+    near = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) < radius[:, None]
+    near &= mid[:, None] == mid[None, :]
+    keep = np.ones(len(dets), bool)
+    for i in range(len(dets)):
+        if keep[i]:
+            later = near[i].copy()
+            later[: i + 1] = False
+            keep &= ~later
+    return [d for d, k in zip(dets, keep, strict=True) if k]
 
 
 # --- colour bars -----------------------------------------------------------------------------
 
 
 def _in_ranges(hsv: np.ndarray, ranges: Sequence[HsvRange]) -> np.ndarray:
-    mask = np.zeros(hsv.shape[:2], np.uint8)
+    mask = None
     for lo, hi in ranges:
         m = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
-        mask = cv2.bitwise_or(mask, m)
-    return mask
+        mask = m if mask is None else cv2.bitwise_or(mask, m)
+    return mask if mask is not None else np.zeros(hsv.shape[:2], np.uint8)
 
 
 def _check_ranges(name: str, ranges: Sequence[HsvRange]) -> tuple[HsvRange, ...]:
@@ -650,50 +659,52 @@ class _Blobs:
     tile: np.ndarray  # window each component lies in
 
 
-def _soft_blobs(mask: np.ndarray, chroma: np.ndarray, mosaic: Mosaic, min_area: float) -> _Blobs:
-    """Chroma-weighted centroids of the components of ``mask`` (frame pixels).
+def _soft_blobs(
+    front: np.ndarray, back: np.ndarray, chroma: np.ndarray, mosaic: Mosaic, min_area: float
+) -> tuple[_Blobs, _Blobs]:
+    """Chroma-weighted centroids (frame pixels) of the front and back bars.
 
-    The weight (chroma above the floor level) is linear in how much of a pixel the bar
-    covers, so the rim of partly covered pixels, reached by growing each component by one
-    pixel, moves the centroid by fractions of a pixel. Components touching their window's
-    edge are cut by it and dropped; so are those smaller than ``min_area``.
+    One labelling of both masks; each component is a front or a back bar by its pixels. The
+    weight (chroma above the floor level) is linear in how much of a pixel the bar covers, so
+    the rim of partly covered pixels, reached by growing each component by one pixel, moves
+    the centroid by fractions of a pixel. Components touching their window's edge are cut by
+    it and dropped; so are those smaller than ``min_area``.
     """
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     empty = _Blobs(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, int))
+    both = cv2.bitwise_or(front, back)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(both, connectivity=8)
     if n <= 1:
-        return empty
+        return empty, empty
     x, y, w, h, area = (stats[1:, k] for k in range(5))
     tiles = mosaic.tile_of(np.stack([x + 0.5 * (w - 1), y + 0.5 * (h - 1)], axis=-1))
     r = mosaic.rects[np.maximum(tiles, 0)]
-    ok = (
-        (area >= min_area)
-        & (tiles >= 0)
-        & (x > r[:, 0])
-        & (y > r[:, 1])
-        & (x + w < r[:, 2])
-        & (y + h < r[:, 3])
-    )
+    ok = (area >= min_area) & (tiles >= 0)
+    ok &= (x > r[:, 0]) & (y > r[:, 1]) & (x + w < r[:, 2]) & (y + h < r[:, 3])
     if not np.any(ok):
-        return empty
+        return empty, empty
+    is_front = np.bincount(labels[front > 0], minlength=n)[1:] * 2 > area
     grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
-    sel = grown > 0
-    lab = grown[sel]
-    wgt = chroma[sel].astype(np.float64)
-    ys, xs = np.nonzero(sel)
+    ys, xs = np.nonzero(grown)
+    lab = grown[ys, xs]
+    wgt = chroma[ys, xs].astype(np.float64)
     m00 = np.bincount(lab, wgt, minlength=n)[1:]
     m10 = np.bincount(lab, wgt * xs, minlength=n)[1:]
     m01 = np.bincount(lab, wgt * ys, minlength=n)[1:]
     core = labels > 0
     peak = np.bincount(labels[core], chroma[core].astype(np.float64), minlength=n)[1:]
-    peak = peak / np.maximum(area, 1)
+    peak /= np.maximum(area, 1)
     ok &= m00 > 0
-    idx = np.flatnonzero(ok)
-    fx = np.empty(len(idx))
-    fy = np.empty(len(idx))
-    for j, k in enumerate(idx):
-        fx[j], fy[j] = mosaic.to_frame(int(tiles[k]), np.array([m10[k], m01[k]]) / m00[k])
-    soft_area = m00[idx] / np.maximum(peak[idx], 1.0) / float(mosaic.scale) ** 2
-    return _Blobs(fx, fy, soft_area, tiles[idx])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = np.stack([m10 / m00, m01 / m00], axis=-1)
+    # Mosaic -> frame, vectorised over components (see Mosaic.to_frame).
+    t = np.maximum(tiles, 0)
+    roi0 = np.array([r_[:2] for r_ in mosaic.rois], float)[t]
+    fr = (pts + 0.5) / mosaic.scale - 0.5 - mosaic.origin[t] + roi0
+    soft_area = m00 / np.maximum(peak, 1.0) / float(mosaic.scale) ** 2
+    out = []
+    for sel in (ok & is_front, ok & ~is_front):
+        out.append(_Blobs(fr[sel, 0], fr[sel, 1], soft_area[sel], tiles[sel]))
+    return out[0], out[1]
 
 
 class ColorBarDetector:
@@ -748,9 +759,8 @@ class ColorBarDetector:
         chroma = cv2.subtract(
             cv2.subtract(cv2.max(cv2.max(b, g), r), cv2.min(cv2.min(b, g), r)), self.chroma_floor
         )
-        fb = _soft_blobs(front, chroma, mosaic, self.min_area_px)
-        bb = _soft_blobs(back, chroma, mosaic, self.min_area_px)
-        return _dedupe(self._pair(fb, bb))
+        fb, bb = _soft_blobs(front, back, chroma, mosaic, self.min_area_px)
+        return dedupe(self._pair(fb, bb))
 
     def _candidate_windows(self, image: np.ndarray) -> list[Roi]:
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)

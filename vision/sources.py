@@ -309,6 +309,12 @@ def decode_jpeg(
 
 
 def _decode(data: object, expected_shape: tuple[int, int] | None) -> np.ndarray | None:
+    to_bytes = getattr(data, "to_bytes", None)  # zenoh.ZBytes
+    if not isinstance(data, bytes | bytearray | memoryview) and callable(to_bytes):
+        try:
+            data = to_bytes()
+        except Exception:  # a payload that cannot even be read is just a corrupt frame
+            return None
     if not isinstance(data, bytes | bytearray | memoryview):
         return None
     buf = np.frombuffer(data, np.uint8)

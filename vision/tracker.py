@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from vision.detect import Detection, Detector, Roi, check_image
+from vision.detect import Detection, Detector, Roi, check_image, dedupe
 
 STATES = ("unseen", "tracking", "lost")
 
@@ -131,7 +131,7 @@ class Tracker:
         dets = self._follow(image, t, preds)
         done = {d.marker_id for d in dets}
         # 2. The whole frame, when due.
-        lost_any = self.open_set or any(tr.state != "tracking" for tr in self.tracks.values())
+        lost_any = any(tr.state != "tracking" for tr in self.tracks.values())
         self._since_full += 1
         full = self._since_full >= self.full_scan_every or (
             lost_any and self._since_full >= self.lost_scan_every
@@ -251,29 +251,35 @@ class Tracker:
     def _match_anonymous(
         self, dets: list[Detection], preds: dict[int, _Pred]
     ) -> dict[int, Detection]:
-        dets = _unique(dets)
+        dets = dedupe(dets)
         out: dict[int, Detection] = {}
         free = list(range(len(dets)))
         active = list(preds)  # tracking robots, and others the caller predicted
         if active and free:
-            cost = np.full((len(active), len(dets)), 1e6)
-            for a, rid in enumerate(active):
-                p, tr = preds[rid], self.tracks[rid]
-                gate = self.gate_sizes * (tr.size if math.isfinite(tr.size) else 16.0)
-                if tr.state != "tracking":  # the prediction is older: the whole window
-                    gate = max(gate, p.half)
-                for k, d in enumerate(dets):
-                    dist = math.hypot(d.x - p.x, d.y - p.y)
-                    if dist <= gate:
-                        cost[a, k] = (dist / gate) ** 2
-                        if tr.state == "tracking":
-                            dphi = abs(math.remainder(d.phi - tr.phi, math.tau))
-                            cost[a, k] += self.heading_weight * dphi**2
+            dxy = np.array([(d.x, d.y) for d in dets])
+            dphi = np.array([d.phi for d in dets])
+            trs = [self.tracks[r] for r in active]
+            pxy = np.array([(preds[r].x, preds[r].y) for r in active])
+            tracking = np.array([tr.state == "tracking" for tr in trs])
+            size = np.array([tr.size if math.isfinite(tr.size) else 16.0 for tr in trs])
+            gate = self.gate_sizes * size
+            # An older prediction (not tracking last frame): the whole window is the gate.
+            gate = np.where(tracking, gate, np.maximum(gate, [preds[r].half for r in active]))
+            dist = np.hypot(*(dxy[None, :, :] - pxy[:, None, :]).transpose(2, 0, 1))
+            turn = np.angle(
+                np.exp(1j * (dphi[None, :] - np.array([tr.phi for tr in trs])[:, None]))
+            )
+            cost = (dist / gate[:, None]) ** 2 + np.where(
+                tracking[:, None], self.heading_weight * turn**2, 0.0
+            )
+            cost = np.where(dist <= gate[:, None], cost, 1e6)
             rows, cols = linear_sum_assignment(cost)
+            taken = set()
             for a, k in zip(rows, cols, strict=True):
                 if cost[a, k] < 1e6:
                     out[active[a]] = dets[k]
-            free = [k for k in free if not any(dets[k] is d for d in out.values())]
+                    taken.add(int(k))
+            free = [k for k in free if k not in taken]
         # Lost robots: the nearest unclaimed sighting to where they were last seen.
         lost = [
             rid
@@ -333,12 +339,3 @@ class Tracker:
 def _window(p: _Pred) -> Roi:
     h = p.half
     return (int(p.x - h), int(p.y - h), math.ceil(p.x + h) + 1, math.ceil(p.y + h) + 1)
-
-
-def _unique(dets: list[Detection]) -> list[Detection]:
-    """Anonymous sightings seen twice (full scan and a window) collapse to one."""
-    out: list[Detection] = []
-    for d in dets:
-        if not any(math.hypot(o.x - d.x, o.y - d.y) < 0.5 * max(o.size, 4.0) for o in out):
-            out.append(d)
-    return out
