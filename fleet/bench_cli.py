@@ -11,6 +11,9 @@ import sys
 BENCHES = {
     "sim": "sim.bench",
     "control": "control.bench",
+    "radio": "fleet.bench_radio",
+    "vision": "fleet.bench_vision",
+    "latency": "fleet.bench_latency",
 }
 
 
@@ -27,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     bench.add_argument("--fps", type=float, default=30.0, help="camera rate (latency)")
     bench.add_argument("--duration", type=float, default=None, help="seconds to run / simulate")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
+    for module in BENCHES.values():  # bench-specific flags; these modules import lightly
+        add_args = getattr(importlib.import_module(module), "add_args", None)
+        if add_args is not None:
+            add_args(bench)
     bench.set_defaults(func=_run)
 
 

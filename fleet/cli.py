@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "sim.cli",  # sim run
     "fleet.bench_cli",  # bench NAME
     "fleet.demo_cli",  # demo
+    "fleet.ops_cli",  # router, mission, status
 ]
 
 

@@ -34,7 +34,7 @@ class CameraConfig(_Cfg):
 
     name: Name = "cam0"
     source: str = "0"  # cv2.VideoCapture index or URL, or "sim" (frames from the sim camera)
-    detector: Literal["aruco", "tracker"] = "tracker"  # full ArUco each frame, or ROI tracker
+    detector: Literal["aruco", "colorbars"] = "aruco"  # marker kind; the ROI tracker always runs
     width: Annotated[int, msgspec.Meta(gt=0, le=16384)] = 1280  # px
     height: Annotated[int, msgspec.Meta(gt=0, le=16384)] = 720  # px
     fps: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0
@@ -98,6 +98,16 @@ class MissionsConfig(_Cfg):
     keep_finished: Annotated[int, msgspec.Meta(ge=0, le=100_000)] = 256
 
 
+class SimConfig(_Cfg):
+    """The simulated world (``cellfleet run --only world``): camera pose, robots' start poses
+    and obstacles come from a scenario file (or a shipped scenario's name); its missions are
+    not used — missions come from operators."""
+
+    scenario: str | None = None
+    fps: Annotated[float, msgspec.Meta(gt=0.0, le=120.0)] = 20.0
+    radio: bool = False  # drive the simulated robots through the radio bytes (sim firmware)
+
+
 class FleetConfig(_Cfg):
     site: Name = DEFAULT_SITE
     camera: CameraConfig = CameraConfig()
@@ -108,6 +118,7 @@ class FleetConfig(_Cfg):
     radios: list[RadioConfig] = []
     zenoh: ZenohConfig = ZenohConfig()
     missions: MissionsConfig = MissionsConfig()
+    sim: SimConfig = SimConfig()
 
     def zenoh_settings(self) -> ZenohSettings:
         return self.zenoh.settings(self.site)

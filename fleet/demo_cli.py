@@ -33,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument(
         "--fps", type=float, default=20.0, help="camera rate (default 20, as the paper)"
     )
+    demo.add_argument(
+        "--no-radio", action="store_true",
+        help="commands straight to the simulated robots (default: through the radio bytes)",
+    )  # fmt: skip
     demo.add_argument("--out", type=Path, default=Path("demo-report"), help="report folder")
     demo.add_argument("--dashboard-port", type=int, default=None, help=argparse.SUPPRESS)
     demo.add_argument("--no-dashboard", action="store_true", help="(there is no dashboard yet)")
@@ -66,7 +70,7 @@ async def _demo(args, settings) -> int:
     wall0 = time.perf_counter()
     with session(settings) as s:
         bus = Bus(s, settings.site)
-        fleet = build_fleet(bus, scn, fps=args.fps)
+        fleet = build_fleet(bus, scn, fps=args.fps, radio=not args.no_radio)
         submitter = MissionSubmitter(bus, fleet, scn)
         view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless,
                           title=f"cellfleet demo — listening on {', '.join(settings.listen)}")  # fmt: skip
@@ -79,6 +83,7 @@ async def _demo(args, settings) -> int:
             code = await service.serve()
         finally:
             service.remove_signal_handlers()
+            fleet.close()
     if not submitter.started.is_set():
         print("cellfleet: error: the fleet never started its missions", file=sys.stderr)
         return 1

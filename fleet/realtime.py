@@ -86,10 +86,22 @@ class Fleet:
     controller: ControllerService
     missions: MissionService
     recorder: Recorder
+    radio: object | None = None  # RadioService when commands go through the radio bytes
+    closers: list = field(default_factory=list)  # things to close after the run (ptys)
+
+    def close(self) -> None:
+        for close in self.closers:
+            close()
 
 
-def build_fleet(bus: Bus, scn: Scenario, *, fps: float = 20.0, cam: str = "cam0") -> Fleet:
-    """Components for ``scn`` on ``bus`` (world -> missions -> controller -> vision)."""
+def build_fleet(
+    bus: Bus, scn: Scenario, *, fps: float = 20.0, cam: str = "cam0", radio: bool = False
+) -> Fleet:
+    """Components for ``scn`` on ``bus`` (world -> missions -> controller -> vision).
+
+    ``radio``: commands go controller -> radio gateway -> bytes on a pty pair -> simulated
+    robot firmware -> world, as with real robots; otherwise the world takes the commands
+    from zenoh directly."""
     geom = camera_geometry(scn)
     ids = [r.id for r in scn.robots]
     markers = {r.id: (r.marker_id if r.marker_id is not None else r.id) for r in scn.robots}
@@ -100,7 +112,23 @@ def build_fleet(bus: Bus, scn: Scenario, *, fps: float = 20.0, cam: str = "cam0"
         marker_height_m=scn.camera.marker_height_m, seed=scn.seed,
     )  # fmt: skip
     recorder = Recorder(ids)
-    world_svc = WorldService(bus, world, cam=cam, fps=fps, on_truth=recorder.on_truth)
+    closers = []
+    radio_svc = None
+    radio_kw = {}
+    if radio:
+        from fleet.radio_service import RadioService
+        from radio.scheduler import assign_addresses
+        from sim.firmware import PtyRadio
+
+        if len(ids) > 16:
+            raise ValueError("robots: one simulated radio carries at most 16 robots")
+        addresses = assign_addresses(ids)[0]  # rid -> 4-bit address
+        pty = PtyRadio()
+        closers.append(pty.close)
+        radio_svc = RadioService(bus, "radio0", pty.host_port, addresses, rate_hz=fps * 1.5)
+        radio_kw = {"radio_url": pty.robot_port,
+                    "radio_addresses": {a: r for r, a in addresses.items()}}  # fmt: skip
+    world_svc = WorldService(bus, world, cam=cam, fps=fps, on_truth=recorder.on_truth, **radio_kw)
     est_cfg = EstimatorConfig(
         dt=1.0 / fps, pos_noise_px=0.3, pos_accel_px_s2=scn.tracking.pos_accel_px_s2,
         heading_noise_rad=np.radians(1.0), heading_accel_rad_s2=scn.tracking.heading_accel_rad_s2,
@@ -118,7 +146,9 @@ def build_fleet(bus: Bus, scn: Scenario, *, fps: float = 20.0, cam: str = "cam0"
     manager = MissionManager(ids, {cam: (geom.width, geom.height)})
     missions = MissionService(bus, manager)
     comps = [world_svc, missions, controller, vision]
-    return Fleet(comps, world_svc, vision, controller, missions, recorder)
+    if radio_svc is not None:
+        comps.insert(1, radio_svc)
+    return Fleet(comps, world_svc, vision, controller, missions, recorder, radio_svc, closers)
 
 
 async def submit_missions(bus: Bus, scn: Scenario, timeout: float = 5.0) -> list[MissionState]:

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from fleet.bus import RAW, Bus
+from fleet.errors import BadInput
 from fleet.messages import CameraInfo, Pose
 from vision.estimation import EstimatorConfig, PoseEstimator
 
@@ -40,7 +41,7 @@ class VisionService:
         fps: float = 20.0,
         width: int = 1280,
         height: int = 720,
-        source: str = "zenoh",
+        source: object = "zenoh",
         estimator: EstimatorConfig | None = None,
         clock: Callable[[], float] = time.time,
     ) -> None:
@@ -63,9 +64,8 @@ class VisionService:
         return (self.est.a_p, self.est.b_p), (self.est.a_h, self.est.b_h)
 
     async def startup(self) -> None:
-        from vision.tracker import Tracker
-
         from vision.detect import make_detector
+        from vision.tracker import Tracker
 
         self.tracker = Tracker(make_detector(self.detector_kind), self.markers)
         k = self.bus.keys
@@ -74,10 +74,15 @@ class VisionService:
         self._publish_info()
         if self.source_spec == "zenoh":
             self.frames_in = self.bus.latest(k.camera_frame(self.cam), RAW)
-        else:
-            from vision.sources import open_source
+        elif isinstance(self.source_spec, str | int):
+            from vision.sources import SourceError, open_source
 
-            self.capture = open_source(self.source_spec)
+            try:
+                self.capture = open_source(self.source_spec)
+            except SourceError as exc:
+                raise BadInput(f"camera.source: {exc}") from exc
+        else:  # an opened FrameSource (e.g. the simulated camera attached to this host)
+            self.capture = self.source_spec
         self.bus.token("vision", self.cam)
 
     async def run(self) -> None:
@@ -109,7 +114,16 @@ class VisionService:
             await self._process(item.value, t, seq, encoded=True)
 
     async def _run_capture(self) -> None:
+        """Reads the local source; a simulated camera does not pace itself, so pace it."""
+        paced = getattr(getattr(self.capture, "info", None), "kind", "") == "sim"
+        period = 1.0 / self.fps
+        next_t = time.monotonic()
         while True:
+            if paced:
+                next_t += period
+                await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+                if time.monotonic() - next_t > period:
+                    next_t = time.monotonic()
             frame = await asyncio.to_thread(self.capture.read)
             if frame is None:
                 self.corrupt += 1

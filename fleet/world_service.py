@@ -44,20 +44,34 @@ class WorldService:
         jpeg_quality: int = 90,
         clock: Callable[[], float] = time.time,
         on_truth: Callable | None = None,
-        command_source: str = "zenoh",
+        radio_url: str | None = None,
+        radio_addresses: dict[int, int] | None = None,
+        publish_frames: bool = True,
     ) -> None:
         self.bus, self.world, self.cam, self.fps = bus, world, cam, fps
         self.jpeg_quality = jpeg_quality
         self.clock = clock
         self.on_truth = on_truth  # called with each frame's ground truth (reports)
-        self.command_source = command_source  # "zenoh" | "external" (radio firmware)
+        # Commands over zenoh, or the radio's bytes through simulated firmware on a serial URL.
+        self.radio_url = radio_url
+        self.radio_addresses = radio_addresses or {}  # radio address -> rid
+        self.firmware = None
         self.seq = 0
         self.stale_commands = 0
+        # False: the camera is attached to the vision host instead (``vision.sources.SimSource``
+        # reading this world), and this service only runs the robots.
+        self.publish_frames = publish_frames
 
     async def startup(self) -> None:
         k = self.bus.keys
-        if self.command_source == "zenoh":
+        if self.radio_url is None:
             self.cmds = self.bus.latest(k.robot_cmd("*"), WheelCommand)
+        else:
+            from sim.firmware import SimFirmware
+
+            self.firmware = SimFirmware(
+                self.radio_url, addresses=list(self.radio_addresses), on_wheels=self._on_wheels
+            ).start()
         self._pub = self.bus._track(
             self.bus.session.declare_publisher(
                 k.camera_frame(self.cam),
@@ -77,7 +91,7 @@ class WorldService:
             now_m = time.monotonic()
             if now_m - next_t > period:  # fell behind: skip, never burst
                 next_t = now_m
-            if self.command_source == "zenoh":
+            if self.firmware is None:
                 self._apply_commands(now_m)
             self.world.advance(now_m - last)
             last = now_m
@@ -85,6 +99,14 @@ class WorldService:
 
     async def shutdown(self) -> None:
         self.world.stop()
+        if self.firmware is not None:
+            await asyncio.to_thread(self.firmware.close)
+
+    def _on_wheels(self, addr: int, left: float, right: float, now: float) -> None:
+        """Firmware thread: the wheels a robot's firmware drives (stop on its timeout)."""
+        rid = self.radio_addresses.get(addr)
+        if rid is not None:
+            self.bus.post(self.world.command, rid, left, right)
 
     def _apply_commands(self, now_m: float) -> None:
         for rid in self.world.ids:
@@ -105,6 +127,8 @@ class WorldService:
         truth = self.world.truth(t)
         if self.on_truth is not None:
             self.on_truth(truth)
+        if not self.publish_frames:
+            return
         ok, jpeg = await asyncio.to_thread(self._render_jpeg, t)
         if not ok:  # pragma: no cover - OpenCV cannot fail on a valid uint8 image
             log.error("JPEG encoding failed for frame %d", self.seq)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import math
 import threading
 import time
@@ -112,6 +113,9 @@ class RadioGateway:
         self._stats_errors = 0
         self._last_stats_error: str | None = None
         self._samples: collections.deque[tuple[float, int]] = collections.deque()
+        self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+        # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
         self._started = self._clock()
         self.link = SerialLink(
             url,
@@ -128,7 +132,12 @@ class RadioGateway:
         """Takes one WheelCommand; returns accepted | nonfinite | rejected | unknown |
         out_of_order. Never raises; thread-safe."""
         with self._lock:
-            return self.scheduler.submit(cmd, self._clock())
+            result = self.scheduler.submit(cmd, self._clock())
+        wake = self._wake
+        if wake is not None and result == "accepted":  # send it now, not at its slot
+            with contextlib.suppress(RuntimeError):  # loop closed: the gateway is stopping
+                wake[0].call_soon_threadsafe(wake[1].set)
+        return result
 
     def on_session_lost(self) -> None:
         """The zenoh session is gone, so no fresh command can arrive: stop-all now, and
@@ -165,9 +174,12 @@ class RadioGateway:
         (or the port was down, which ``stats()['shutdown_stop_all_written']`` reports)."""
         self.link.start()
         stop_wait = asyncio.ensure_future(stop_event.wait())
+        woke = asyncio.Event()
+        self._wake = (asyncio.get_running_loop(), woke)
         next_stats = self._clock()
         try:
             while not stop_event.is_set():
+                woke.clear()
                 now = self._tick()
                 if self._on_stats is not None and now >= next_stats:
                     next_stats = now + self._stats_period_s
@@ -176,8 +188,13 @@ class RadioGateway:
                 delay = max(self._tick_s, wake - self._clock())
                 if not self.link.connected:  # nothing to schedule: look again in 20 ms
                     delay = max(delay, 0.02)
-                await asyncio.wait({stop_wait}, timeout=delay)
+                woken = asyncio.ensure_future(woke.wait())
+                await asyncio.wait(
+                    {stop_wait, woken}, timeout=delay, return_when=asyncio.FIRST_COMPLETED
+                )
+                woken.cancel()
         finally:
+            self._wake = None
             stop_wait.cancel()
             self.shutdown()
 
@@ -210,8 +227,11 @@ class RadioGateway:
                 if self.link.send(data):
                     self._frames_sent += len(frames)
                     self._bytes_queued += len(data)
+                    wall = time.time()
+                    self.latency_ms.extend((wall - t) * 1e3 for t in self.scheduler.fresh_t_frames)
                 else:
                     self._frames_dropped += len(frames)
+                self.scheduler.fresh_t_frames.clear()
         self._sample(now)
         return now
 

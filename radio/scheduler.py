@@ -246,6 +246,9 @@ class _Robot:
     stop_frames: int = 0
     ttl_stops: int = 0
     last_stop_reason: str = "idle"  # why the robot is being sent stop
+    fresh: bool = False  # a command arrived that no frame has carried yet
+    last_sent: float = -math.inf
+    early_frames: int = 0  # frames sent on arrival, ahead of the robot's slot
 
 
 class Scheduler:
@@ -254,7 +257,15 @@ class Scheduler:
     ``submit(cmd, now)`` stores a robot's command; ``due(now)`` returns the frames whose slots
     have come; ``next_due()`` is when to call again. Slot k of a period goes to robot k of the
     rid-sorted list, so the order is stable and every robot waits the same time.
+
+    A fresh command does not wait for its robot's slot: it goes out at once, provided the
+    robot's previous frame is at least ``early_gap`` of a period old, and the robot's next
+    slot is then skipped if it comes within that gap. Each robot still gets about one frame
+    per period (the load the capacity check assumed), but a command that answers a camera
+    frame reaches the air with no scheduling delay.
     """
+
+    early_gap = 0.9  # fraction of a period between two frames to the same robot
 
     def __init__(
         self,
@@ -290,6 +301,9 @@ class Scheduler:
         self.ttl_clamped = 0
         self.slots_skipped = 0
         self.last_reject: str | None = None
+        # Capture times (t_frame) of the commands that went out on arrival since the caller
+        # last cleared this list: the gateway turns them into capture -> bytes latencies.
+        self.fresh_t_frames: list[float] = []
 
     # -- input --------------------------------------------------------------------------
     def submit(self, obj: Any, now: float) -> str:
@@ -323,6 +337,7 @@ class Scheduler:
             self.ttl_clamped += 1
         robot.command = command
         robot.received = now
+        robot.fresh = True
         self.accepted += 1
         return "accepted"
 
@@ -341,22 +356,39 @@ class Scheduler:
         robot.command = None
         robot.received = now
         robot.last_stop_reason = reason
+        robot.fresh = reason != "stop-all"  # a stop goes out at once; stop-all already did
 
     # -- output -------------------------------------------------------------------------
     def next_due(self) -> float:
-        """Time of the next slot (``-inf`` before the first ``due``: call it at once)."""
-        return -math.inf if self._next is None else self._next
+        """Time of the next slot or early frame (``-inf`` before the first ``due``)."""
+        if self._next is None:
+            return -math.inf
+        gap = self.early_gap * self.period
+        early = [r.last_sent + gap for r in self._order if r.fresh]
+        return min(self._next, *early) if early else self._next
 
     def due(self, now: float) -> list[DownFrame]:
-        """Frames of the slots that have come by ``now``, at most one round: after a stall the
-        schedule restarts from ``now`` instead of bursting old slots (counted as skipped)."""
+        """Frames of fresh commands, then of the slots that have come by ``now``, at most one
+        round: after a stall the schedule restarts from ``now`` instead of bursting old slots
+        (counted as skipped)."""
         if self._next is None:
             self._next = now
+        gap = self.early_gap * self.period
         frames: list[DownFrame] = []
-        while self._next <= now and len(frames) < len(self._order):
+        for robot in self._order:
+            if robot.fresh and now - robot.last_sent >= gap:
+                robot.early_frames += 1
+                if robot.command is not None:
+                    self.fresh_t_frames.append(robot.command.t_frame)
+                frames.append(self._frame_for(robot, now))
+        budget = len(self._order)
+        while self._next <= now and budget > 0:
+            budget -= 1
             robot = self._order[self._cursor]
             self._cursor = (self._cursor + 1) % len(self._order)
             self._next += self.slot
+            if now - robot.last_sent < gap:
+                continue  # an early frame already served this slot
             frames.append(self._frame_for(robot, now))
         if self._next <= now:
             self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
@@ -364,6 +396,8 @@ class Scheduler:
         return frames
 
     def _frame_for(self, robot: _Robot, now: float) -> DownFrame:
+        robot.fresh = False
+        robot.last_sent = now
         seq = robot.seq
         robot.seq = (seq + 1) & 0xFF
         robot.frames += 1

@@ -298,8 +298,10 @@ def test_round_robin_one_frame_per_robot_per_period():
         t += 0.001
     counts = {a: sum(1 for _, f in sent if f.addr == a) for a in range(4)}
     assert counts == {0: 50, 1: 50, 2: 50, 3: 50}
-    # evenly spread: consecutive frames are one slot (5 ms) apart, +- the 1 ms tick
-    gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent)]
+    # the fresh commands go out at once, then the keep-alive frames are evenly spread:
+    # consecutive frames one slot (5 ms) apart, +- the 1 ms tick
+    assert [t for t, _ in sent[:4]] == [0.0] * 4
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(x for x in sent if x[0] >= 0.02)]
     assert max(gaps) <= 0.0051 and min(gaps) >= 0.0039
     # per-address seq increments by one
     seqs = [f.seq for _, f in sent if f.addr == 2]
@@ -452,3 +454,21 @@ def test_bench_radio_refuses_an_overloaded_link():
 
     with pytest.raises(BadInput, match="baud"):
         run(argparse.Namespace(robots=16, duration=1.0, baud=9600, rate_hz=50.0))
+
+
+def test_fresh_command_goes_out_at_once_without_raising_the_load():
+    sched = Scheduler({1: 0, 2: 1, 3: 2, 4: 3}, rate_hz=30.0)
+    frames: list = []
+    t = 0.0
+    while t < 2.0:
+        if abs(t / (1 / 30) - round(t / (1 / 30))) < 1e-6:  # a camera frame every 33 ms
+            for rid in (1, 2, 3, 4):
+                sched.submit(cmd(rid, round(t * 30) + 1, t, ttl_ms=500), now=t)
+            sent_now = sched.due(t)  # the gateway is woken by submit
+            assert {f.addr for f in sent_now} >= {0, 1, 2, 3} or t < 0.05
+            frames += sent_now
+        else:
+            frames += sched.due(t)
+        t = round(t + 1 / 600, 9)
+    per_robot = {a: sum(1 for f in frames if f.addr == a) for a in range(4)}
+    assert all(55 <= c <= 66 for c in per_robot.values()), per_robot  # ~one per period

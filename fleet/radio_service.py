@@ -1,0 +1,106 @@
+"""The radio-gateway component: ``P/robot/<rid>/cmd`` of the robots on one radio -> bytes.
+
+A thin zenoh shell around :class:`radio.gateway.RadioGateway` (scheduler, ttl watchdog,
+serial link). Commands are handed over straight from zenoh's callback thread (the gateway is
+thread-safe), link statistics go to ``P/radio/<name>/state`` (latched), and losing the zenoh
+session — the session closing, or a client that no longer reaches any router — puts
+``stop-all`` on the wire at once. Shutdown writes ``stop-all`` before it returns.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Mapping
+
+import zenoh
+
+from fleet.bus import Bus
+from fleet.messages import RadioState, WheelCommand, decode
+from radio.gateway import RadioGateway
+
+log = logging.getLogger("cellfleet.radio")
+
+
+class RadioService:
+    """One radio: ``addresses`` maps robot id -> radio address."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        name: str,
+        url: str,
+        addresses: Mapping[int, int],
+        *,
+        baud: int = 115200,
+        rate_hz: float = 30.0,
+        watch_router: bool = False,
+    ) -> None:
+        self.bus = bus
+        self.name = f"radio-{name}"
+        self.radio = name
+        self.watch_router = watch_router
+        self.gateway = RadioGateway(
+            name, url, dict(addresses), baud=baud, rate_hz=rate_hz, on_stats=self._post_stats
+        )
+        self.rids = set(addresses)
+        self.bad_commands = 0
+        self._stop = asyncio.Event()
+        self._lost = False
+
+    async def startup(self) -> None:
+        k = self.bus.keys
+        self.state_pub = self.bus.publisher(k.radio_state(self.radio), RadioState, latched=True)
+        sub = self.bus.session.declare_subscriber(k.robot_cmd("*"), self._on_sample)
+        self.bus._track(sub)
+        self.bus.token("radio", self.radio)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """zenoh thread: decode and hand over; a bad command is counted, never raised."""
+        try:
+            cmd = decode(WheelCommand, sample.payload.to_bytes())
+        except Exception:  # pragma: no cover - decode never raises, belt and braces
+            cmd = None
+        if not isinstance(cmd, WheelCommand):
+            self.bad_commands += 1
+            return
+        if cmd.rid in self.rids:
+            self.gateway.submit(cmd)
+
+    async def run(self) -> None:
+        monitor = asyncio.create_task(self._watch_session())
+        try:
+            await self.gateway.run(self._stop)
+        finally:
+            monitor.cancel()
+
+    async def shutdown(self) -> None:
+        self._stop.set()
+        await asyncio.to_thread(self.gateway.shutdown)
+
+    async def _watch_session(self) -> None:
+        """Session gone (closed, or a client with no router): stop-all, once per loss."""
+        while True:
+            await asyncio.sleep(0.1)
+            s = self.bus.session
+            lost = s.is_closed() or (self.watch_router and not list(s.info.routers_zid()))
+            if lost and not self._lost:
+                log.warning("%s: zenoh session lost: stop-all", self.name)
+                self.gateway.on_session_lost()
+            self._lost = lost
+
+    def _post_stats(self, stats: dict) -> None:
+        self.bus.post(self._publish_stats, stats)
+
+    def _publish_stats(self, stats: dict) -> None:
+        if self.bus.session.is_closed():
+            return
+        self.state_pub.put(
+            RadioState(
+                radio=self.radio,
+                t=time.time(),
+                connected=bool(stats.get("connected")),
+                stats={**stats, "bad_commands": self.bad_commands},
+            )
+        )
