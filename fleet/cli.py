@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "fleet.bench_cli",  # bench NAME
     "fleet.demo_cli",  # demo
     "fleet.ops_cli",  # router, mission, status
+    "fleet.run_cli",  # run --config FILE --only COMPONENTS
 ]
 
 

@@ -106,6 +106,7 @@ class SimConfig(_Cfg):
     scenario: str | None = None
     fps: Annotated[float, msgspec.Meta(gt=0.0, le=120.0)] = 20.0
     radio: bool = False  # drive the simulated robots through the radio bytes (sim firmware)
+    radio_url: str | None = None  # the robots' side of the radio (a pty or socket:// URL)
 
 
 class FleetConfig(_Cfg):

@@ -21,6 +21,7 @@ from control.trajectory import Reference
 from sim.camera import CameraGeometry, PinholeCamera
 from sim.physics import RobotPhysics
 from sim.scenario import Scenario
+from sim.world import floor_pose_of
 from vision.estimation import EstimatorConfig, PoseEstimator
 
 
@@ -99,11 +100,10 @@ def run_scenario(
     rng = np.random.default_rng(scn.seed)
     geom = camera_geometry(scn)
     cam = PinholeCamera(geom, plane_z=scn.camera.marker_height_m)
-    floor_cam = PinholeCamera(geom)
     ids = [r.id for r in scn.robots]
     slot = {rid: i for i, rid in enumerate(ids)}
     n = len(ids)
-    poses = np.array([_floor_pose(r, floor_cam, cam) for r in scn.robots], float)
+    poses = np.array([floor_pose_of(r, cam) for r in scn.robots], float)
     physics = RobotPhysics(poses, scn.dynamics, np.random.default_rng(rng.integers(2**63)))
     params = controller_params(scn)
     ctrl = FleetController(n, params)
@@ -189,15 +189,6 @@ def run_scenario(
 
     report = build_report(scn, arrays, ids, obstacles, plans, wall)
     return RunResult(scn, arrays, report, ids, obstacles, wall)
-
-
-def _floor_pose(
-    r, floor_cam: PinholeCamera, marker_cam: PinholeCamera
-) -> tuple[float, float, float]:
-    if r.pose is not None:
-        return r.pose
-    # The image pose is where the marker is seen: back-project on the marker plane.
-    return marker_cam.floor_pose(*r.image_pose)
 
 
 def _advance_plan(plan: _RobotPlan, t: float, est_pos, slot, scn: Scenario, plans, i) -> None:

@@ -30,6 +30,14 @@ class Truth:
     jw: np.ndarray
 
 
+def floor_pose_of(robot, marker_cam: PinholeCamera) -> tuple[float, float, float]:
+    """Floor pose of a scenario robot: its ``pose``, or its ``image_pose`` back-projected on
+    the plane of the marker (the image pose is where the camera sees the marker)."""
+    if robot.pose is not None:
+        return tuple(robot.pose)
+    return marker_cam.floor_pose(*robot.image_pose)
+
+
 class SimWorld:
     """Robots ``ids`` with marker ids, wheel commands in, frames (or ideal poses) out."""
 
