@@ -339,19 +339,22 @@ class FrameRenderer:
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Box blur along the displacement ``d`` (px) over the exposure, centred at mid-exposure
-        (the reported pose is the frame's time stamp; the blur trails both ways)."""
-        length = max(int(np.ceil(np.hypot(*d))) | 1, 3)
-        k = np.zeros((length, length), np.float32)
-        cpt = (length - 1) / 2.0
-        a = d / max(np.hypot(*d), 1e-9) * cpt
-        cv2.line(
-            k,
-            (round((cpt - a[0]) * 16), round((cpt - a[1]) * 16)),
-            (round((cpt + a[0]) * 16), round((cpt + a[1]) * 16)),
-            1.0,
-            1,
-            cv2.LINE_AA,
-            4,
-        )
+        (the reported pose is the frame's time stamp; the blur trails both ways). The kernel is
+        the segment from -d/2 to +d/2, splatted bilinearly at 1/16 px steps."""
+        length = float(np.hypot(*d))
+        size = 2 * int(np.ceil(length / 2.0)) + 3  # odd: the anchor is the centre pixel
+        c = (size - 1) / 2.0
+        s = np.linspace(-0.5, 0.5, max(int(length * 16), 2))
+        px, py = c + s * d[0], c + s * d[1]
+        x0, y0 = np.floor(px).astype(int), np.floor(py).astype(int)
+        fx, fy = px - x0, py - y0
+        k = np.zeros((size, size), np.float64)
+        for dx, dy, w in (
+            (0, 0, (1 - fx) * (1 - fy)),
+            (1, 0, fx * (1 - fy)),
+            (0, 1, (1 - fx) * fy),
+            (1, 1, fx * fy),
+        ):
+            np.add.at(k, (y0 + dy, x0 + dx), w)
         k /= k.sum()
-        return cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REPLICATE)
+        return cv2.filter2D(img, -1, k.astype(np.float32), borderType=cv2.BORDER_REPLICATE)

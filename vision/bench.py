@@ -33,10 +33,12 @@ def _scene(robots: int, frames: int, fps: float, seed: int) -> tuple[np.ndarray,
     rng = np.random.default_rng(seed)
     cols = math.ceil(math.sqrt(robots))
     rows = math.ceil(robots / cols)
-    gx = np.linspace(-1.5, 1.5, cols) if cols > 1 else np.zeros(1)
-    gy = np.linspace(-1.1, 1.3, rows) if rows > 1 else np.zeros(1)
+    # Up to the whole view of the default camera (3 m x 2.4 m of floor), 1 m apart at most.
+    hx, hy = min(1.5, 0.5 * (cols - 1)), min(1.2, 0.5 * (rows - 1))
+    gx = np.linspace(-hx, hx, cols) if cols > 1 else np.zeros(1)
+    gy = np.linspace(0.1 - hy, 0.1 + hy, rows) if rows > 1 else np.zeros(1)
     cx, cy = (a.ravel()[:robots] for a in np.meshgrid(gx, gy))
-    spacing = min(3.0 / max(cols - 1, 1), 2.4 / max(rows - 1, 1))
+    spacing = min(2 * hx / max(cols - 1, 1), 2 * hy / max(rows - 1, 1)) if robots > 1 else 1.0
     radius = min(0.2, 0.3 * spacing)
     phase = rng.uniform(0.0, 2.0 * np.pi, robots)
     omega = rng.choice([-1.0, 1.0], robots) * rng.uniform(0.4, 0.8, robots)  # rad/s
@@ -61,6 +63,7 @@ def bench_vision(
     fps: float = 30.0,
     seed: int = 1,
     warmup: int = 5,
+    rounds: int = 3,
 ) -> dict[str, object]:
     """The bench dict; see the module docstring for the keys."""
     if robots < 1 or width < 64 or height < 64 or frames <= warmup:
@@ -82,42 +85,60 @@ def bench_vision(
         render_s.append(time.perf_counter() - t0)
     u, v, phi, _, _ = truth_cam.project_pose(x, y, theta)
 
-    tracker = Tracker(make_detector("aruco", dictionary=dictionary), ids.tolist())
-    full_detector = make_detector("aruco", dictionary=dictionary)
+    first = {int(i): (float(u[0, j]), float(v[0, j])) for j, i in enumerate(ids)}
     baseline = cv2.aruco.ArucoDetector(
         cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
         cv2.aruco.DetectorParameters(),
     )
-    track_s, full_s, base_s = [], [], []
-    seen = full_seen = base_seen = 0
+    track_s: list[float] = []
+    full_s: list[float] = []
+    base_s: list[float] = []
+    seen = full_seen = base_seen = full_false = 0
+    scene_ids = set(ids.tolist())
     pos_err: list[float] = []
     head_err: list[float] = []
-    for k, img in enumerate(clip):
-        first = (
-            {int(i): (float(u[k, j]), float(v[k, j])) for j, i in enumerate(ids)}
-            if k == 0
-            else None
-        )
-        t0 = time.perf_counter()
-        found = tracker.update(img, float(t[k]), first)
-        t1 = time.perf_counter()
-        full = full_detector.detect(img)
-        t2 = time.perf_counter()
-        _, base_ids, _ = baseline.detectMarkers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
-        t3 = time.perf_counter()
-        if k < warmup:
-            continue
-        track_s.append(t1 - t0)
-        full_s.append(t2 - t1)
-        base_s.append(t3 - t2)
-        seen += len(found)
-        full_seen += len({d.marker_id for d in full})
-        base_seen += 0 if base_ids is None else len(set(base_ids.ravel().tolist()))
-        for j, i in enumerate(ids):
-            d = found.get(int(i))
-            if d is not None:
-                pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
-                head_err.append(math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau))))
+    # Whole passes over the clip, each method in turn, a few rounds: every method sees the
+    # same frames, and load from the rest of the machine spreads over all of them.
+    for r in range(rounds):
+        tracker = Tracker(make_detector("aruco", dictionary=dictionary), ids.tolist())
+        for k, img in enumerate(clip):
+            t0 = time.perf_counter()
+            found = tracker.update(img, float(t[k]), first if k == 0 else None)
+            dt = time.perf_counter() - t0
+            if k < warmup:
+                continue
+            track_s.append(dt)
+            if r == 0:
+                seen += len(found)
+                for j, i in enumerate(ids):
+                    d = found.get(int(i))
+                    if d is not None:
+                        pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+                        head_err.append(
+                            math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau)))
+                        )
+        full_detector = make_detector("aruco", dictionary=dictionary)
+        for k, img in enumerate(clip):
+            t0 = time.perf_counter()
+            full = full_detector.detect(img)
+            dt = time.perf_counter() - t0
+            if k >= warmup:
+                full_s.append(dt)
+                if r == 0:
+                    got = {d.marker_id for d in full}
+                    full_seen += len(got & scene_ids)
+                    full_false += len(got - scene_ids)
+        for k, img in enumerate(clip):
+            t0 = time.perf_counter()
+            _, base_ids, _ = baseline.detectMarkers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+            dt = time.perf_counter() - t0
+            if k >= warmup:
+                base_s.append(dt)
+                if r == 0 and base_ids is not None:
+                    base_seen += len(set(base_ids.ravel().tolist()) & scene_ids)
+        if r == 0:
+            full_scans = tracker.stats.full_scans
+            followed = tracker.stats.followed / max(tracker.stats.detections, 1)
     n = (frames - warmup) * robots
     track = _ms(track_s)
     base = _ms(base_s)
@@ -130,57 +151,57 @@ def bench_vision(
         track_ms_p90=round(float(np.percentile(track_s, 90)) * 1e3, 3),
         detection_rate=round(seen / n, 4),
         full_detection_rate=round(full_seen / n, 4),
+        full_false_ids=full_false,  # ids decoded that no robot carries (texture, misreads)
         baseline_detection_rate=round(base_seen / n, 4),
         pos_rms_px=round(math.sqrt(float(np.mean(np.square(pos_err)))), 4) if pos_err else None,
         heading_rms_deg=round(math.sqrt(float(np.mean(np.square(head_err)))), 4)
         if head_err
         else None,
-        full_scans=tracker.stats.full_scans,
+        full_scans=full_scans,
+        followed_rate=round(followed, 4),
         render_ms_median=_ms(render_s),
         render_fps=round(1.0 / float(np.median(render_s)), 1),
     )
 
     # The paper's colour bars, same scene.
     bars_renderer = FrameRenderer(geometry, "colorbars", seed=seed)
-    bars = Tracker(make_detector("colorbars"), ids.tolist())
-    bars_full = make_detector("colorbars")
-    bt, bf = [], []
-    bseen = 0
+    bars_clip = [
+        bars_renderer.render(x[k], y[k], theta[k], ids, [(80.0, 80.0, 20.0)], t[k])
+        for k in range(frames)
+    ]
+    bt: list[float] = []
+    bf: list[float] = []
+    bseen = bswaps = 0
     bpos: list[float] = []
-    for k in range(frames):
-        img = bars_renderer.render(x[k], y[k], theta[k], ids, [(80.0, 80.0, 20.0)], t[k])
-        first = (
-            {int(i): (float(u[k, j]), float(v[k, j])) for j, i in enumerate(ids)}
-            if k == 0
-            else None
-        )
-        t0 = time.perf_counter()
-        found = bars.update(img, float(t[k]), first)
-        t1 = time.perf_counter()
-        bars_full.detect(img)
-        t2 = time.perf_counter()
-        if k < warmup:
-            continue
-        bt.append(t1 - t0)
-        bf.append(t2 - t1)
-        bseen += len(found)
-        for j, i in enumerate(ids):
-            d = found.get(int(i))
-            if d is not None:
-                bpos.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+    for r in range(rounds):
+        bars = Tracker(make_detector("colorbars"), ids.tolist())
+        for k, img in enumerate(bars_clip):
+            t0 = time.perf_counter()
+            found = bars.update(img, float(t[k]), first if k == 0 else None)
+            dt = time.perf_counter() - t0
+            if k < warmup:
+                continue
+            bt.append(dt)
+            if r == 0:
+                bseen += len(found)
+                for j, i in enumerate(ids):
+                    d = found.get(int(i))
+                    if d is not None:
+                        e = math.hypot(d.x - u[k, j], d.y - v[k, j])
+                        bpos.append(e)
+                        bswaps += e > 5.0  # reported as robot i, but it is another robot
+        bars_full = make_detector("colorbars")
+        for k, img in enumerate(bars_clip):
+            t0 = time.perf_counter()
+            bars_full.detect(img)
+            dt = time.perf_counter() - t0
+            if k >= warmup:
+                bf.append(dt)
     out.update(
         colorbars_track_ms_median=_ms(bt),
         colorbars_full_ms_median=_ms(bf),
         colorbars_detection_rate=round(bseen / n, 4),
         colorbars_pos_rms_px=round(math.sqrt(float(np.mean(np.square(bpos)))), 4) if bpos else None,
-        colorbars_identity_swaps=sum(
-            1 for rid, tr in bars.tracks.items() if tr.last is not None and _far(tr, u, v, ids, rid)
-        ),
+        colorbars_wrong_identity=bswaps,
     )
     return out
-
-
-def _far(tr: object, u: np.ndarray, v: np.ndarray, ids: np.ndarray, rid: int) -> bool:
-    """A colour-bar track that ended away from its robot's true position (identity swap)."""
-    j = int(np.flatnonzero(ids == rid)[0])
-    return math.hypot(tr.x - u[-1, j], tr.y - v[-1, j]) > 10.0  # type: ignore[attr-defined]

@@ -263,57 +263,69 @@ def refine_corners(
     gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
     Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
     refinement moves a corner by more than ``max_move`` px keeps its input corners (a bad
-    fit is worse than none).
+    fit is worse than none). (x and y are kept in separate arrays: numpy's per-call overhead,
+    not arithmetic, is what this costs for a few dozen quads.)
     """
     c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-    c = c0.copy()
-    contrast = np.zeros(len(c))
-    if len(c) == 0:
-        return c, contrast
-    t = np.linspace(t_margin, 1.0 - t_margin, samples)[None, None, :, None]
-    side = np.sqrt(np.abs(_shoelace(c0)))
-    u = np.linspace(-1.0, 1.0, steps + 1)
+    if len(c0) == 0:
+        return c0.copy(), np.zeros(0)
+    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]  # (S, 1)
+    u = np.linspace(-1.0, 1.0, steps + 1)  # (K,)
     um = 0.5 * (u[:-1] + u[1:])
+    cx, cy = c0[..., 0].copy(), c0[..., 1].copy()  # (M, 4)
+    side = np.sqrt(np.abs(_shoelace(c0)))
+    prof = np.zeros((len(c0), 4, samples, steps + 1), np.float32)
     # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
     # fine: wide enough for the initial corner error, then narrow enough to stay clear of
     # the next edges (the black border is one cell wide, the quiet zone often less).
     for width in widths_cells:
-        half = np.clip(width * side / cells, 0.9, 2.0)[:, None, None, None]  # (M,1,1,1)
-        a, b = c, c[:, _NEXT]
-        d = b - a
-        d /= np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)[..., None]
-        nrm = np.stack([d[..., 1], -d[..., 0]], axis=-1)  # (M, 4, 2)
-        out = np.sum((0.5 * (a + b) - c.mean(axis=1, keepdims=True)) * nrm, -1)
-        nrm *= np.where(out < 0.0, -1.0, 1.0)[..., None]  # outward
-        base = a[:, :, None, :] + t * (b - a)[:, :, None, :]  # (M, 4, S, 2)
-        offs = (half * u).astype(np.float32)  # (M, 1, 1, K)
-        pts = (
-            base.astype(np.float32)[..., None, :]
-            + offs[..., None] * nrm.astype(np.float32)[:, :, None, None, :]
+        half = np.clip(width * side / cells, 0.9, 2.0)[:, None, None, None]  # (M, 1, 1, 1)
+        ax, ay, bx, by = cx, cy, cx[:, _NEXT], cy[:, _NEXT]
+        dx, dy = bx - ax, by - ay
+        inv = 1.0 / np.maximum(np.hypot(dx, dy), 1e-9)
+        nx, ny = dy * inv, -dx * inv  # edge normals (M, 4) ...
+        side_of_centre = (0.5 * (ax + bx) - cx.mean(1, keepdims=True)) * nx + (
+            0.5 * (ay + by) - cy.mean(1, keepdims=True)
+        ) * ny
+        flip = np.where(side_of_centre < 0.0, -1.0, 1.0)
+        nx, ny = nx * flip, ny * flip  # ... pointing outwards
+        bxs = ax[..., None, None] + dx[..., None, None] * t  # (M, 4, S, 1)
+        bys = ay[..., None, None] + dy[..., None, None] * t
+        offs = half * u  # (M, 1, 1, K)
+        mapx = (bxs + offs * nx[..., None, None]).astype(np.float32)
+        mapy = (bys + offs * ny[..., None, None]).astype(np.float32)
+        k = mapx.shape[-1]
+        s = cv2.remap(
+            image,
+            mapx.reshape(-1, k),
+            mapy.reshape(-1, k),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
         )
-        prof = _sample_gray(image, pts)  # (M, 4, S, K)
-        grad = np.clip(np.diff(prof, axis=-1), 0.0, None)
-        wsum = grad.sum(-1)
-        off = (grad @ um) / np.maximum(wsum, 1e-9) * half[..., 0]  # (M, 4, S)
-        ep = base + off[..., None] * nrm[:, :, None, :]  # edge points (M, 4, S, 2)
-        mu = ep.mean(axis=2)  # (M, 4, 2)
-        q = ep - mu[:, :, None, :]
-        sxx, syy = (q[..., 0] ** 2).sum(-1), (q[..., 1] ** 2).sum(-1)
-        sxy = (q[..., 0] * q[..., 1]).sum(-1)
-        ang = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each edge
-        nx, ny = -np.sin(ang), np.cos(ang)  # line normals
-        cc = -(nx * mu[..., 0] + ny * mu[..., 1])
+        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(mapx.shape)
+        grad = np.maximum(np.diff(prof, axis=-1), 0.0)
+        wsum = grad.sum(-1)  # (M, 4, S)
+        off = (grad @ um.astype(np.float32)) / np.maximum(wsum, 1e-9) * half[..., 0]
+        ex = bxs[..., 0] + off * nx[..., None]  # edge points (M, 4, S)
+        ey = bys[..., 0] + off * ny[..., None]
+        mx, my = ex.mean(-1), ey.mean(-1)  # (M, 4)
+        qx, qy = ex - mx[..., None], ey - my[..., None]
+        ang = 0.5 * np.arctan2(2.0 * (qx * qy).sum(-1), (qx * qx).sum(-1) - (qy * qy).sum(-1))
+        lx, ly = -np.sin(ang), np.cos(ang)  # line normals (principal direction + 90 deg)
+        lc = -(lx * mx + ly * my)
         # corner k = intersection of edge k-1 and edge k
-        px, py, pc = nx[:, _PREV], ny[:, _PREV], cc[:, _PREV]
-        den = px * ny - py * nx
+        px, py, pc = lx[:, _PREV], ly[:, _PREV], lc[:, _PREV]
         with np.errstate(divide="ignore", invalid="ignore"):
-            new = np.stack([(py * cc - pc * ny) / den, (pc * nx - px * cc) / den], axis=-1)
-        ok = np.all(np.isfinite(new), axis=(1, 2)) & (wsum.min(axis=(1, 2)) > 0)
-        c = np.where(ok[:, None, None], new, c)
+            den = 1.0 / (px * ly - py * lx)
+            nxc, nyc = (py * lc - pc * ly) * den, (pc * lx - px * lc) * den
+        ok = np.isfinite(nxc).all(1) & np.isfinite(nyc).all(1) & (wsum.min(axis=(1, 2)) > 0)
+        cx = np.where(ok[:, None], nxc, cx)
+        cy = np.where(ok[:, None], nyc, cy)
     contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
-    moved = np.hypot(*(c - c0).transpose(2, 0, 1)).max(axis=-1)
+    c = np.stack([cx, cy], axis=-1)
+    moved = np.hypot(cx - c0[..., 0], cy - c0[..., 1]).max(axis=-1)
     c = np.where((moved <= max_move)[:, None, None], c, c0)
-    return c, contrast
+    return c, contrast.astype(np.float64)
 
 
 _DICTS = {
@@ -373,7 +385,6 @@ class ArucoMarkerDetector:
         self.marker_ids = None if marker_ids is None else frozenset(int(i) for i in marker_ids)
         self.recheck_every = int(recheck_every)
         self.mosaic_thresholds = (7, 7, 10)
-        self.follow_widths: tuple[float, ...] = (1.0, 0.55)
         self.flipped = mirror == "always"  # current belief about the view
         self.settled = mirror != "auto"
         self._votes = [0, 0]  # full scans won by the unflipped / flipped reading
@@ -508,7 +519,10 @@ class ArucoMarkerDetector:
         contrast = np.full(len(ids), 100.0)
         if self.refine:
             corners, contrast = refine_corners(image, corners)
-        return dedupe(self._detections(corners, ids, contrast))
+        # The decoder tolerates bit errors; a quad that is not clearly its marker (a misread
+        # of texture, a square around a marker) is dropped.
+        ok = self.verify(image, corners, ids)
+        return dedupe(self._detections(corners[ok], ids[ok], contrast[ok]))
 
     def _detections(
         self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
@@ -540,7 +554,18 @@ class ArucoMarkerDetector:
         c0 = np.stack([np.asarray(c, np.float64).reshape(4, 2) for _, c in priors])
         if not np.all(np.isfinite(c0)):
             raise ValueError("priors: corners must be finite")
-        corners, contrast = refine_corners(image, c0, widths_cells=self.follow_widths, max_move=4.0)
+        # One narrow pass is enough from a good prediction; quads that still moved go on
+        # from where the pass left them, until they settle (at most three passes).
+        corners, contrast = c0.copy(), np.zeros(len(c0))
+        todo = np.ones(len(c0), bool)
+        for width in (0.8, 0.6, 0.55):
+            start = corners[todo]
+            new, con = refine_corners(image, start, widths_cells=(width,), max_move=3.0)
+            corners[todo], contrast[todo] = new, con
+            moved = np.hypot(*(new - start).transpose(2, 0, 1)).max(axis=1)
+            todo[np.flatnonzero(todo)[moved <= 0.5]] = False
+            if not np.any(todo):
+                break
         area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
         ok &= self.verify(image, corners, ids)
