@@ -4,23 +4,29 @@ Both detectors share one interface, ``detect(image, roi=None) -> list[Detection]
 positions in full-frame pixels (origin top-left, y down) and the coherent heading of
 DESIGN.md §5, ``phi = atan2(-dy, dx)`` of the robot's forward direction as the picture is seen.
 ``roi`` is one window ``(x0, y0, x1, y1)`` or a list of them; a list is packed into one small
-mosaic image so that OpenCV runs once per frame instead of once per robot (the ROI tracker's
-fast path).
+mosaic image so that OpenCV runs once per frame instead of once per robot.
 
-- ``aruco``: ``cv2.aruco.ArucoDetector`` finds and decodes the markers; the four corners are
-  then refined by fitting straight lines to the marker's outer edges (sub-pixel edge points
-  along each edge's normal; a projected square keeps straight edges), because the corner
-  refinements built into OpenCV are off by 0.5–1 px on markers only 12–20 px wide. The centre
-  is the intersection of the diagonals — exactly the image of the marker centre under
-  perspective — and the heading is the derivative, at that centre, of the homography from the
-  marker square to the image. A marker seen through a mirrored view does not decode; in
-  ``mirror="auto"`` mode the detector then tries the flipped picture, and reports
-  ``mirrored`` from the corner order (counter-clockwise in the image = mirrored).
+- ``aruco``: ``cv2.aruco.ArucoDetector`` finds and decodes the markers (windows enlarged 2x
+  first: markers are only 10-25 px wide at the default camera). The four corners are then
+  refined by fitting straight lines to the marker's outer edges (sub-pixel edge points along
+  each edge's normal; a projected square keeps straight edges), because the corner
+  refinements built into OpenCV are off by 0.5-1 px on markers this small, and every decode
+  is checked against the marker's own 36 cells (``verify``), which drops misreads. The
+  centre is the image of the marker square's centre under the square-to-quad homography
+  (where the diagonals meet) and the heading is that homography's derivative there. A
+  marker seen through a mirrored view does not decode (or decodes as another id): in
+  ``mirror="auto"`` mode the detector reads the flipped picture as well until one reading
+  has won three full-frame scans, and reports ``mirrored`` from the corner order
+  (counter-clockwise on the picture). ``track(image, priors)`` follows markers already
+  identified by their predicted corners — edge fit plus bit check, no decoding — which is
+  the tracker's fast path.
 - ``colorbars`` (the paper): HSV segmentation of a front and a back colour bar, centre of
-  mass of the bars, heading from the back bar's centroid to the front bar's. Colour bars carry
-  no identity (``marker_id = -1``); the tracker keeps identities. Centroids use a soft weight
-  (chroma, linear in how much of a pixel the bar covers) rather than the binary mask, which is
-  what makes them sub-pixel.
+  mass of each bar, heading from the back bar's centroid to the front bar's. Colour bars
+  carry no identity (``marker_id = -1``); the tracker keeps identities. Centroids use a soft
+  weight (chroma, linear in how much of a pixel the bar covers) rather than the binary mask,
+  which makes them sub-pixel; the robot centre between the two centroids is corrected for
+  perspective (see ``ColorBarDetector._pair``).
+- ``detect_obstacles``: discs of a configured colour -> image-plane circles.
 
 Pure: arrays in, lists out, no I/O and no clock.
 """
@@ -384,6 +390,8 @@ class ArucoMarkerDetector:
         self.upscale_below_px = int(upscale_below_px)
         self.marker_ids = None if marker_ids is None else frozenset(int(i) for i in marker_ids)
         self.recheck_every = int(recheck_every)
+        # Adaptive-threshold windows (min, max, step) for mosaics, whose markers are ~20-40 px
+        # after enlarging: one window is enough there.
         self.mosaic_thresholds = (7, 7, 10)
         self.flipped = mirror == "always"  # current belief about the view
         self.settled = mirror != "auto"
@@ -407,7 +415,7 @@ class ArucoMarkerDetector:
             # Default 0.125 of the perimeter: would drop one of two robots side by side (and
             # neighbouring windows of a mosaic).
             p.minMarkerDistanceRate = 0.02
-            if mosaic:  # markers of ~20-40 px
+            if mosaic:
                 lo, hi, step = self.mosaic_thresholds
                 p.adaptiveThreshWinSizeMin = lo
                 p.adaptiveThreshWinSizeMax = hi

@@ -1,20 +1,30 @@
-"""ROI tracker: search small windows around where each robot should be, the whole frame
-only when needed.
+"""ROI tracker: look for each robot where it should be, at the whole frame only when needed.
 
-Every frame, each tracked robot is looked for in a window around its predicted position
-(the lead's alpha-beta predictions when given, else a constant-velocity guess from the last
-two sightings), all windows in one detector call. A robot missed ``lost_after`` frames in a
-row is *lost*; while any robot is lost or not yet seen, the whole frame is searched every
-``lost_scan_every`` frames (and the lost robot's window keeps growing around its last
-position); every ``full_scan_every`` frames the whole frame is searched anyway, for robots
-that appear (with ``marker_ids=None`` any decoded marker id becomes a track).
+Every frame, in this order:
 
-Identities: ArUco detections carry the marker id; colour-bar detections are anonymous and
-are assigned to tracks by a minimum-cost matching (distance to the prediction in units of the
-apparent robot size, plus the heading difference), gated, so two robots passing side by side
-in opposite directions cannot swap. A lost anonymous robot takes the nearest unclaimed
-detection to its last position; robots never seen take the remaining ones in marker-id
-order (so pass ``predicted`` on the first frame when identities matter).
+1. *Follow* (ArUco): each robot seen last frame is looked for at its predicted corners (last
+   corners turned by the expected heading change and moved to the predicted position), by
+   the detector's edge fit plus a check of the marker's own bits — no decoding. Predicted
+   positions are the caller's (the lead's alpha-beta filters) when given, else a
+   constant-velocity guess from the last sightings.
+2. *Whole frame*, every ``full_scan_every`` frames (robots that appear; with
+   ``marker_ids=None`` every decoded id becomes a track) and every ``lost_scan_every``
+   frames while a configured robot is lost or not yet seen.
+3. *Windows*: every other robot with a prediction is searched (decoded) in a window around
+   it, all windows in one detector call; a lost robot's window stays at its last position
+   (or the caller's prediction) and grows with every miss. For colour bars this is the only
+   per-frame search.
+
+A robot missed ``lost_after`` frames in a row is *lost* (counted in ``stats.losses``);
+found again, it is counted in ``stats.reacquisitions``.
+
+Identities: ArUco detections carry the marker id (and following checks the id's own bit
+pattern). Colour-bar detections are anonymous and are assigned to tracks by a minimum-cost
+matching (distance to the prediction in units of the apparent robot size, plus the heading
+difference), gated, so two robots passing side by side in opposite directions cannot swap.
+A lost anonymous robot takes the nearest unclaimed detection to its last position; robots
+never seen take the remaining ones in reading order (so pass ``predicted`` on the first
+frame when identities matter).
 
 Bad frames (not an array, wrong dtype, wrong size, empty, NaN time — or ``None`` for a JPEG
 that failed to decode) are counted in ``stats.corrupt_frames`` and skipped: tracks keep their
@@ -26,6 +36,7 @@ Pure: no I/O, no clock (``t`` is the frame's capture time, s).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -168,7 +179,7 @@ class Tracker:
     # --- steps -------------------------------------------------------------------------------
     def _usable(self, image: object, t: float) -> np.ndarray | None:
         """The frame if it can be searched, else None (counted as corrupt by the caller)."""
-        if image is None or not isinstance(t, int | float) or not math.isfinite(t):
+        if image is None or not isinstance(t, numbers.Real) or not math.isfinite(t):
             return None
         try:
             img = check_image(image)
