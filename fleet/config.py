@@ -98,6 +98,17 @@ class MissionsConfig(_Cfg):
     keep_finished: Annotated[int, msgspec.Meta(ge=0, le=100_000)] = 256
 
 
+class ObstacleConfig(_Cfg):
+    """A static obstacle on the image (px), published latched on ``P/obstacle/<id>``."""
+
+    id: Name
+    center: tuple[
+        Annotated[float, msgspec.Meta(ge=-1e5, le=1e5)],
+        Annotated[float, msgspec.Meta(ge=-1e5, le=1e5)],
+    ]
+    radius: Pos
+
+
 class SimConfig(_Cfg):
     """The simulated world (``cellfleet run --only world``): camera pose, robots' start poses
     and obstacles come from a scenario file (or a shipped scenario's name); its missions are
@@ -120,6 +131,7 @@ class FleetConfig(_Cfg):
     zenoh: ZenohConfig = ZenohConfig()
     missions: MissionsConfig = MissionsConfig()
     sim: SimConfig = SimConfig()
+    obstacles: list[ObstacleConfig] = []
 
     def zenoh_settings(self) -> ZenohSettings:
         return self.zenoh.settings(self.site)

@@ -137,6 +137,7 @@ def build_fleet(
     vision = VisionService(
         bus, markers, cam=cam, detector=scn.detector, fps=fps, width=geom.width,
         height=geom.height, estimator=est_cfg,
+        obstacles={f"o{i + 1}": (*o.center, o.radius) for i, o in enumerate(scn.obstacles)},
     )  # fmt: skip
     controller = ControllerService(
         bus, [RobotSetup(r.id, r.jv0, r.jw0) for r in scn.robots], controller_params(scn),

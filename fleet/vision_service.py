@@ -20,7 +20,7 @@ import numpy as np
 
 from fleet.bus import RAW, Bus
 from fleet.errors import BadInput
-from fleet.messages import CameraInfo, Pose
+from fleet.messages import CameraInfo, Obstacle, Pose
 from vision.estimation import EstimatorConfig, PoseEstimator
 
 log = logging.getLogger("cellfleet.vision")
@@ -43,6 +43,7 @@ class VisionService:
         height: int = 720,
         source: object = "zenoh",
         estimator: EstimatorConfig | None = None,
+        obstacles: dict[str, tuple[float, float, float]] | None = None,
         clock: Callable[[], float] = time.time,
     ) -> None:
         self.bus, self.cam, self.fps = bus, cam, fps
@@ -53,6 +54,7 @@ class VisionService:
         self.source_spec = source
         self.est = PoseEstimator(len(self.rids), estimator or EstimatorConfig(dt=1.0 / fps))
         self.clock = clock
+        self.static_obstacles = dict(obstacles or {})  # oid -> (x, y, radius) px, from config
         self.frames = 0
         self.corrupt = 0
         self.mirrored = False
@@ -72,6 +74,11 @@ class VisionService:
         self.pose_pub = {r: self.bus.publisher(k.robot_pose(r), Pose) for r in self.rids}
         self.info_pub = self.bus.publisher(k.camera_info(self.cam), CameraInfo, latched=True)
         self._publish_info()
+        self.obstacle_pubs = []
+        for oid, (x, y, r) in self.static_obstacles.items():
+            pub = self.bus.publisher(k.obstacle(oid), Obstacle, latched=True)
+            pub.put(Obstacle(oid=oid, cam=self.cam, x=x, y=y, radius=r, t=self.clock()))
+            self.obstacle_pubs.append(pub)
         if self.source_spec == "zenoh":
             self.frames_in = self.bus.latest(k.camera_frame(self.cam), RAW)
         elif isinstance(self.source_spec, str | int):
