@@ -93,8 +93,8 @@ def run_scenario(
 ) -> RunResult:
     """Runs ``scn`` in lockstep. ``progress(t, duration)`` is called every few steps.
 
-    ``observe(step_state) -> (detected, pos, phi, size)`` replaces the ideal camera (the
-    pixels mode plugs the renderer and the detector in here).
+    ``observe(physics, t, predicted_px) -> (detected, pos, phi, size)`` replaces the ideal
+    camera; ``vision = "pixels"`` plugs in the renderer, the detector and the ROI tracker.
     """
     wall0 = time.perf_counter()
     rng = np.random.default_rng(scn.seed)
@@ -121,6 +121,12 @@ def run_scenario(
     )  # fmt: skip
     ctrl.match_measurement_filter((est.a_p, est.b_p), (est.a_h, est.b_h))
     obstacles = np.array([[*o.center, o.radius] for o in scn.obstacles], float).reshape(-1, 3)
+    if observe is None and scn.vision == "pixels":
+        from sim.pixels import PixelCamera
+
+        observe = PixelCamera(
+            scn, geom, [r.marker_id if r.marker_id is not None else r.id for r in scn.robots]
+        )
     plans = [_RobotPlan([m for m in scn.missions if rid in m.robots]) for rid in ids]
     hist = History()
     steps = round(scn.duration / scn.dt)
@@ -144,7 +150,7 @@ def run_scenario(
             phi = phi_true + rng.normal(0.0, noise_h, n)
             size = jv_true * marker
         else:
-            detected, pos, phi, size = observe(physics, cam, t)
+            detected, pos, phi, size = observe(physics, t, est.predict(t)[0])
         est.update(t, detected, pos, phi, size)
         lost = est.lost
         # --- missions -> references ------------------------------------------------------
