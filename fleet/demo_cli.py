@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     demo.add_argument("--headless", action="store_true", help="no live table, log lines only")
     demo.add_argument(
         "--listen", action="append", default=[], metavar="ENDPOINT",
-        help="zenoh endpoint to listen on (default tcp/127.0.0.1 on a free port)",
+        help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447, where the operator "
+        "commands look; a free loopback port if that one is taken)",
     )  # fmt: skip
     demo.add_argument("--site", default="lab", help="site name (key prefix cellfleet/<site>)")
     demo.add_argument(
@@ -45,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from fleet.errors import BadInput
-    from fleet.session import ZenohSettings, free_tcp_endpoint
+    from fleet.session import ZenohSettings
 
     if not 1 <= args.robots <= 16:
         raise BadInput("--robots: must be between 1 and 16")
@@ -53,9 +54,25 @@ def _run(args: argparse.Namespace) -> int:
         raise BadInput("--duration: must be positive")
     if not 1.0 <= args.fps <= 60.0:
         raise BadInput("--fps: must be between 1 and 60")
-    listen = tuple(args.listen) or (free_tcp_endpoint(),)
+    listen = tuple(args.listen) or (_default_listen(),)
     settings = ZenohSettings(mode="peer", listen=listen, site=args.site)
     return asyncio.run(_demo(args, settings))
+
+
+def _default_listen() -> str:
+    """tcp/127.0.0.1:7447 if free (``cellfleet status`` finds the demo there), else any port."""
+    import socket
+
+    from fleet.session import free_tcp_endpoint
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", 7447))
+        except OSError:
+            endpoint = free_tcp_endpoint()
+            print(f"cellfleet demo: port 7447 is taken, listening on {endpoint}", file=sys.stderr)
+            return endpoint
+    return "tcp/127.0.0.1:7447"
 
 
 async def _demo(args, settings) -> int:
