@@ -1,7 +1,7 @@
 """``cellfleet bench latency``: frame capture -> command published -> radio bytes written.
 
 Realtime, over zenoh: N simulated robots on circles; the simulated camera is attached to the
-vision host (``vision.sources.SimSource``, as a real camera would be: no JPEG in between),
+vision host (``fleet.world_service.AttachedCamera``, as a real camera would be: no JPEG),
 poses go to the controller and commands to the radio gateway over the bus, and the gateway
 writes the bytes to a pty pair read by the simulated robot firmware. The clock of every
 stamp is this host's ``time.time()``.
@@ -35,22 +35,16 @@ async def _bench(n: int, fps: float, duration: float) -> dict:
     from fleet.lifecycle import Service
     from fleet.realtime import build_fleet, submit_missions
     from fleet.session import ZenohSettings, free_tcp_endpoint, session
+    from fleet.world_service import AttachedCamera
     from sim.fleet_scenarios import circles_scenario
-    from vision.sources import SimSource
 
     scn = circles_scenario(n, duration=duration + 10.0)
     settings = ZenohSettings(mode="peer", listen=(free_tcp_endpoint(),))
     with session(settings) as s:
         bus = Bus(s, settings.site)
         fleet = build_fleet(bus, scn, fps=fps, radio=True)
-        world = fleet.world.world
         fleet.world.publish_frames = False
-        ids = world.marker_ids
-        p = world.physics
-        fleet.vision.source_spec = SimSource(
-            world.renderer, lambda t: (p.x.copy(), p.y.copy(), p.theta.copy(), ids), fps=fps,
-            obstacles_px=world.obstacles_px,
-        )  # fmt: skip
+        fleet.vision.source_spec = AttachedCamera(fleet.world.world, fps)  # fmt: skip
         service = Service(fleet.components, bus=bus, session=s, name="bench-latency")
         serve = asyncio.ensure_future(service.serve())
         try:

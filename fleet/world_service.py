@@ -139,3 +139,32 @@ class WorldService:
         image = self.world.frame(t)
         ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         return ok, np.asarray(jpeg).tobytes()
+
+
+class AttachedCamera:
+    """The simulated camera attached to the vision host (a ``vision.sources`` FrameSource):
+    ``read()`` renders the world as it is now. The capture time is stamped when the frame is
+    complete, as a real camera stamps the end of its exposure."""
+
+    def __init__(self, world: SimWorld, fps: float, clock: Callable[[], float] = time.time) -> None:
+        from vision.sources import SourceInfo, SourceStats
+
+        g = world.geometry
+        self.world, self.clock = world, clock
+        self.info = SourceInfo("sim", "sim", int(g.width), int(g.height), float(fps))
+        self.stats = SourceStats()
+        self.state = "ok"
+        self._seq = 0
+
+    def read(self):
+        from vision.sources import Frame
+
+        if self.state == "closed":
+            return None
+        image = self.world.frame(self.clock())
+        self._seq += 1
+        self.stats.frames += 1
+        return Frame(self._seq, self.clock(), image)
+
+    def close(self) -> None:
+        self.state = "closed"

@@ -360,12 +360,21 @@ class Scheduler:
 
     # -- output -------------------------------------------------------------------------
     def next_due(self) -> float:
-        """Time of the next slot or early frame (``-inf`` before the first ``due``)."""
+        """Time of the next frame to send: an early frame, or the next slot whose robot still
+        needs its keep-alive (slots already served by early frames are not woken for);
+        ``-inf`` before the first ``due``."""
         if self._next is None:
             return -math.inf
         gap = self.early_gap * self.period
+        when = self._next
+        k = self._cursor
+        for _ in range(len(self._order)):
+            if when - self._order[k].last_sent >= gap:
+                break
+            when += self.slot
+            k = (k + 1) % len(self._order)
         early = [r.last_sent + gap for r in self._order if r.fresh]
-        return min(self._next, *early) if early else self._next
+        return min(when, *early) if early else when
 
     def due(self, now: float) -> list[DownFrame]:
         """Frames of fresh commands, then of the slots that have come by ``now``, at most one
