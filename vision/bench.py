@@ -1,17 +1,21 @@
 """``cellfleet bench vision``: detection + tracking per frame, N robots, W x H (DESIGN.md §7).
 
 One run renders a short clip of N robots driving small circles (the simulated camera of
-``sim.render``, default 45-degree tilt), then times, frame by frame and interleaved so that
-a noisy shared machine affects all of them alike:
+``sim.render``, default 45-degree tilt, the field of view of the 1280 px camera at any
+resolution) and times, on the same frames:
 
-- ``track``: the ROI tracker (ArUco, windows around the predictions),
-- ``full``: this project's full-frame ArUco search (native decode + window re-read),
+- ``track``: the ROI tracker (ArUco: markers followed from their predicted corners, windows
+  and whole-frame scans when needed),
+- ``full``: this project's full-frame ArUco search (native decode, then a re-read of every
+  candidate through the window search),
 - ``baseline_aruco``: plain ``cv2.aruco.ArucoDetector`` with default parameters on the
   whole grey frame (what a lab would run out of the box),
 
-and the same tracker on a colour-bar clip (``colorbars_*`` keys). Medians in ms; ``speedup``
-is baseline / track. Accuracy against the renderer's ground truth and detection rates are
-reported too, so a fast but blind tracker shows up as such.
+and the same tracker on a colour-bar clip (``colorbars_*`` keys). The methods take the clip
+in blocks of frames in turn, for a few rounds, so that load from the rest of a shared machine
+spreads over all of them alike. Medians in ms; ``speedup`` is baseline / track. Accuracy
+against the renderer's ground truth and detection rates are reported too, so a fast but
+blind tracker shows up as such.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ def bench_vision(
     seed: int = 1,
     warmup: int = 5,
     rounds: int = 3,
+    block: int = 10,
 ) -> dict[str, object]:
     """The bench dict; see the module docstring for the keys."""
     if robots < 1 or width < 64 or height < 64 or frames <= warmup:
@@ -97,45 +102,49 @@ def bench_vision(
     scene_ids = set(ids.tolist())
     pos_err: list[float] = []
     head_err: list[float] = []
-    # Whole passes over the clip, each method in turn, a few rounds: every method sees the
-    # same frames, and load from the rest of the machine spreads over all of them.
+    # Each method over the same frames, in blocks of ``block`` frames taken in turn, for a
+    # few rounds: load from the rest of a shared machine spreads over all three alike, and
+    # every method meets each frame cold, as it would arrive from a camera.
     for r in range(rounds):
         tracker = Tracker(make_detector("aruco", dictionary=dictionary), ids.tolist())
-        for k, img in enumerate(clip):
-            t0 = time.perf_counter()
-            found = tracker.update(img, float(t[k]), first if k == 0 else None)
-            dt = time.perf_counter() - t0
-            if k < warmup:
-                continue
-            track_s.append(dt)
-            if r == 0:
-                seen += len(found)
-                for j, i in enumerate(ids):
-                    d = found.get(int(i))
-                    if d is not None:
-                        pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
-                        head_err.append(
-                            math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau)))
-                        )
         full_detector = make_detector("aruco", dictionary=dictionary)
-        for k, img in enumerate(clip):
-            t0 = time.perf_counter()
-            full = full_detector.detect(img)
-            dt = time.perf_counter() - t0
-            if k >= warmup:
-                full_s.append(dt)
+        for b0 in range(0, frames, block):
+            span = range(b0, min(b0 + block, frames))
+            for k in span:
+                t0 = time.perf_counter()
+                found = tracker.update(clip[k], float(t[k]), first if k == 0 else None)
+                dt = time.perf_counter() - t0
+                if k < warmup:
+                    continue
+                track_s.append(dt)
                 if r == 0:
-                    got = {d.marker_id for d in full}
-                    full_seen += len(got & scene_ids)
-                    full_false += len(got - scene_ids)
-        for k, img in enumerate(clip):
-            t0 = time.perf_counter()
-            _, base_ids, _ = baseline.detectMarkers(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
-            dt = time.perf_counter() - t0
-            if k >= warmup:
-                base_s.append(dt)
-                if r == 0 and base_ids is not None:
-                    base_seen += len(set(base_ids.ravel().tolist()) & scene_ids)
+                    seen += len(found)
+                    for j, i in enumerate(ids):
+                        d = found.get(int(i))
+                        if d is not None:
+                            pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+                            head_err.append(
+                                math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau)))
+                            )
+            for k in span:
+                t0 = time.perf_counter()
+                full = full_detector.detect(clip[k])
+                dt = time.perf_counter() - t0
+                if k >= warmup:
+                    full_s.append(dt)
+                    if r == 0:
+                        got = {d.marker_id for d in full}
+                        full_seen += len(got & scene_ids)
+                        full_false += len(got - scene_ids)
+            for k in span:
+                t0 = time.perf_counter()
+                gray = cv2.cvtColor(clip[k], cv2.COLOR_BGR2GRAY)
+                _, base_ids, _ = baseline.detectMarkers(gray)
+                dt = time.perf_counter() - t0
+                if k >= warmup:
+                    base_s.append(dt)
+                    if r == 0 and base_ids is not None:
+                        base_seen += len(set(base_ids.ravel().tolist()) & scene_ids)
         if r == 0:
             full_scans = tracker.stats.full_scans
             followed = tracker.stats.followed / max(tracker.stats.detections, 1)
@@ -175,28 +184,30 @@ def bench_vision(
     bpos: list[float] = []
     for r in range(rounds):
         bars = Tracker(make_detector("colorbars"), ids.tolist())
-        for k, img in enumerate(bars_clip):
-            t0 = time.perf_counter()
-            found = bars.update(img, float(t[k]), first if k == 0 else None)
-            dt = time.perf_counter() - t0
-            if k < warmup:
-                continue
-            bt.append(dt)
-            if r == 0:
-                bseen += len(found)
-                for j, i in enumerate(ids):
-                    d = found.get(int(i))
-                    if d is not None:
-                        e = math.hypot(d.x - u[k, j], d.y - v[k, j])
-                        bpos.append(e)
-                        bswaps += e > 5.0  # reported as robot i, but it is another robot
         bars_full = make_detector("colorbars")
-        for k, img in enumerate(bars_clip):
-            t0 = time.perf_counter()
-            bars_full.detect(img)
-            dt = time.perf_counter() - t0
-            if k >= warmup:
-                bf.append(dt)
+        for b0 in range(0, frames, block):
+            span = range(b0, min(b0 + block, frames))
+            for k in span:
+                t0 = time.perf_counter()
+                found = bars.update(bars_clip[k], float(t[k]), first if k == 0 else None)
+                dt = time.perf_counter() - t0
+                if k < warmup:
+                    continue
+                bt.append(dt)
+                if r == 0:
+                    bseen += len(found)
+                    for j, i in enumerate(ids):
+                        d = found.get(int(i))
+                        if d is not None:
+                            e = math.hypot(d.x - u[k, j], d.y - v[k, j])
+                            bpos.append(e)
+                            bswaps += e > 5.0  # reported as robot i, but it is another
+            for k in span:
+                t0 = time.perf_counter()
+                bars_full.detect(bars_clip[k])
+                dt = time.perf_counter() - t0
+                if k >= warmup:
+                    bf.append(dt)
     out.update(
         colorbars_track_ms_median=_ms(bt),
         colorbars_full_ms_median=_ms(bf),

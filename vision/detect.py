@@ -715,17 +715,20 @@ def _soft_blobs(
     ok &= (x > r[:, 0]) & (y > r[:, 1]) & (x + w < r[:, 2]) & (y + h < r[:, 3])
     if not np.any(ok):
         return empty, empty
-    is_front = np.bincount(labels[front > 0], minlength=n)[1:] * 2 > area
     grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
-    ys, xs = np.nonzero(grown)
-    lab = grown[ys, xs]
-    wgt = chroma[ys, xs].astype(np.float64)
+    # Everything below on the few pixels of the grown components only.
+    idx = np.flatnonzero(grown)
+    lab = grown.ravel()[idx]
+    wgt = chroma.ravel()[idx].astype(np.float64)
+    ys, xs = np.divmod(idx, labels.shape[1])
     m00 = np.bincount(lab, wgt, minlength=n)[1:]
     m10 = np.bincount(lab, wgt * xs, minlength=n)[1:]
     m01 = np.bincount(lab, wgt * ys, minlength=n)[1:]
-    core = labels > 0
-    peak = np.bincount(labels[core], chroma[core].astype(np.float64), minlength=n)[1:]
-    peak /= np.maximum(area, 1)
+    core_lab = labels.ravel()[idx]
+    core = core_lab > 0
+    peak = np.bincount(core_lab[core], wgt[core], minlength=n)[1:] / np.maximum(area, 1)
+    in_front = core & (front.ravel()[idx] > 0)
+    is_front = np.bincount(core_lab[in_front], minlength=n)[1:] * 2 > area
     ok &= m00 > 0
     with np.errstate(divide="ignore", invalid="ignore"):
         pts = np.stack([m10 / m00, m01 / m00], axis=-1)
@@ -743,6 +746,9 @@ def _soft_blobs(
 class ColorBarDetector:
     """The paper's robots: a front and a back colour bar (defaults red and blue).
 
+    ``window_scale``: the tracker's window half-size per apparent size (the bars lie within
+    half a marker side of the centre, so windows can be tighter than for ArUco).
+
     Window search: the windows are packed into one mosaic, converted to HSV once,
     segmented with ``cv2.inRange`` and measured with one connected-components pass per
     colour. Full-frame search: one coarse segmentation of the whole frame finds the front
@@ -751,6 +757,7 @@ class ColorBarDetector:
 
     kind = "colorbars"
     anonymous = True
+    window_scale = 0.7
 
     def __init__(
         self,

@@ -216,9 +216,11 @@ class Tracker:
         self, t: float, predicted: Mapping[int, tuple[float, float]]
     ) -> dict[int, _Pred]:
         out: dict[int, _Pred] = {}
+        # A detector may know its robots need less room (colour bars) than the default.
+        scale = min(self.window_scale, getattr(self.detector, "window_scale", self.window_scale))
         for rid, tr in self.tracks.items():
             size = tr.size if math.isfinite(tr.size) else 16.0
-            half = self.window_scale * size + self.window_margin_px
+            half = scale * size + self.window_margin_px
             half += self.window_growth_px * tr.missed
             half = min(max(half, self.min_half_px), self.max_half_px)
             p = predicted.get(rid)
