@@ -35,7 +35,8 @@ def build_references(
             rid: OffsetRef(leader, off)
             for rid, off in zip(mission.robots, mission.formation.offsets, strict=True)
         }
-    assert mission.goto is not None  # guaranteed by Mission.__post_init__
+    if mission.goto is None:  # Mission.__post_init__ guarantees one of the three
+        raise ValueError("mission: one of trajectory, formation, goto is required")
     goals = np.array(mission.goto.goals, float)
     here = np.array([positions.get(r, goals[i]) for i, r in enumerate(mission.robots)], float)
     order = assign_goals(here, goals) if mission.goto.assign else np.arange(len(goals))

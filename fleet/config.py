@@ -16,7 +16,7 @@ from typing import Annotated, Literal
 import msgspec
 
 from control.params import Avoidance, Gains, Model
-from fleet.errors import BadInput, describe_validation_error
+from fleet.errors import BadInput, describe_validation_error, read_input
 from fleet.keys import DEFAULT_SITE
 from fleet.missions import DEFAULT_FAIL_AFTER_S
 from fleet.session import ZenohSettings
@@ -193,9 +193,4 @@ def parse(text: str | bytes, source: str = "config") -> FleetConfig:
 
 def load(path: str | Path) -> FleetConfig:
     """Reads and validates a fleet config file."""
-    p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as exc:
-        raise BadInput(f"--config: cannot read {p}: {exc.strerror}") from exc
-    return parse(text, str(p))
+    return parse(read_input(path, "--config"), str(path))

@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from control.angles import heading_vector
@@ -327,18 +328,8 @@ class ControllerService:
     def _send_stop(self, i: int) -> None:
         r = self.robots[i]
         self._seq += 1
-        now = self.clock()
-        self.cmd_pub[r].put(
-            WheelCommand(
-                rid=r,
-                seq=self._seq,
-                t=now,
-                t_frame=now,
-                u_left=0.0,
-                u_right=0.0,
-                ttl_ms=self.ttl_ms,
-            )
-        )
+        cmd = WheelCommand.stop(r, self._seq, self.clock())
+        self.cmd_pub[r].put(msgspec.structs.replace(cmd, ttl_ms=self.ttl_ms))
 
     def _publish_state(
         self, i: int, mode: str, *, force: bool = False, err=None, ref=None, pos=None,

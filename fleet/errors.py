@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import msgspec
 
 
@@ -22,3 +24,12 @@ def field_of(exc: msgspec.ValidationError | msgspec.DecodeError) -> tuple[str, s
         message, _, path = text.rpartition(" - at `$")
         return path.rstrip("`").lstrip(".") or "<root>", message
     return "<root>", text
+
+
+def read_input(path: str | Path, label: str) -> bytes:
+    """The bytes of a file the user named; :class:`BadInput` (``label: reason``) otherwise."""
+    p = Path(path)
+    try:
+        return p.read_bytes()
+    except OSError as exc:
+        raise BadInput(f"{label}: cannot read {p}: {exc.strerror or exc}") from exc

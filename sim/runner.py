@@ -155,7 +155,7 @@ def run_scenario(
         lost = est.lost
         # --- missions -> references ------------------------------------------------------
         for i, plan in enumerate(plans):
-            _advance_plan(plan, t, est.pos, slot, scn, plans, i)
+            _advance_plan(plan, t, est.pos, slot, scn, i, ids[i])
             if plan.ref is None:
                 active[i] = False
                 continue
@@ -197,7 +197,9 @@ def run_scenario(
     return RunResult(scn, arrays, report, ids, obstacles, wall)
 
 
-def _advance_plan(plan: _RobotPlan, t: float, est_pos, slot, scn: Scenario, plans, i) -> None:
+def _advance_plan(
+    plan: _RobotPlan, t: float, est_pos, slot, scn: Scenario, i: int, rid: int
+) -> None:
     """Finishes the active mission when due and starts the next one whose start has come."""
     if plan.mission is not None:
         m = plan.mission
@@ -218,4 +220,4 @@ def _advance_plan(plan: _RobotPlan, t: float, est_pos, slot, scn: Scenario, plan
             refs = build_references(m, positions)
             # A multi-robot mission starts for every robot at once: the runner treats each
             # robot's copy independently, they share t0 because they share start times.
-            plan.mission, plan.ref, plan.t0 = m, refs[list(slot)[i]], max(t, start)
+            plan.mission, plan.ref, plan.t0 = m, refs[rid], max(t, start)

@@ -13,7 +13,7 @@ import msgspec
 
 from control.params import Avoidance, JacobianEstimator, Model
 from control.specs import Mission, Point, Radius
-from fleet.errors import BadInput, describe_validation_error
+from fleet.errors import BadInput, describe_validation_error, read_input
 from sim.physics import RobotDynamics
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
@@ -114,12 +114,7 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 def load_scenario(path: str | Path) -> Scenario:
     """Reads and validates a scenario file; :class:`BadInput` names the field."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise BadInput(f"{path}: {exc.strerror or exc}") from exc
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_input(path, str(path)), str(path))
 
 
 def parse_scenario(data: bytes | str, origin: str = "<scenario>") -> Scenario:

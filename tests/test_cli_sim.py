@@ -22,8 +22,8 @@ def test_sim_run_writes_report_and_plots(tmp_path):
     assert proc.returncode == 0, proc.stderr
     report = json.loads((out / "report.json").read_text())
     assert {"name", "duration", "wall_s", "robots", "fleet"} <= report.keys()
-    assert REPORT_KEYS <= report["robots"]["1"].keys()
-    assert FLEET_KEYS <= report["fleet"].keys()
+    assert report["robots"]["1"].keys() >= REPORT_KEYS
+    assert report["fleet"].keys() >= FLEET_KEYS
     for png in ("path.png", "error.png", "velocities.png", "jacobians.png", "avoidance.png"):
         data = (out / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scenario_helpers import shipped, with_camera, with_controller
 
 from sim.runner import run_scenario
-from scenario_helpers import shipped, with_camera, with_controller
 
 
 def rms(scn) -> float:

@@ -3,8 +3,8 @@ and the ROI tracker."""
 
 import msgspec
 import pytest
-
 from scenario_helpers import shipped
+
 from sim.runner import run_scenario
 
 

@@ -7,12 +7,12 @@ import subprocess
 import sys
 
 import msgspec
+from scenario_helpers import shipped
 
 from fleet.bus import Bus
 from fleet.lifecycle import Service
 from fleet.realtime import MissionSubmitter, build_fleet, realtime_report
 from fleet.session import ZenohSettings, free_tcp_endpoint, session
-from scenario_helpers import shipped
 from sim.runner import run_scenario
 
 REPORT_KEYS = {"rms_err_px", "max_err_px", "final_err_px", "jv", "jw",
@@ -47,7 +47,7 @@ def test_realtime_circle_tracks_within_1_5x_of_lockstep():
     assert fleet.vision.frames > 0.8 * 20 * scn.duration  # it really ran at the camera rate
     stats = fleet.radio.gateway.stats()
     assert stats["frames_sent"] > 0.8 * 20 * scn.duration  # and really through the bytes
-    assert REPORT_KEYS <= report["robots"]["1"].keys()
+    assert report["robots"]["1"].keys() >= REPORT_KEYS
 
 
 def test_demo_headless_exits_0_and_writes_its_report(tmp_path):
@@ -61,7 +61,7 @@ def test_demo_headless_exits_0_and_writes_its_report(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert set(report["robots"]) == {"1", "2", "3", "4"}
     for r in report["robots"].values():
-        assert REPORT_KEYS <= r.keys()
+        assert r.keys() >= REPORT_KEYS
         assert r["rms_err_px"] is not None and r["rms_err_px"] < 25.0
     assert report["fleet"]["collisions"] == 0
     assert (out / "path.png").stat().st_size > 10_000
