@@ -1,0 +1,144 @@
+"""The controller component over real zenoh on loopback: poses in, commands and states out.
+
+The test plays vision and the mission manager with its own zenoh session (real puts of the
+contract's JSON), so the controller's watchdog, bad-input handling and shutdown are seen
+from the outside.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import msgspec
+import pytest
+
+from control.specs import CircleSpec, Mission
+from fleet.bus import Bus
+from fleet.controller_service import ControllerService, RobotSetup
+from fleet.lifecycle import Service
+from fleet.messages import Assignment, Pose, RobotState, WheelCommand
+from fleet.session import free_tcp_endpoint, loopback, session
+
+SITE = "ctl"
+
+
+@pytest.fixture
+async def rig():
+    ep = free_tcp_endpoint()
+    with (
+        session(loopback(ep, listen=True, site=SITE)) as s_ctl,
+        session(loopback(ep, listen=False, site=SITE)) as s_test,
+    ):
+        bus = Bus(s_ctl, SITE)
+        ctrl = ControllerService(bus, [RobotSetup(1), RobotSetup(2)])
+        service = Service([ctrl], bus=bus, grace_s=2.0)
+        task = asyncio.ensure_future(service.serve())
+        test = Bus(s_test, SITE)
+        await test.wait_alive("controller", "0")
+        cmds = test.inbox(test.keys.robot_cmd("*"), WheelCommand)
+        states = test.latest(test.keys.robot_state("*"), RobotState, fetch=True)
+        assign = {r: test.publisher(test.keys.robot_assign(r), Assignment | None, latched=True)
+                  for r in (1, 2)}  # fmt: skip
+        poses = {r: test.publisher(test.keys.robot_pose(r), Pose) for r in (1, 2)}
+        yield {"test": test, "ctrl": ctrl, "service": service, "task": task, "cmds": cmds,
+               "states": states, "assign": assign, "poses": poses}  # fmt: skip
+        if not task.done():
+            service.handle_exit()
+            await asyncio.wait_for(task, 10)
+
+
+def circle(rid: int) -> Assignment:
+    m = Mission(id=f"c{rid}", robots=[rid],
+                trajectory=CircleSpec(center=(640.0, 360.0), radius=75.0, omega=0.2))  # fmt: skip
+    return Assignment(rid=rid, mission=m, t_start=time.time())
+
+
+async def feed_poses(rig, rids, seconds: float, fps: float = 20.0, start_seq: int = 0) -> int:
+    """Plays vision: a pose per robot per frame, robots standing on the circle."""
+    seq = start_seq
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        seq += 1
+        t = time.time()
+        for rid in rids:
+            rig["poses"][rid].put(Pose(rid=rid, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + rid,
+                                       phi=math.pi / 2, size=14.0))  # fmt: skip
+        await asyncio.sleep(1.0 / fps)  # the camera's frame period (this test is the camera)
+    return seq
+
+
+def drain(rig) -> list[WheelCommand]:
+    out = []
+    while (item := rig["cmds"].get_nowait()) is not None:
+        if item.ok:
+            out.append(item.value)
+    return out
+
+
+async def next_cmd(rig, pred, timeout: float = 3.0) -> tuple[float, WheelCommand]:
+    deadline = time.monotonic() + timeout
+    while True:
+        item = await asyncio.wait_for(rig["cmds"].get(), max(deadline - time.monotonic(), 0.01))
+        if item.ok and pred(item.value):
+            return item.t_recv, item.value
+
+
+async def test_commands_follow_frames_and_stop_within_300ms_of_the_last_pose(rig):
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    await feed_poses(rig, (1, 2), 1.0)
+    t_last_pose = time.monotonic()
+    _, cmd = await next_cmd(rig, lambda c: c.rid == 1 and abs(c.u_left) + abs(c.u_right) > 0.01)
+    assert -1 <= cmd.u_left <= 1 and cmd.t_frame <= cmd.t
+    t_stop, _ = await next_cmd(rig, lambda c: c.rid == 1 and c.u_left == 0 and c.u_right == 0)
+    assert t_stop - t_last_pose <= 0.3
+    st = rig["states"]
+    await st.wait_for(lambda: (s := st.get(st.keyexpr.replace("*", "1"))) is not None
+                      and s.mode == "lost", 1.0, "lost")  # fmt: skip
+
+
+async def test_garbage_and_nan_poses_are_ignored_and_the_other_robot_drives_on(rig):
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    test = rig["test"]
+    key1 = test.keys.robot_pose(1)
+    for bad in (b"not json", b'{"rid": 1, "x": NaN}', b'{"rid": 1, "cam": "cam0", "seq": 1, '
+                b'"t": 1.0, "x": 1e300, "y": 1.0, "phi": 0.0}', b"\xff\xfe"):  # fmt: skip
+        test.session.put(key1, bad)
+    seq = 0
+    for _ in range(30):  # robot 2 is seen, robot 1 only sends garbage
+        seq += 1
+        test.session.put(key1, b'{"rid": 1, "seq": "x"}')
+        rig["poses"][2].put(Pose(rid=2, cam="cam0", seq=seq, t=time.time(), x=715.0, y=362.0,
+                                 phi=math.pi / 2, size=14.0))  # fmt: skip
+        await asyncio.sleep(0.05)
+    _, cmd2 = await next_cmd(rig, lambda c: c.rid == 2 and abs(c.u_left) + abs(c.u_right) > 0.01)
+    assert math.isfinite(cmd2.u_left) and math.isfinite(cmd2.u_right)
+    # robot 1 never got a usable pose: it only ever received stop
+    seen1 = [c for c in drain(rig) if c.rid == 1]
+    assert all(c.u_left == 0 and c.u_right == 0 for c in seen1)
+    assert rig["ctrl"].bus.bad_messages >= 4
+
+
+async def test_shutdown_commands_stop_to_every_robot(rig):
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    await feed_poses(rig, (1, 2), 0.8)
+    rig["service"].handle_exit()
+    await asyncio.wait_for(rig["task"], 10)
+    last = {c.rid: c for c in drain(rig)}
+    assert set(last) == {1, 2}
+    assert all(c.u_left == 0 and c.u_right == 0 for c in last.values())
+
+
+async def test_unassigned_robot_is_idle_and_not_driven(rig):
+    rig["assign"][1].put(None)
+    await feed_poses(rig, (1,), 0.6)
+    cmds = [c for c in drain(rig) if c.rid == 1]
+    assert cmds and all(c.u_left == 0 and c.u_right == 0 for c in cmds)
+    st = rig["states"]
+    s = st.get(st.keyexpr.replace("*", "1"))
+    assert s is not None and s.mode == "idle" and s.mission_id is None
+    assert msgspec.json.decode(msgspec.json.encode(s), type=RobotState) == s
