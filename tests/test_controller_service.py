@@ -107,9 +107,7 @@ async def test_garbage_and_nan_poses_are_ignored_and_the_other_robot_drives_on(r
     for bad in (b"not json", b'{"rid": 1, "x": NaN}', b'{"rid": 1, "cam": "cam0", "seq": 1, '
                 b'"t": 1.0, "x": 1e300, "y": 1.0, "phi": 0.0}', b"\xff\xfe"):  # fmt: skip
         test.session.put(key1, bad)
-    seq = 0
-    for _ in range(30):  # robot 2 is seen, robot 1 only sends garbage
-        seq += 1
+    for seq in range(1, 31):  # robot 2 is seen, robot 1 only sends garbage
         test.session.put(key1, b'{"rid": 1, "seq": "x"}')
         rig["poses"][2].put(Pose(rid=2, cam="cam0", seq=seq, t=time.time(), x=715.0, y=362.0,
                                  phi=math.pi / 2, size=14.0))  # fmt: skip
@@ -128,7 +126,15 @@ async def test_shutdown_commands_stop_to_every_robot(rig):
     await feed_poses(rig, (1, 2), 0.8)
     rig["service"].handle_exit()
     await asyncio.wait_for(rig["task"], 10)
-    last = {c.rid: c for c in drain(rig)}
+    last: dict[int, WheelCommand] = {}
+    inbox = rig["cmds"]
+    await inbox.wait_for(lambda: len(inbox) > 0, 1.0, "commands")
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline and not (
+        set(last) == {1, 2} and all(c.u_left == c.u_right == 0 for c in last.values())
+    ):
+        last.update({c.rid: c for c in drain(rig)})
+        await asyncio.sleep(0.02)  # bounded: the stops are in flight on loopback
     assert set(last) == {1, 2}
     assert all(c.u_left == 0 and c.u_right == 0 for c in last.values())
 
