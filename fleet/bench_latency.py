@@ -19,6 +19,8 @@ import time
 
 import numpy as np
 
+RADIO = True
+
 
 def run(args: argparse.Namespace) -> dict:
     from fleet.errors import BadInput
@@ -42,7 +44,7 @@ async def _bench(n: int, fps: float, duration: float) -> dict:
     settings = ZenohSettings(mode="peer", listen=(free_tcp_endpoint(),))
     with session(settings) as s:
         bus = Bus(s, settings.site)
-        fleet = build_fleet(bus, scn, fps=fps, radio=True)
+        fleet = build_fleet(bus, scn, fps=fps, radio=RADIO)
         fleet.world.publish_frames = False
         fleet.vision.source_spec = AttachedCamera(fleet.world.world, fps)  # fmt: skip
         service = Service(fleet.components, bus=bus, session=s, name="bench-latency")
@@ -52,16 +54,19 @@ async def _bench(n: int, fps: float, duration: float) -> dict:
             await bus.wait_alive("vision", "cam0", 10.0)
             await submit_missions(bus, scn)
             await asyncio.sleep(2.0)  # warm up: tracks locked, Jacobians moving
-            ctrl, gw = fleet.controller, fleet.radio.gateway
+            ctrl = fleet.controller
             ctrl.frame_latency_ms.clear()
-            gw.latency_ms.clear()
+            if fleet.radio:
+                fleet.radio.gateway.latency_ms.clear()
             frames0, steps0 = fleet.vision.frames, ctrl.steps
             read0 = fleet.vision.source_spec.stats.frames
             await asyncio.sleep(duration)
             read = fleet.vision.source_spec.stats.frames - read0
             steps = ctrl.steps - steps0
             publish = np.array(ctrl.frame_latency_ms)
-            radio = np.array(gw.latency_ms)
+            radio = np.array(
+                fleet.radio.gateway.latency_ms if fleet.radio else ctrl.frame_latency_ms
+            )
             frames = fleet.vision.frames - frames0
         finally:
             service.handle_exit()

@@ -69,7 +69,9 @@ class RadioConfig(_Cfg):
     name: Name
     url: str
     baud: Annotated[int, msgspec.Meta(ge=1200, le=4_000_000)] = 115200
-    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 30.0  # commands/s per robot
+    rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = (
+        40.0  # frames/s per robot, above the camera fps
+    )
 
 
 class ZenohConfig(_Cfg):

@@ -125,7 +125,8 @@ def build_fleet(
         addresses = assign_addresses(ids)[0]  # rid -> 4-bit address
         pty = PtyRadio()
         closers.append(pty.close)
-        radio_svc = RadioService(bus, "radio0", pty.host_port, addresses, rate_hz=fps * 1.5)
+        # The radio's rate sits above the camera's, so each command goes out on arrival.
+        radio_svc = RadioService(bus, "radio0", pty.host_port, addresses, rate_hz=1.25 * fps)
         radio_kw = {"radio_url": pty.robot_port,
                     "radio_addresses": {a: r for r, a in addresses.items()}}  # fmt: skip
     world_svc = WorldService(bus, world, cam=cam, fps=fps, on_truth=recorder.on_truth, **radio_kw)

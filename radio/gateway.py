@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import math
 import threading
 import time
@@ -133,10 +132,10 @@ class RadioGateway:
         out_of_order. Never raises; thread-safe."""
         with self._lock:
             result = self.scheduler.submit(cmd, self._clock())
-        wake = self._wake
-        if wake is not None and result == "accepted":  # send it now, not at its slot
-            with contextlib.suppress(RuntimeError):  # loop closed: the gateway is stopping
-                wake[0].call_soon_threadsafe(wake[1].set)
+        if result == "accepted" and self._wake is not None:
+            # Send it from this thread, now: no hop through the loop, whose turn may be
+            # taken by the very controller step that produced the command.
+            self._tick()
         return result
 
     def on_session_lost(self) -> None:

@@ -248,6 +248,8 @@ class _Robot:
     last_stop_reason: str = "idle"  # why the robot is being sent stop
     fresh: bool = False  # a command arrived that no frame has carried yet
     last_sent: float = -math.inf
+    credit: float = 1.0  # frames this robot may send now (token bucket)
+    credit_t: float | None = None
     early_frames: int = 0  # frames sent on arrival, ahead of the robot's slot
 
 
@@ -259,13 +261,21 @@ class Scheduler:
     rid-sorted list, so the order is stable and every robot waits the same time.
 
     A fresh command does not wait for its robot's slot: it goes out at once, provided the
-    robot's previous frame is at least ``early_gap`` of a period old, and the robot's next
-    slot is then skipped if it comes within that gap. Each robot still gets about one frame
+    robot has frame credit: a token bucket filled at ``rate_hz`` and holding at most
+    ``burst`` frames, so a frame that went out late does not delay the next one, and no robot
+    ever gets more than ``rate_hz`` frames per second on average. A slot is used only by
+    a robot that has had no frame for ``keepalive_periods``: with commands at the configured
+    rate every frame is a fresh command sent on arrival; without, each robot hears its last
+    command (or stop) every other period. ``rate_hz`` is thus the most frames per robot per
+    second, the figure the capacity check uses. Each robot still gets about one frame
     per period (the load the capacity check assumed), but a command that answers a camera
     frame reaches the air with no scheduling delay.
     """
 
-    early_gap = 0.9  # fraction of a period between two frames to the same robot
+    burst = 2.0  # frames of credit a robot may save up (token bucket depth)
+    # A robot silent this many periods gets a keep-alive (its latest command again, or stop)
+    # at its slot; more than one, so a keep-alive never races a command that is just due.
+    keepalive_periods = 1.5
 
     def __init__(
         self,
@@ -365,16 +375,16 @@ class Scheduler:
         ``-inf`` before the first ``due``."""
         if self._next is None:
             return -math.inf
-        gap = self.early_gap * self.period
         when = self._next
         k = self._cursor
         for _ in range(len(self._order)):
-            if when - self._order[k].last_sent >= gap:
+            if when - self._order[k].last_sent >= self.keepalive_periods * self.period:
                 break
             when += self.slot
             k = (k + 1) % len(self._order)
-        early = [r.last_sent + gap for r in self._order if r.fresh]
-        return min(when, *early) if early else when
+        early = [self._credit_time(r) for r in self._order if r.fresh]
+        expiry = [r.received + self._ttl_s(r.command) for r in self._order if r.command]
+        return min([when, *early, *expiry])
 
     def due(self, now: float) -> list[DownFrame]:
         """Frames of fresh commands, then of the slots that have come by ``now``, at most one
@@ -382,10 +392,13 @@ class Scheduler:
         (counted as skipped)."""
         if self._next is None:
             self._next = now
-        gap = self.early_gap * self.period
+        keep = self.keepalive_periods * self.period  # a keep-alive only for silent robots
         frames: list[DownFrame] = []
         for robot in self._order:
-            if robot.fresh and now - robot.last_sent >= gap:
+            if robot.command is not None and self._stale(robot, robot.command, now):
+                robot.ttl_stops += 1
+                self._stop(robot, now, "ttl")  # a stale command: stop goes out at once
+            if robot.fresh and self._refill(robot, now) >= 1.0 - 1e-9:
                 robot.early_frames += 1
                 if robot.command is not None:
                     self.fresh_t_frames.append(robot.command.t_frame)
@@ -396,15 +409,29 @@ class Scheduler:
             robot = self._order[self._cursor]
             self._cursor = (self._cursor + 1) % len(self._order)
             self._next += self.slot
-            if now - robot.last_sent < gap:
-                continue  # an early frame already served this slot
+            if now - robot.last_sent < keep:
+                continue  # an early frame already served this period
             frames.append(self._frame_for(robot, now))
         if self._next <= now:
             self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
             self._next = now + self.slot
         return frames
 
+    def _refill(self, robot: _Robot, now: float) -> float:
+        if robot.credit_t is not None:
+            robot.credit = min(self.burst, robot.credit + (now - robot.credit_t) * self.rate_hz)
+        robot.credit_t = now
+        return robot.credit
+
+    def _credit_time(self, robot: _Robot) -> float:
+        """When the robot will have credit for one frame."""
+        if robot.credit >= 1.0 - 1e-9 or robot.credit_t is None:
+            return -math.inf
+        return robot.credit_t + (1.0 - robot.credit) / self.rate_hz
+
     def _frame_for(self, robot: _Robot, now: float) -> DownFrame:
+        self._refill(robot, now)
+        robot.credit -= 1.0  # a keep-alive may borrow: it is rare and keeps the robot safe
         robot.fresh = False
         robot.last_sent = now
         seq = robot.seq
@@ -429,9 +456,11 @@ class Scheduler:
             return Stop(robot.addr, seq, reply)
         return Wheels(robot.addr, seq, left, right, reply)
 
+    def _ttl_s(self, command: Command) -> float:
+        return min(command.ttl_ms, self.max_ttl_ms) / 1000.0
+
     def _stale(self, robot: _Robot, command: Command, now: float) -> bool:
-        ttl_s = min(command.ttl_ms, self.max_ttl_ms) / 1000.0
-        return now - robot.received > ttl_s
+        return now - robot.received > self._ttl_s(command)
 
     # -- introspection ------------------------------------------------------------------
     def robot_for_address(self, addr: int) -> int | None:

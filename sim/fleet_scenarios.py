@@ -15,8 +15,8 @@ def circles_scenario(
     """``n`` robots, each on its own 40 px circle on a grid that fits a 1280×720 image."""
     cols = int(np.ceil(np.sqrt(n * 16 / 9)))
     rows = int(np.ceil(n / cols))
-    xs = np.linspace(140, 1140, cols) if cols > 1 else np.array([640.0])
-    ys = np.linspace(130, 590, rows) if rows > 1 else np.array([360.0])
+    xs = np.linspace(170, 1090, cols) if cols > 1 else np.array([640.0])
+    ys = np.linspace(170, 590, rows) if rows > 1 else np.array([360.0])
     robots, missions = [], []
     for i in range(n):
         cx, cy = float(xs[i % cols]), float(ys[i // cols])

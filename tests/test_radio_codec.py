@@ -289,24 +289,39 @@ def test_assign_addresses_splits_large_fleets():
 
 def test_round_robin_one_frame_per_robot_per_period():
     sched = Scheduler({10: 0, 11: 1, 12: 2, 13: 3}, rate_hz=50.0)
+    sent = []
+    t = 0.0
+    k = 0
+    while t < 1.0 - 1e-9:
+        if k % 20 == 0:  # a fresh command per robot every period (20 ms), as a camera gives
+            for rid in (10, 11, 12, 13):
+                assert sched.submit(cmd(rid, k + 1, t, ttl_ms=10_000), now=t) == "accepted"
+        sent += [(t, f) for f in sched.due(t)]
+        t = round(t + 0.001, 9)
+        k += 1
+    counts = {a: sum(1 for _, f in sent if f.addr == a) for a in range(4)}
+    assert counts == {0: 50, 1: 50, 2: 50, 3: 50}
+    # every command went out the moment it arrived: one frame per robot per period
+    assert all(round(t * 1000) % 20 == 0 for t, _ in sent)
+    seqs = [f.seq for _, f in sent if f.addr == 2]  # per-address seq increments by one
+    assert seqs == list(range(50))
+    assert all(isinstance(f, Wheels) and f.left == 16384 for _, f in sent)
+
+
+def test_keepalive_without_new_commands_is_evenly_spread():
+    sched = Scheduler({10: 0, 11: 1, 12: 2, 13: 3}, rate_hz=50.0)
     for rid in (10, 11, 12, 13):
         assert sched.submit(cmd(rid, 1, 0.0, ttl_ms=10_000), now=0.0) == "accepted"
     sent = []
-    t = 0.0
-    while t < 1.0 - 1e-9:
+    for k in range(1000):
+        t = k / 1000
         sent += [(t, f) for f in sched.due(t)]
-        t += 0.001
-    counts = {a: sum(1 for _, f in sent if f.addr == a) for a in range(4)}
-    assert counts == {0: 50, 1: 50, 2: 50, 3: 50}
-    # the fresh commands go out at once, then the keep-alive frames are evenly spread:
-    # consecutive frames one slot (5 ms) apart, +- the 1 ms tick
-    assert [t for t, _ in sent[:4]] == [0.0] * 4
-    gaps = [b[0] - a[0] for a, b in itertools.pairwise(x for x in sent if x[0] >= 0.02)]
-    assert max(gaps) <= 0.0051 and min(gaps) >= 0.0039
-    # per-address seq increments by one
-    seqs = [f.seq for _, f in sent if f.addr == 2]
-    assert seqs == list(range(50))
-    assert all(isinstance(f, Wheels) and f.left == 16384 for _, f in sent)
+    assert [t for t, _ in sent[:4]] == [0.0] * 4  # the fresh commands: at once
+    for addr in range(4):  # then a keep-alive every other period, at the robot's own slot
+        times = [t for t, f in sent if f.addr == addr][1:]
+        gaps = [b - a for a, b in itertools.pairwise(times)]
+        assert len(times) >= 23 and all(abs(g - 0.04) < 0.0015 for g in gaps), gaps
+    assert all(isinstance(f, Wheels) for _, f in sent)
 
 
 def test_ttl_expiry_sends_stop_within_one_period():
@@ -426,7 +441,10 @@ def test_stall_restarts_schedule_without_burst():
 
 def test_reply_bit_every_nth_frame():
     sched = Scheduler({1: 0}, rate_hz=10.0, reply_every=3)
-    frames = [sched.due(k * 0.1)[0] for k in range(6)]
+    frames = []
+    for k in range(6):
+        sched.submit(cmd(1, k + 1, k * 0.1, ttl_ms=1000), now=k * 0.1)
+        frames.append(sched.due(k * 0.1)[0])
     assert [f.reply for f in frames] == [False, False, True, False, False, True]
 
 
@@ -441,7 +459,10 @@ def test_bench_radio_reports_the_contract_keys():
         result
     )
     assert result["robots"] == 20 and result["radios"] == 2
-    assert result["link_utilisation"] == pytest.approx(16 * 50 * 11 * 10 / 115200, abs=0.01)
+    # the link carries each fresh command (20 Hz controllers) and keep-alives, never more than
+    # the configured budget of 50 frames per robot per second
+    assert result["link_utilisation"] >= 16 * 20 * 11 * 10 / 115200 - 0.01
+    assert result["link_utilisation"] <= 16 * 50 * 11 * 10 / 115200 + 0.01
     assert result["frames"] == result["frames_decoded"] and result["decode_mismatches"] == 0
     assert result["frames_per_s"] > 0
 
@@ -459,16 +480,15 @@ def test_bench_radio_refuses_an_overloaded_link():
 def test_fresh_command_goes_out_at_once_without_raising_the_load():
     sched = Scheduler({1: 0, 2: 1, 3: 2, 4: 3}, rate_hz=30.0)
     frames: list = []
-    t = 0.0
-    while t < 2.0:
-        if abs(t / (1 / 30) - round(t / (1 / 30))) < 1e-6:  # a camera frame every 33 ms
+    for k in range(1200):  # 2 s in ticks of 1/600 s; a camera frame every 20 ticks
+        t = k / 600
+        if k % 20 == 0:
             for rid in (1, 2, 3, 4):
-                sched.submit(cmd(rid, round(t * 30) + 1, t, ttl_ms=500), now=t)
-            sent_now = sched.due(t)  # the gateway is woken by submit
-            assert {f.addr for f in sent_now} >= {0, 1, 2, 3} or t < 0.05
+                sched.submit(cmd(rid, k + 1, t, ttl_ms=500), now=t)
+            sent_now = sched.due(t)  # the gateway sends on submit
+            assert {f.addr for f in sent_now} == {0, 1, 2, 3}, (k, sent_now)
             frames += sent_now
         else:
             frames += sched.due(t)
-        t = round(t + 1 / 600, 9)
     per_robot = {a: sum(1 for f in frames if f.addr == a) for a in range(4)}
-    assert all(55 <= c <= 66 for c in per_robot.values()), per_robot  # ~one per period
+    assert per_robot == {0: 60, 1: 60, 2: 60, 3: 60}  # exactly one frame per command
