@@ -100,6 +100,7 @@ class Tracker:
     max_half_px: float = 96.0
     lost_after: int = 3
     lost_scan_every: int = 2
+    lost_fast_frames: int = 90  # frames a lost robot gets fast full scans; then full_scan_every
     full_scan_every: int = 30
     gate_sizes: float = 1.2  # anonymous matching: max distance to prediction, in sizes
     heading_weight: float = 1.0  # anonymous matching: cost of a 1 rad heading difference
@@ -142,7 +143,12 @@ class Tracker:
         dets = self._follow(image, t, preds)
         done = {d.marker_id for d in dets}
         # 2. The whole frame, when due.
-        lost_any = any(tr.state != "tracking" for tr in self.tracks.values())
+        # Fast rescans only for robots lost recently: a configured robot that never showed up,
+        # or one gone for long, must not cost a whole-frame search every other frame.
+        lost_any = any(
+            tr.state == "lost" and tr.missed <= self.lost_fast_frames
+            for tr in self.tracks.values()
+        )
         self._since_full += 1
         full = self._since_full >= self.full_scan_every or (
             lost_any and self._since_full >= self.lost_scan_every
