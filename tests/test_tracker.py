@@ -144,12 +144,22 @@ def test_whole_frame_only_when_needed() -> None:
     assert tracker.stats.full_scans == 2
     assert tracker.stats.followed >= 6 * 58
 
-    # A configured robot that never shows up: the whole frame every lost_scan_every frames.
-    absent = Tracker(make_detector("aruco"), [*ids, 40], lost_scan_every=2)
+    # A configured robot that never shows up costs only the periodic whole-frame scan (it
+    # would otherwise cost one every other frame, forever); one that was seen and vanished
+    # gets the fast rescans, every lost_scan_every frames.
+    absent = Tracker(make_detector("aruco"), [*ids, 40], lost_scan_every=2, full_scan_every=30)
     for k in range(20):
         absent.update(clip.frame(np.linspace(-1.0, 1.0, 6), np.zeros(6), np.zeros(6))[0], k / FPS)
-    assert absent.stats.full_scans == 10
+    assert absent.stats.full_scans == 1
     assert absent.states()[40] == "unseen"
+    gone = Tracker(make_detector("aruco"), ids, lost_scan_every=2, full_scan_every=30)
+    x = np.linspace(-1.0, 1.0, 6)
+    gone.update(clip.frame(x, np.zeros(6), np.zeros(6))[0], 0.0)
+    hidden = [True] * 5 + [False]
+    for k in range(1, 21):  # robot 5 leaves the picture
+        gone.update(clip.frame(x, np.zeros(6), np.zeros(6), visible=hidden)[0], k / FPS)
+    assert gone.states()[5] == "lost"
+    assert 8 <= gone.stats.full_scans <= 11
 
 
 def test_predictions_decide_anonymous_identities() -> None:
