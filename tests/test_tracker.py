@@ -139,9 +139,9 @@ def test_whole_frame_only_when_needed() -> None:
         y = np.full(6, 0.2) + 0.1 * np.cos(t + np.arange(6))
         img, _ = clip.frame(x, y, np.linspace(0, 3, 6) + 0.3 * t)
         assert set(tracker.update(img, t)) == set(ids)
-    # All robots seen from the first (full) scan on: one more periodic scan, otherwise the
-    # markers are followed from frame to frame.
-    assert tracker.stats.full_scans == 2
+    # All robots seen from the first (full) scan on: no other whole-frame scan, the markers
+    # are followed (and their bits checked) from frame to frame.
+    assert tracker.stats.full_scans == 1
     assert tracker.stats.followed >= 6 * 58
 
     # A configured robot that never shows up costs only the periodic whole-frame scan (it

@@ -146,11 +146,13 @@ class Tracker:
         # Fast rescans only for robots lost recently: a configured robot that never showed up,
         # or one gone for long, must not cost a whole-frame search every other frame.
         lost_any = any(
-            tr.state == "lost" and tr.missed <= self.lost_fast_frames
-            for tr in self.tracks.values()
+            tr.state == "lost" and tr.missed <= self.lost_fast_frames for tr in self.tracks.values()
         )
+        # The periodic scan looks for robots that are not being tracked; with every robot
+        # followed (and its bits checked each frame) there is nothing for it to find.
+        missing = self.open_set or any(tr.state != "tracking" for tr in self.tracks.values())
         self._since_full += 1
-        full = self._since_full >= self.full_scan_every or (
+        full = (missing and self._since_full >= self.full_scan_every) or (
             lost_any and self._since_full >= self.lost_scan_every
         )
         from_full: set[int] = set()
