@@ -109,7 +109,9 @@ class ControllerService:
         self.poses = self.bus.latest(k.robot_pose("*"), Pose)
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
-        self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
+        self.cmd_pub = {
+            r: self.bus.publisher(k.robot_cmd(r), WheelCommand, express=True) for r in self.robots
+        }
         self.state_pub = {
             r: self.bus.publisher(k.robot_state(r), RobotState, latched=True) for r in self.robots
         }
