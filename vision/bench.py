@@ -58,6 +58,19 @@ def _ms(samples: list[float]) -> float:
     return round(float(np.median(samples)) * 1e3, 3)
 
 
+def _time_frames(fn, span, warmup: int, times: list[float], after=None) -> None:
+    """Times ``fn(k)`` for each frame ``k`` of ``span``; past the warm-up, keeps the time
+    and hands the result to ``after(k, result)``."""
+    for k in span:
+        t0 = time.perf_counter()
+        result = fn(k)
+        dt = time.perf_counter() - t0
+        if k >= warmup:
+            times.append(dt)
+            if after is not None:
+                after(k, result)
+
+
 def bench_vision(
     robots: int = 16,
     width: int = 1280,
@@ -108,43 +121,44 @@ def bench_vision(
     for r in range(rounds):
         tracker = Tracker(make_detector("aruco", dictionary=dictionary), ids.tolist())
         full_detector = make_detector("aruco", dictionary=dictionary)
+
+        def tracked(k, found, r=r):
+            nonlocal seen
+            if r == 0:
+                seen += len(found)
+                for j, i in enumerate(ids):
+                    d = found.get(int(i))
+                    if d is not None:
+                        pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
+                        head_err.append(
+                            math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau)))
+                        )
+
+        def fully(k, found, r=r):
+            nonlocal full_seen, full_false
+            if r == 0:
+                got = {d.marker_id for d in found}
+                full_seen += len(got & scene_ids)
+                full_false += len(got - scene_ids)
+
+        def based(k, found, r=r):
+            nonlocal base_seen
+            if r == 0 and found is not None:
+                base_seen += len(set(found.ravel().tolist()) & scene_ids)
+
         for b0 in range(0, frames, block):
             span = range(b0, min(b0 + block, frames))
-            for k in span:
-                t0 = time.perf_counter()
-                found = tracker.update(clip[k], float(t[k]), first if k == 0 else None)
-                dt = time.perf_counter() - t0
-                if k < warmup:
-                    continue
-                track_s.append(dt)
-                if r == 0:
-                    seen += len(found)
-                    for j, i in enumerate(ids):
-                        d = found.get(int(i))
-                        if d is not None:
-                            pos_err.append(math.hypot(d.x - u[k, j], d.y - v[k, j]))
-                            head_err.append(
-                                math.degrees(abs(math.remainder(d.phi - phi[k, j], math.tau)))
-                            )
-            for k in span:
-                t0 = time.perf_counter()
-                full = full_detector.detect(clip[k])
-                dt = time.perf_counter() - t0
-                if k >= warmup:
-                    full_s.append(dt)
-                    if r == 0:
-                        got = {d.marker_id for d in full}
-                        full_seen += len(got & scene_ids)
-                        full_false += len(got - scene_ids)
-            for k in span:
-                t0 = time.perf_counter()
-                gray = cv2.cvtColor(clip[k], cv2.COLOR_BGR2GRAY)
-                _, base_ids, _ = baseline.detectMarkers(gray)
-                dt = time.perf_counter() - t0
-                if k >= warmup:
-                    base_s.append(dt)
-                    if r == 0 and base_ids is not None:
-                        base_seen += len(set(base_ids.ravel().tolist()) & scene_ids)
+            _time_frames(
+                lambda k, tr=tracker: tr.update(clip[k], float(t[k]), first if k == 0 else None),
+                span, warmup, track_s, tracked,
+            )  # fmt: skip
+            _time_frames(
+                lambda k, fd=full_detector: fd.detect(clip[k]), span, warmup, full_s, fully
+            )
+            _time_frames(
+                lambda k: baseline.detectMarkers(cv2.cvtColor(clip[k], cv2.COLOR_BGR2GRAY))[1],
+                span, warmup, base_s, based,
+            )  # fmt: skip
         if r == 0:
             full_scans = tracker.stats.full_scans
             followed = tracker.stats.followed / max(tracker.stats.detections, 1)
@@ -185,29 +199,25 @@ def bench_vision(
     for r in range(rounds):
         bars = Tracker(make_detector("colorbars"), ids.tolist())
         bars_full = make_detector("colorbars")
+
+        def bars_tracked(k, found, r=r):
+            nonlocal bseen, bswaps
+            if r == 0:
+                bseen += len(found)
+                for j, i in enumerate(ids):
+                    d = found.get(int(i))
+                    if d is not None:
+                        e = math.hypot(d.x - u[k, j], d.y - v[k, j])
+                        bpos.append(e)
+                        bswaps += e > 5.0  # reported as robot i, but it is another
+
         for b0 in range(0, frames, block):
             span = range(b0, min(b0 + block, frames))
-            for k in span:
-                t0 = time.perf_counter()
-                found = bars.update(bars_clip[k], float(t[k]), first if k == 0 else None)
-                dt = time.perf_counter() - t0
-                if k < warmup:
-                    continue
-                bt.append(dt)
-                if r == 0:
-                    bseen += len(found)
-                    for j, i in enumerate(ids):
-                        d = found.get(int(i))
-                        if d is not None:
-                            e = math.hypot(d.x - u[k, j], d.y - v[k, j])
-                            bpos.append(e)
-                            bswaps += e > 5.0  # reported as robot i, but it is another
-            for k in span:
-                t0 = time.perf_counter()
-                bars_full.detect(bars_clip[k])
-                dt = time.perf_counter() - t0
-                if k >= warmup:
-                    bf.append(dt)
+            _time_frames(
+                lambda k, tr=bars: tr.update(bars_clip[k], float(t[k]), first if k == 0 else None),
+                span, warmup, bt, bars_tracked,
+            )  # fmt: skip
+            _time_frames(lambda k, fd=bars_full: fd.detect(bars_clip[k]), span, warmup, bf)
     out.update(
         colorbars_track_ms_median=_ms(bt),
         colorbars_full_ms_median=_ms(bf),

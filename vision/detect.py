@@ -197,6 +197,23 @@ _NEXT = np.array([1, 2, 3, 0])
 _PREV = np.array([3, 0, 1, 2])
 
 
+def _square_to_quad(c: np.ndarray, degenerate: float) -> tuple[np.ndarray, ...]:
+    """Coefficients of the unit square -> quad homography of quads (M, 4, 2), Heckbert's
+    closed form: x = (a u + b v + x0) / (g u + h v + 1), y = (d u + e v + y0) / (same).
+    A degenerate quad gets ``g = h = degenerate``. Returns ``a, b, d, e, g, h, x0, y0``."""
+    x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
+    y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
+    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    det = dx1 * dy2 - dx2 * dy1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(det != 0, (dx3 * dy2 - dx2 * dy3) / det, degenerate)
+        h = np.where(det != 0, (dx1 * dy3 - dx3 * dy1) / det, degenerate)
+    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
+    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+    return a, b, d, e, g, h, x0, y0
+
+
 def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     """Image poses of square markers from their corners (M, 4, 2) in marker order (top-left,
     top-right, bottom-right, bottom-left of the printed marker, whose top is the robot's
@@ -208,17 +225,7 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     run counter-clockwise on the picture.
     """
     c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-    x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
-    y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-    det = dx1 * dy2 - dx2 * dy1
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(det != 0, (dx3 * dy2 - dx2 * dy3) / det, 0.0)
-        h = np.where(det != 0, (dx1 * dy3 - dx3 * dy1) / det, 0.0)
-    # Unit square (u, v) -> image: x = (a u + b v + c) / (g u + h v + 1), likewise y.
-    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
-    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+    a, b, d, e, g, h, x0, y0 = _square_to_quad(c, 0.0)
     w = 0.5 * (g + h) + 1.0  # at the centre u = v = 1/2
     nx, ny = 0.5 * (a + b) + x0, 0.5 * (d + e) + y0
     x, y = nx / w, ny / w
@@ -596,16 +603,7 @@ class ArucoMarkerDetector:
         c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
         if len(c) == 0:
             return np.zeros(0, bool)
-        x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
-        y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
-        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-        det = dx1 * dy2 - dx2 * dy1
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = (dx3 * dy2 - dx2 * dy3) / det
-            h = (dx1 * dy3 - dx3 * dy1) / det
-        a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
-        d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
+        a, b, d, e, g, h, x0, y0 = _square_to_quad(c, np.nan)  # degenerate: not a marker
         uu = (np.arange(36) % 6 + 0.5) / 6.0  # cell centres on the unit square
         vv = (np.arange(36) // 6 + 0.5) / 6.0
         w = g[:, None] * uu + h[:, None] * vv + 1.0
