@@ -9,7 +9,13 @@ import pytest
 CLI = [sys.executable, "-m", "fleet.cli"]
 REPORT_KEYS = {"rms_err_px", "max_err_px", "final_err_px", "jv", "jw",
                "min_obstacle_clearance_px", "arrived", "arrival_s"}  # fmt: skip
-FLEET_KEYS = {"collisions", "min_pair_distance_m", "min_pair_distance_px", "all_arrived", "makespan_s"}
+FLEET_KEYS = {
+    "collisions",
+    "min_pair_distance_m",
+    "min_pair_distance_px",
+    "all_arrived",
+    "makespan_s",
+}
 
 
 def cellfleet(*args, **kw) -> subprocess.CompletedProcess:
@@ -63,12 +69,16 @@ def test_missing_scenario_file_is_bad_input(tmp_path):
     assert proc.returncode == 2 and "no such scenario" in proc.stderr
 
 
-@pytest.mark.parametrize(("name", "keys"), [
-    ("sim", {"robots", "sim_s", "wall_s", "realtime_factor"}),
-    ("control", {"robots", "step_ms_median", "step_ms_p99"}),
+@pytest.mark.parametrize(("name", "keys", "extra"), [
+    ("sim", {"robots", "sim_s", "wall_s", "realtime_factor"}, []),
+    ("control", {"robots", "step_ms_median", "step_ms_p99"}, []),
+    ("vision", {"robots", "width", "height", "track_ms_median", "full_ms_median",
+                "baseline_aruco_ms_median", "speedup"}, ["--frames", "30"]),
+    ("radio", {"robots", "baud", "rate_hz_per_robot", "link_utilisation", "frames_per_s"}, []),
+    ("latency", {"robots", "fps", "p50_ms", "p99_ms", "max_ms", "dropped"}, []),
 ])  # fmt: skip
-def test_bench_prints_one_json_object(name, keys):
-    proc = cellfleet("bench", name, "--robots", "4", "--duration", "2", "--json")
+def test_bench_prints_one_json_object(name, keys, extra):
+    proc = cellfleet("bench", name, "--robots", "4", "--duration", "2", *extra, "--json")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert keys <= result.keys() and result["robots"] == 4
