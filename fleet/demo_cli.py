@@ -119,5 +119,7 @@ async def _demo(args, settings) -> int:
     write_plots(
         RunResult(scn, h, report, fleet.recorder.ids, obstacles, report["wall_s"]), args.out
     )
-    _summary(report, args.out)
+    lat = report.get("latency_ms") or {}
+    _summary(report, args.out, title=f"demo: {args.duration:.0f} s in real time, "
+             f"capture → command p50 {lat.get('p50', float('nan')):.1f} ms")  # fmt: skip
     return code

@@ -96,12 +96,13 @@ def _with_progress(run, scn, quiet: bool):
             state["bar"].stop()
 
 
-def _summary(report: dict, out: Path) -> None:
+def _summary(report: dict, out: Path, title: str | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
     table = Table(
-        title=f"{report['name']}: {report['duration']:.0f} s simulated in "
+        title=title
+        or f"{report['name']}: {report['duration']:.0f} s simulated in "
         f"{report['wall_s']:.2f} s ({report['realtime_factor']:.0f}× real time)"
     )
     for col in ("robot", "rms err px", "max err px", "Ĵ_v", "Ĵ_ω", "clearance px", "arrived"):
