@@ -133,15 +133,25 @@ class VisionService:
                 await asyncio.sleep(max(0.0, next_t - time.monotonic()))
                 if time.monotonic() - next_t > period:
                     next_t = time.monotonic()
-            frame = await asyncio.to_thread(self.capture.read)
-            if frame is None:
+            if not await asyncio.to_thread(self._read_and_process):
                 self.corrupt += 1
                 await asyncio.sleep(0.05)
-                continue
-            await self._process(frame.image, frame.t_capture, frame.seq, encoded=False)
+
+    def _read_and_process(self) -> bool:
+        """Worker thread: one frame from the local source, all the way to the poses."""
+        frame = self.capture.read()
+        if frame is None:
+            return False
+        self._process_frame(frame.image, frame.t_capture, frame.seq, False)
+        return True
 
     # -- per frame ---------------------------------------------------------------------
     async def _process(self, data, t: float, seq: int, *, encoded: bool) -> None:
+        await asyncio.to_thread(self._process_frame, data, t, seq, encoded)
+
+    def _process_frame(self, data, t: float, seq: int, encoded: bool) -> None:
+        """Worker thread (one at a time): decode, track, filter, publish the poses. The loop
+        is not involved, so a busy loop never delays a pose (zenoh puts are thread-safe)."""
         t0 = time.perf_counter()
         pred_pos, _ = self.est.predict(t)
         predicted = {
@@ -149,7 +159,7 @@ class VisionService:
             for i, m in enumerate(self.markers)
             if not self.est.lost[i]
         }
-        dets = await asyncio.to_thread(self._detect, data, t, predicted, encoded)
+        dets = self._detect(data, t, predicted, encoded)
         if dets is None:
             self.corrupt += 1
             return
@@ -171,7 +181,7 @@ class VisionService:
             mirrored += bool(d.mirrored)
         if found.any() and (mirrored > found.sum() / 2) != self.mirrored:
             self.mirrored = not self.mirrored
-            self._publish_info()
+            self.bus.post(self._publish_info)
         self.est.update(t, found, pos, phi, size)
         lost = self.est.lost
         phi_est = self.est.phi_wrapped
