@@ -115,6 +115,7 @@ class RadioGateway:
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
         # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
         self._started = self._clock()
         self.link = SerialLink(
             url,
@@ -227,7 +228,10 @@ class RadioGateway:
                     self._frames_sent += len(frames)
                     self._bytes_queued += len(data)
                     wall = time.time()
-                    self.latency_ms.extend((wall - t) * 1e3 for t in self.scheduler.fresh_t_frames)
+                    lat = [(wall - t) * 1e3 for t in self.scheduler.fresh_t_frames]
+                    self.latency_ms.extend(lat)
+                    self._latency_new.extend(lat)
+                    del self._latency_new[:-10_000]  # bounded if nobody reads stats
                 else:
                     self._frames_dropped += len(frames)
                 self.scheduler.fresh_t_frames.clear()
@@ -315,6 +319,14 @@ class RadioGateway:
                 "commands": counters,
                 "link": link,
             }
+            # capture -> bytes handed to the port of the commands sent since the last call
+            fresh, self._latency_new = self._latency_new, []
+            out["latency_ms"] = {
+                "n": len(fresh),
+                "p50": _percentile(fresh, 50),
+                "p99": _percentile(fresh, 99),
+                "recent": [round(x, 3) for x in fresh],
+            }
         with self._rx_lock:
             out["rx"] = self._decoder.stats.as_dict() | {"unexpected": self._rx_unexpected}
             replies = {addr: dict(entry) for addr, entry in self._replies.items()}
@@ -329,3 +341,10 @@ class RadioGateway:
     async def wait_connected(self, timeout: float) -> bool:
         """Waits (in a worker thread) until the port is open."""
         return await asyncio.to_thread(self.link.wait_connected, timeout)
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    ordered = sorted(values)
+    return round(ordered[min(len(ordered) - 1, int(q / 100.0 * len(ordered)))], 3)
