@@ -26,6 +26,7 @@ from typing import Protocol, cast, runtime_checkable
 import zenoh
 
 from fleet.bus import Bus
+from fleet.errors import BadInput
 from fleet.session import ZenohSettings, close, session
 
 log = logging.getLogger("cellfleet.lifecycle")
@@ -151,15 +152,16 @@ class Service:
                     await task
                 self.started.append(comp)  # it may hold half its resources: shut it down
                 return False
-            if task.exception() is not None:
-                log.error(
-                    "%s: startup of %s failed: %s",
-                    self.name,
-                    comp.name,
-                    task.exception(),
-                    exc_info=task.exception(),
-                )
-                self.exit_code = 1
+            exc = task.exception()
+            if exc is not None:
+                if isinstance(exc, BadInput):  # the user's to fix: one line, exit code 2
+                    log.error("%s: %s", comp.name, exc)
+                    self.exit_code = 2
+                else:
+                    log.error(
+                        "%s: startup of %s failed: %s", self.name, comp.name, exc, exc_info=exc
+                    )
+                    self.exit_code = 1
                 self.started.append(comp)
                 return False
             self.started.append(comp)
