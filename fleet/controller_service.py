@@ -106,12 +106,12 @@ class ControllerService:
     # -- lifecycle ---------------------------------------------------------------------
     async def startup(self) -> None:
         k = self.bus.keys
+        self._pose_key = {r: k.robot_pose(r) for r in self.robots}  # built once: hot path
+        self._assign_key = {r: k.robot_assign(r) for r in self.robots}
         self.poses = self.bus.latest(k.robot_pose("*"), Pose)
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
-        self.cmd_pub = {
-            r: self.bus.publisher(k.robot_cmd(r), WheelCommand, express=True) for r in self.robots
-        }
+        self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
         self.state_pub = {
             r: self.bus.publisher(k.robot_state(r), RobotState, latched=True) for r in self.robots
         }
@@ -142,7 +142,7 @@ class ControllerService:
 
     # -- frame handling ---------------------------------------------------------------
     def _pose(self, rid: int):
-        return self.poses.items.get(self.bus.keys.robot_pose(rid))
+        return self.poses.items.get(self._pose_key[rid])
 
     def _newest_seq(self) -> int:
         seqs = [it.value.seq for r in self.robots if (it := self._pose(r)) is not None]
@@ -220,9 +220,9 @@ class ControllerService:
                     np.column_stack([cmd.u_left, cmd.u_right]),
                 )
             )
-        for i, r in enumerate(self.robots):
-            if lost[i]:
-                continue  # the watchdog owns lost robots
+        sent = [i for i in range(len(self.robots)) if not lost[i]]  # the watchdog owns lost ones
+        for i in sent:  # commands first: the states can wait, the robots should not
+            r = self.robots[i]
             self._stopped[i] = False
             self._seq += 1
             self.cmd_pub[r].put(
@@ -236,6 +236,7 @@ class ControllerService:
                     ttl_ms=self.ttl_ms,
                 )
             )
+        for i in sent:
             latency = (t_sent - t_frame[i]) * 1e3
             self.frame_latency_ms.append(latency)
             mode = self._mode(i, active[i], finished[i], cmd.avoiding[i])
@@ -267,7 +268,7 @@ class ControllerService:
         finished = np.zeros(n, bool)
         live_keys = set()
         for i, r in enumerate(self.robots):
-            a = self.assign.get(self.bus.keys.robot_assign(r))
+            a = self.assign.get(self._assign_key[r])
             if a is None:
                 self._set_assignment(i, None, None)
                 continue

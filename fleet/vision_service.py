@@ -71,9 +71,7 @@ class VisionService:
 
         self.tracker = Tracker(make_detector(self.detector_kind), self.markers)
         k = self.bus.keys
-        self.pose_pub = {
-            r: self.bus.publisher(k.robot_pose(r), Pose, express=True) for r in self.rids
-        }
+        self.pose_pub = {r: self.bus.publisher(k.robot_pose(r), Pose) for r in self.rids}
         self.info_pub = self.bus.publisher(k.camera_info(self.cam), CameraInfo, latched=True)
         self._publish_info()
         self.obstacle_pubs = []
