@@ -39,7 +39,6 @@ class Recorder:
     ids: list[int]
     truth: dict[float, Truth] = field(default_factory=dict)
     steps: dict[float, StepRecord] = field(default_factory=dict)
-    done: dict[int, list[tuple[object, float]]] = field(default_factory=dict)
     t0: float | None = None
 
     def on_truth(self, truth: Truth) -> None:
