@@ -112,16 +112,10 @@ def build_components(bus, cfg, only: Sequence[str]) -> list:
     if "missions" in only:
         comps.append(MissionService.from_config(bus, cfg))
     est = EstimatorConfig(dt=1.0 / cam.fps, pos_noise_px=0.3)
-    from vision.estimation import kalata_gains
-
-    gains = (
-        kalata_gains(est.pos_accel_px_s2, est.pos_noise_px, est.dt),
-        kalata_gains(est.heading_accel_rad_s2, est.heading_noise_rad, est.dt),
-    )
     if "controller" in only:
         params = ControllerParams(gains=cfg.gains, model=cfg.model, avoidance=cfg.avoidance)
         robots = [RobotSetup(r.id, r.jv0, r.jw0) for r in cfg.robots]
-        comps.append(ControllerService(bus, robots, params, measurement_gains=gains))
+        comps.append(ControllerService(bus, robots, params, measurement_gains=est.gains()))
     if "radio" in only:
         comps.extend(_radios(bus, cfg))
     if "vision" in only:

@@ -63,7 +63,7 @@ class VisionService:
     @property
     def measurement_gains(self) -> tuple[tuple[float, float], tuple[float, float]]:
         """The alpha-beta gains the controllers must match (see ``control.observer``)."""
-        return (self.est.a_p, self.est.b_p), (self.est.a_h, self.est.b_h)
+        return self.est.cfg.gains()
 
     async def startup(self) -> None:
         from vision.detect import make_detector

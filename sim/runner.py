@@ -119,7 +119,7 @@ def run_scenario(
             heading_accel_rad_s2=tr.heading_accel_rad_s2, lost_after_s=tr.lost_after_s,
         ),
     )  # fmt: skip
-    ctrl.match_measurement_filter((est.a_p, est.b_p), (est.a_h, est.b_h))
+    ctrl.match_measurement_filter(*est.cfg.gains())
     obstacles = np.array([[*o.center, o.radius] for o in scn.obstacles], float).reshape(-1, 3)
     if observe is None and scn.vision == "pixels":
         from sim.pixels import PixelCamera

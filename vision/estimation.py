@@ -32,14 +32,21 @@ class EstimatorConfig:
     heading_accel_rad_s2: float = 6.0
     lost_after_s: float = 0.5
 
+    def gains(self) -> tuple[tuple[float, float], tuple[float, float]]:
+        """((alpha, beta) of position, (alpha, beta) of heading) — also what the Jacobian
+        estimator must match (``FleetController.match_measurement_filter``)."""
+        return (
+            kalata_gains(self.pos_accel_px_s2, self.pos_noise_px, self.dt),
+            kalata_gains(self.heading_accel_rad_s2, self.heading_noise_rad, self.dt),
+        )
+
 
 class PoseEstimator:
     """Alpha-beta filters on x, y and unwrapped phi for N robots."""
 
     def __init__(self, n: int, cfg: EstimatorConfig | None = None) -> None:
         self.cfg = c = cfg or EstimatorConfig()
-        self.a_p, self.b_p = kalata_gains(c.pos_accel_px_s2, c.pos_noise_px, c.dt)
-        self.a_h, self.b_h = kalata_gains(c.heading_accel_rad_s2, c.heading_noise_rad, c.dt)
+        (self.a_p, self.b_p), (self.a_h, self.b_h) = c.gains()
         self.pos = np.zeros((n, 2))
         self.vel = np.zeros((n, 2))
         self.phi = np.zeros(n)  # unwrapped
