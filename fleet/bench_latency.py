@@ -58,7 +58,6 @@ async def _bench(n: int, fps: float, duration: float) -> dict:
     from radio.scheduler import assign_addresses
     from sim.firmware import PtyRadio
     from sim.fleet_scenarios import circles_scenario
-    from sim.runner import camera_geometry
     from sim.world import SimWorld
     from vision.estimation import EstimatorConfig
 
@@ -74,8 +73,8 @@ async def _bench(n: int, fps: float, duration: float) -> dict:
     try:
         with session(settings) as s:
             bus = Bus(s, site)
-            geom = camera_geometry(scn)
-            world = SimWorld.from_image_poses(geom, ids, [r.image_pose for r in scn.robots])
+            world = SimWorld.from_scenario(scn)
+            geom = world.geometry
             world_svc = WorldService(
                 bus, world, fps=fps, radio_url=pty.robot_port, publish_frames=False,
                 radio_addresses={a: r for r, a in addresses.items()},

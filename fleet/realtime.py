@@ -24,7 +24,7 @@ from fleet.mission_service import MissionService
 from fleet.missions import MissionManager
 from fleet.vision_service import VisionService
 from fleet.world_service import WorldService
-from sim.runner import camera_geometry, controller_params
+from sim.runner import controller_params
 from sim.scenario import Scenario
 from sim.world import SimWorld, Truth
 from vision.estimation import EstimatorConfig
@@ -101,15 +101,10 @@ def build_fleet(
     ``radio``: commands go controller -> radio gateway -> bytes on a pty pair -> simulated
     robot firmware -> world, as with real robots; otherwise the world takes the commands
     from zenoh directly."""
-    geom = camera_geometry(scn)
-    ids = [r.id for r in scn.robots]
-    markers = {r.id: (r.marker_id if r.marker_id is not None else r.id) for r in scn.robots}
-    world = SimWorld.from_image_poses(
-        geom, ids, [r.image_pose for r in scn.robots], marker_ids=[markers[i] for i in ids],
-        dynamics=scn.dynamics, obstacles_px=[(*o.center, o.radius) for o in scn.obstacles],
-        style="aruco" if scn.detector == "aruco" else "colorbars",
-        marker_height_m=scn.camera.marker_height_m, seed=scn.seed,
-    )  # fmt: skip
+    geom = scn.camera.geometry()
+    world = SimWorld.from_scenario(scn)
+    ids = world.ids
+    markers = dict(zip(ids, world.marker_ids, strict=True))
     recorder = Recorder(ids)
     closers = []
     radio_svc = None

@@ -162,28 +162,17 @@ def _radios(bus, cfg) -> list:
 
 
 def _world(bus, cfg):
-    import numpy as np
-
+    from fleet.errors import BadInput
     from fleet.world_service import WorldService
-    from sim.camera import PinholeCamera
-    from sim.runner import camera_geometry
-    from sim.world import SimWorld, floor_pose_of
+    from sim.world import SimWorld
 
     scn = load_sim_scenario(cfg.sim.scenario)
     by_id = {r.id: r for r in scn.robots}
     missing = [r.id for r in cfg.robots if r.id not in by_id]
     if missing:
-        from fleet.errors import BadInput
-
         raise BadInput(f"sim.scenario: robot {missing[0]} of the config is not in the scenario")
-    geom = camera_geometry(scn)
-    marker_cam = PinholeCamera(geom, plane_z=scn.camera.marker_height_m)
-    floor = [floor_pose_of(by_id[r.id], marker_cam) for r in cfg.robots]
-    world = SimWorld(
-        geom, [r.id for r in cfg.robots], np.array(floor),
-        marker_ids=[r.marker for r in cfg.robots], dynamics=scn.dynamics,
-        obstacles_px=[(*o.center, o.radius) for o in scn.obstacles],
-        marker_height_m=scn.camera.marker_height_m, seed=scn.seed,
+    world = SimWorld.from_scenario(
+        scn, [by_id[r.id] for r in cfg.robots], marker_ids=[r.marker for r in cfg.robots],
         style="aruco" if cfg.camera.detector == "aruco" else "colorbars",
     )  # fmt: skip
     radio_kw = {}

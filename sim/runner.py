@@ -18,7 +18,7 @@ from control.params import ControllerParams, Gains
 from control.plan import build_references
 from control.specs import Mission
 from control.trajectory import Reference
-from sim.camera import CameraGeometry, PinholeCamera
+from sim.camera import PinholeCamera
 from sim.physics import RobotPhysics
 from sim.scenario import Scenario
 from sim.world import floor_pose_of
@@ -78,14 +78,6 @@ def controller_params(scn: Scenario) -> ControllerParams:
     )
 
 
-def camera_geometry(scn: Scenario) -> CameraGeometry:
-    c = scn.camera
-    return CameraGeometry(
-        width=c.width, height=c.height, focal_px=c.focal_px, tilt_deg=c.tilt_deg,
-        yaw_deg=c.yaw_deg, roll_deg=c.roll_deg, height_m=c.height_m, mirrored=c.mirrored,
-    )  # fmt: skip
-
-
 def run_scenario(
     scn: Scenario,
     progress: Callable[[float, float], None] | None = None,
@@ -98,7 +90,7 @@ def run_scenario(
     """
     wall0 = time.perf_counter()
     rng = np.random.default_rng(scn.seed)
-    geom = camera_geometry(scn)
+    geom = scn.camera.geometry()
     cam = PinholeCamera(geom, plane_z=scn.camera.marker_height_m)
     ids = [r.id for r in scn.robots]
     slot = {rid: i for i, rid in enumerate(ids)}

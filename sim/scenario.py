@@ -14,6 +14,7 @@ import msgspec
 from control.params import Avoidance, JacobianEstimator, Model
 from control.specs import Mission, Point, Radius
 from fleet.errors import BadInput, describe_validation_error, read_input
+from sim.camera import CameraGeometry
 from sim.physics import RobotDynamics
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e6)]
@@ -36,6 +37,14 @@ class CameraSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     mirrored: bool = False
     marker_height_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.05
     marker_side_m: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.08
+
+    def geometry(self) -> CameraGeometry:
+        """The pinhole model of this camera."""
+        return CameraGeometry(
+            width=self.width, height=self.height, focal_px=self.focal_px,
+            tilt_deg=self.tilt_deg, yaw_deg=self.yaw_deg, roll_deg=self.roll_deg,
+            height_m=self.height_m, mirrored=self.mirrored,
+        )  # fmt: skip
 
 
 class ControllerSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

@@ -73,11 +73,23 @@ class SimWorld:
             )
 
     @classmethod
-    def from_image_poses(cls, geometry: CameraGeometry, ids, image_poses, **kw) -> SimWorld:
-        """Robots placed where the camera should see them (px, px, image heading)."""
-        cam = PinholeCamera(geometry, plane_z=kw.get("marker_height_m", 0.05))
-        floor = np.array([cam.floor_pose(*p) for p in image_poses], float).reshape(-1, 3)
-        return cls(geometry, ids, floor, **kw)
+    def from_scenario(
+        cls, scn, robots=None, marker_ids: Sequence[int] | None = None, **kw
+    ) -> SimWorld:
+        """The world of scenario ``scn``: its camera, robots (``robots``: a subset, in this
+        order), dynamics, obstacles and marker style; markers default to the scenario's."""
+        geometry = scn.camera.geometry()
+        robots = list(scn.robots if robots is None else robots)
+        marker_cam = PinholeCamera(geometry, plane_z=scn.camera.marker_height_m)
+        floor = np.array([floor_pose_of(r, marker_cam) for r in robots], float).reshape(-1, 3)
+        if marker_ids is None:
+            marker_ids = [r.marker_id if r.marker_id is not None else r.id for r in robots]
+        kw.setdefault("style", "aruco" if scn.detector == "aruco" else "colorbars")
+        return cls(
+            geometry, [r.id for r in robots], floor, marker_ids=marker_ids,
+            dynamics=scn.dynamics, obstacles_px=[(*o.center, o.radius) for o in scn.obstacles],
+            marker_height_m=scn.camera.marker_height_m, seed=scn.seed, **kw,
+        )  # fmt: skip
 
     def command(self, rid: int, u_left: float, u_right: float) -> None:
         """Holds a wheel command for robot ``rid``; non-finite values stop it."""
