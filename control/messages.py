@@ -49,6 +49,8 @@ Unit = Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)]
 Millis = Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
 Rid = Annotated[int, msgspec.Meta(ge=0, le=65535)]
 Seq = Annotated[int, msgspec.Meta(ge=0)]
+Px2 = Annotated[float, msgspec.Meta(ge=-1e10, le=1e10)]  # px²
+NonNegPx2 = Annotated[float, msgspec.Meta(ge=0.0, le=1e10)]
 
 RobotMode = Literal[
     "idle", "tracking", "avoiding", "holding", "lost", "stopped", "error", "blocked"
@@ -78,6 +80,28 @@ class Pose(_Msg):
     # extensions: the filter's full image-plane velocity (px/s); absent: v along phi
     vx: Finite | None = None
     vy: Finite | None = None
+    # extension: apparent marker shape S = J J^T (sxx, sxy, syy), px², J's columns the images
+    # of the marker's two side vectors; a disc one marker side across spans sqrt(n^T S n) px
+    # along unit image direction n (a tilted view foreshortens one axis, which ``size``,
+    # sqrt(area), hides). Absent: isotropic, (size², 0, size²).
+    shape: tuple[NonNegPx2, Px2, NonNegPx2] | None = None
+
+    def __post_init__(self) -> None:
+        # Positive semi-definite, so n^T S n >= 0 for every n (a square root never fails).
+        if self.shape is not None:
+            sxx, sxy, syy = self.shape
+            if sxy * sxy > sxx * syy * (1.0 + 1e-9) + 1e-12:
+                raise ValueError("shape must be positive semi-definite (sxy² <= sxx syy)")
+
+    def extent(self, nx: float, ny: float) -> float:
+        """Apparent extent (px) of a disc one marker side across along the image direction
+        (nx, ny) (normalised here): sqrt(n^T S n), or ``size`` without a shape."""
+        norm2 = nx * nx + ny * ny
+        if self.shape is None or not norm2 > 0.0:
+            return self.size
+        sxx, sxy, syy = self.shape
+        q = (sxx * nx * nx + 2.0 * sxy * nx * ny + syy * ny * ny) / norm2
+        return math.sqrt(max(q, 0.0))
 
 
 class WheelCommand(_Msg):

@@ -124,6 +124,22 @@ class PinholeCamera:
         jw = (dv * dup - du * dvp) / n2
         return uv[..., 0], uv[..., 1], phi, jv, jw
 
+    def marker_shape(
+        self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, side_m: float
+    ) -> np.ndarray:
+        """True apparent shapes (N, 3) ``sxx, sxy, syy`` (px², as ``Pose.shape``) of square
+        markers ``side_m`` a side at floor poses (x, y, theta) on this camera's plane:
+        S = J Jᵀ, J's columns the images of the marker's side vectors along and across the
+        heading (the projection's derivative at the centre, as vision measures it)."""
+        xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1).reshape(-1, 2)
+        _, m = self.local_jacobian(xy)
+        th = np.asarray(theta, float).reshape(-1)
+        c, s = np.cos(th) * side_m, np.sin(th) * side_m
+        sides = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+        j = m @ sides  # (N, 2, 2): columns along and across the heading, px per side
+        jj = j @ np.swapaxes(j, -1, -2)
+        return np.stack([jj[:, 0, 0], jj[:, 0, 1], jj[:, 1, 1]], axis=-1)
+
     def floor_pose(self, u: float, v: float, phi: float) -> tuple[float, float, float]:
         """Back-projects an image pose onto the floor (for ``image_pose`` in scenarios)."""
         xy = self.back_project(np.array([[u, v]]))[0]

@@ -115,7 +115,10 @@ def run_scenario(
             seen = (rng.random(n) >= scn.camera.drop_rate) & world.camera.in_view(true_pos)
             pos = np.where(seen[:, None], true_pos + rng.normal(0.0, noise_px, (n, 2)), np.nan)
             phi = truth.phi + rng.normal(0.0, noise_h, n)
-            sightings = Sightings(seen, pos, phi, truth.jv / k_v * marker_side)
+            floor = truth.floor
+            shape = world.camera.marker_shape(floor[:, 0], floor[:, 1], floor[:, 2], marker_side)
+            shape = np.where(seen[:, None], shape, np.nan)
+            sightings = Sightings(seen, pos, phi, truth.jv / k_v * marker_side, shape=shape)
         for pose in vision.observe(t, sightings, k) if sightings is not None else ():
             latest[pose.rid] = ReceivedPose(pose, t)
         # --- missions -> assignments, then the fleet step -----------------------------

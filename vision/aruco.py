@@ -7,7 +7,8 @@ a projected square keeps straight edges), because the corner refinements built i
 are off by 0.5-1 px on markers this small, and every decode is checked against the marker's
 own 36 cells (``verify``), which drops misreads. The centre is the image of the marker
 square's centre under the square-to-quad homography (where the diagonals meet) and the
-heading is that homography's derivative there. A marker seen through a mirrored view does
+heading is that homography's derivative there; so is the apparent shape (the images of the
+marker's two sides at its centre). A marker seen through a mirrored view does
 not decode (or decodes as another id): in ``mirror="auto"`` mode the detector reads the
 flipped picture as well until one reading has won three full-frame scans, and reports
 ``mirrored`` from the corner order (counter-clockwise on the picture). ``track(image,
@@ -63,10 +64,14 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     top-right, bottom-right, bottom-left of the printed marker, whose top is the robot's
     front).
 
-    Returns ``x, y, phi, size, mirrored`` (each (M,)): the image of the square's centre, the
+    Returns ``x, y, phi, size, mirrored, shape``: the image of the square's centre, the
     coherent heading of the image of the marker's "up" at that centre (both from the
-    square-to-quad homography, Heckbert's closed form), sqrt(area), and whether the corners
-    run counter-clockwise on the picture.
+    square-to-quad homography, Heckbert's closed form), sqrt(area), whether the corners run
+    counter-clockwise on the picture (each (M,)), and the apparent shape (M, 3) ``sxx, sxy,
+    syy`` (px²) of S = J Jᵀ, J the homography's derivative at the centre (its columns: the
+    images of the marker's two sides there). sqrt(nᵀ S n) is the marker's extent along the
+    unit image direction n: a tilted view foreshortens one axis, which sqrt(area) averages
+    away.
     """
     c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
     a, b, d, e, g, h, x0, y0 = _square_to_quad(c, 0.0)
@@ -76,14 +81,24 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     # Forward is -v (towards the top edge): derivative of the projection w.r.t. v.
     fx = -(b * w - nx * h) / (w * w)
     fy = -(e * w - ny * h) / (w * w)
+    # Across (+u, towards the right edge): derivative w.r.t. u.
+    rx = (a * w - nx * g) / (w * w)
+    ry = (d * w - ny * g) / (w * w)
+    shape = np.stack([rx * rx + fx * fx, rx * ry + fx * fy, ry * ry + fy * fy], axis=-1)
     area2 = _shoelace(c) * 2.0
-    return x, y, np.arctan2(-fy, fx), np.sqrt(np.abs(area2) / 2.0), area2 < 0.0
+    size = np.sqrt(np.abs(area2) / 2.0)
+    return x, y, np.arctan2(-fy, fx), size, area2 < 0.0, shape
 
 
-def quad_pose(corners: np.ndarray) -> tuple[float, float, float, float, bool]:
+def quad_pose(
+    corners: np.ndarray,
+) -> tuple[float, float, float, float, bool, tuple[float, float, float]]:
     """``quad_poses`` for one marker (4, 2)."""
-    x, y, phi, size, mirrored = quad_poses(np.asarray(corners)[None])
-    return float(x[0]), float(y[0]), float(phi[0]), float(size[0]), bool(mirrored[0])
+    x, y, phi, size, mirrored, shape = quad_poses(np.asarray(corners)[None])
+    sxx, sxy, syy = (float(v) for v in shape[0])
+    return float(x[0]), float(y[0]), float(phi[0]), float(size[0]), bool(mirrored[0]), (
+        sxx, sxy, syy,
+    )  # fmt: skip
 
 
 def _shoelace(c: np.ndarray) -> np.ndarray:
@@ -386,14 +401,15 @@ class ArucoMarkerDetector:
     def _detections(
         self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
     ) -> list[Detection]:
-        xs, ys, phis, sizes, mirrored = quad_poses(corners)
+        xs, ys, phis, sizes, mirrored, shapes = quad_poses(corners)
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
         )
+        shape = [tuple(map(float, sh)) if np.isfinite(sh).all() else None for sh in shapes]
         return [
-            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m), c)
-            for i, x, y, p, s, q, m, c in zip(
-                ids, xs, ys, phis, sizes, quality, mirrored, corners, strict=True
+            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m), c, sh)
+            for i, x, y, p, s, q, m, c, sh in zip(
+                ids, xs, ys, phis, sizes, quality, mirrored, corners, shape, strict=True
             )
             if math.isfinite(x) and math.isfinite(y) and math.isfinite(p)
         ]

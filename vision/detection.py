@@ -45,6 +45,10 @@ class Detection:
     # ArUco: the marker's corners (4, 2) in marker order, frame px (lets the tracker follow
     # the marker from frame to frame without decoding it again).
     corners: np.ndarray | None = field(default=None, compare=False, repr=False)
+    # Apparent marker shape (sxx, sxy, syy), px², as ``control.messages.Pose.shape``: under a
+    # tilted view the extent along a direction, not sqrt(area), is what keeps robots apart.
+    # None where the detector cannot tell (colour bars: the bars give one length only).
+    shape: tuple[float, float, float] | None = None
 
 
 class Detector(Protocol):

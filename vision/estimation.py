@@ -89,6 +89,7 @@ class PoseEstimator:
         self.phi = np.zeros(n)  # unwrapped
         self.omega = np.zeros(n)
         self.size = np.zeros(n)
+        self.shape = np.full((n, 3), np.nan)  # sxx, sxy, syy px² (NaN: never measured)
         self.t_seen = np.full(n, -np.inf)
         self.t = np.full(n, np.nan)  # time of the state
         self.initialised = np.zeros(n, bool)
@@ -115,8 +116,11 @@ class PoseEstimator:
         pos: np.ndarray,
         phi: np.ndarray,
         size: np.ndarray | None = None,
+        shape: np.ndarray | None = None,
     ) -> None:
-        """One frame at time ``t``: ``detected`` (N,) marks the robots with a measurement."""
+        """One frame at time ``t``: ``detected`` (N,) marks the robots with a measurement.
+        ``size`` (N,) and ``shape`` (N, 3) are smoothed like each other (0.8 old, 0.2 new): a
+        marker's apparent size changes slowly, its measurement jitters."""
         detected = detected & np.isfinite(pos).all(axis=1) & np.isfinite(phi)
         dt = np.where(self.initialised, t - np.nan_to_num(self.t, nan=t), 0.0)
         dt = np.maximum(dt, 1e-6)
@@ -143,6 +147,12 @@ class PoseEstimator:
             self.size = np.where(
                 ok, np.where(self.size > 0, 0.8 * self.size + 0.2 * size, size), self.size
             )
+        if shape is not None:
+            shape = np.asarray(shape, float).reshape(-1, 3)
+            ok = (detected & np.isfinite(shape).all(axis=1))[:, None]
+            known = np.isfinite(self.shape).all(axis=1)[:, None]
+            smoothed = np.where(known, 0.8 * self.shape + 0.2 * shape, shape)
+            self.shape = np.where(ok, smoothed, self.shape)
         self.initialised |= detected
         self.t_seen = np.where(detected, t, self.t_seen)
         self.t = np.full_like(self.t, t)

@@ -34,16 +34,20 @@ class Sightings:
     phi: np.ndarray  # (N,) rad
     size: np.ndarray  # (N,) px
     mirrored: int = 0  # how many of the found markers were seen mirrored
+    # (N, 3) apparent marker shape sxx, sxy, syy (px², ``Pose.shape``); NaN rows where not
+    # seen or not known (colour bars), None: no detector of this frame knows shapes
+    shape: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n: int) -> Sightings:
         return cls(np.zeros(n, bool), np.full((n, 2), np.nan), np.full(n, np.nan),
-                   np.full(n, np.nan))  # fmt: skip
+                   np.full(n, np.nan), shape=np.full((n, 3), np.nan))  # fmt: skip
 
     @classmethod
     def from_detections(cls, markers: Sequence[int], dets) -> Sightings:
         """The tracker's ``{marker: Detection}`` in slot order."""
         s = cls.empty(len(markers))
+        shapes = np.full((len(markers), 3), np.nan)
         mirrored = 0
         for i, m in enumerate(markers):
             d = dets.get(m)
@@ -53,8 +57,11 @@ class Sightings:
             s.pos[i] = (d.x, d.y)
             s.phi[i] = d.phi
             s.size[i] = d.size
+            shape = getattr(d, "shape", None)
+            if shape is not None:
+                shapes[i] = shape
             mirrored += bool(d.mirrored)
-        return cls(s.found, s.pos, s.phi, s.size, mirrored)
+        return cls(s.found, s.pos, s.phi, s.size, mirrored, shapes)
 
 
 def tracker_for(
@@ -118,7 +125,7 @@ class VisionStep:
     def observe(self, t: float, s: Sightings, seq: int) -> list[Pose]:
         """One filter step with this frame's sightings; the poses of every robot not lost."""
         est = self.est
-        est.update(t, s.found, s.pos, s.phi, s.size)
+        est.update(t, s.found, s.pos, s.phi, s.size, s.shape)
         # what the filter took as a measurement (it ignores non-finite sightings)
         self.found = s.found & np.isfinite(s.pos).all(axis=1) & np.isfinite(s.phi)
         lost = est.lost
@@ -127,6 +134,7 @@ class VisionStep:
         v = est.vel[:, 0] * heading_x + est.vel[:, 1] * heading_y
         quality = np.where(est.fresh, FOUND_QUALITY,
                            np.where(self.found, RESTART_QUALITY, PREDICTED_QUALITY))  # fmt: skip
+        shapes = _published_shapes(est.shape)
         poses = []
         for i, rid in enumerate(self.rids):
             if lost[i]:
@@ -146,6 +154,23 @@ class VisionStep:
                     quality=float(quality[i]),
                     vx=float(est.vel[i, 0]),
                     vy=float(est.vel[i, 1]),
+                    shape=shapes[i],
                 )
             )
         return poses
+
+
+def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | None]:
+    """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
+    measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
+    rounded matrix stays positive semi-definite; None where unknown."""
+    out: list[tuple[float, float, float] | None] = []
+    for row in shape:
+        if not np.isfinite(row).all():
+            out.append(None)
+            continue
+        sxx, syy = round(max(float(row[0]), 0.0), 2), round(max(float(row[2]), 0.0), 2)
+        bound = float(np.sqrt(sxx * syy))
+        sxy = min(max(round(float(row[1]), 2), -bound), bound)
+        out.append((sxx, sxy, syy))
+    return out

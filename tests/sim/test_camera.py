@@ -56,3 +56,37 @@ def test_marker_plane_is_seen_displaced_from_the_floor():
 def test_impossible_geometry_is_refused():
     with pytest.raises(ValueError, match="tilt_deg"):
         CameraGeometry(tilt_deg=85)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    tilt=st.floats(0, 60), yaw=st.floats(-180, 180), roll=st.floats(-10, 10),
+    x=st.floats(-0.8, 0.8), y=st.floats(-0.6, 0.8), theta=st.floats(-np.pi, np.pi),
+)  # fmt: skip
+def test_marker_shape_is_what_the_projected_corners_show(tilt, yaw, roll, x, y, theta):
+    """The ideal camera's shape is the derivative of the projected marker square at its
+    centre: what vision's ``quad_poses`` measures on exact corners, whatever the heading."""
+    from vision.aruco import quad_poses
+
+    cam = PinholeCamera(CameraGeometry(tilt_deg=tilt, yaw_deg=yaw, roll_deg=roll), plane_z=0.05)
+    side = 0.08
+    c, s = np.cos(theta), np.sin(theta)
+    # marker order: front-left, front-right, back-right, back-left (robot x forward, y left)
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * side / 2
+    corners = cam.project(local @ np.array([[c, -s], [s, c]]).T + (x, y))
+    shape = cam.marker_shape(np.array([x]), np.array([y]), np.array([theta]), side)
+    np.testing.assert_allclose(shape, quad_poses(corners[None])[5], rtol=1e-6, atol=1e-6)
+    turned = cam.marker_shape(np.array([x]), np.array([y]), np.array([theta + 1.0]), side)
+    np.testing.assert_allclose(turned, shape, rtol=1e-9, atol=1e-9)  # J Jᵀ forgets the heading
+    sxx, sxy, syy = shape[0]
+    assert sxx > 0 and syy > 0 and sxy * sxy <= sxx * syy
+
+
+def test_far_markers_of_a_tilted_view_look_wider_than_tall():
+    cam = PinholeCamera(CameraGeometry(tilt_deg=45.0), plane_z=0.05)
+    (u,), (v,), *_ = cam.project_pose(np.array([0.0]), np.array([2.0]), np.array([0.0]))
+    ((sxx, sxy, syy),) = cam.marker_shape(np.array([0.0]), np.array([2.0]), np.array([0.0]), 0.08)
+    assert u == pytest.approx(640.0) and v < 100.0
+    assert np.sqrt(sxx / syy) > 1.9 and sxy == pytest.approx(0.0, abs=1e-9)
+    ((sxx0, _, syy0),) = cam.marker_shape(np.zeros(1), np.zeros(1), np.zeros(1), 0.08)
+    assert 1.3 < np.sqrt(sxx0 / syy0) < np.sqrt(sxx / syy)  # less so at the image centre

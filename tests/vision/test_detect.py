@@ -9,6 +9,7 @@ import pytest
 
 from sim.camera import CameraGeometry, PinholeCamera
 from sim.render import FrameRenderer
+from vision.aruco import quad_pose, quad_poses
 from vision.colorbars import detect_obstacles
 from vision.detect import make_detector
 from vision.detection import Detection
@@ -142,6 +143,55 @@ def test_apparent_size_is_the_projected_marker_side() -> None:
     assert d.size == pytest.approx(math.sqrt(area), rel=0.03)
     assert d.corners is not None and d.corners.shape == (4, 2)
     assert 0.5 < d.quality <= 1.0
+    # the shape: the true one of the marker on its plane, to a few percent
+    ideal = PinholeCamera(g, plane_z=z).marker_shape([0.2], [0.1], [0.7], s)[0]
+    assert d.shape is not None
+    assert d.shape[0] == pytest.approx(ideal[0], rel=0.05)
+    assert d.shape[2] == pytest.approx(ideal[2], rel=0.05)
+    assert abs(d.shape[1] - ideal[1]) < 0.05 * math.sqrt(ideal[0] * ideal[2])
+
+
+def _squashed(side: float, angle: float, squash: float, centre=(300.0, 200.0)) -> np.ndarray:
+    """Corners (4, 2) of a square ``side`` px in marker order, turned by ``angle``, then
+    shrunk ``squash`` times vertically (a far marker under a tilted view, to first order)."""
+    c, s = math.cos(angle), math.sin(angle)
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * side / 2
+    return local @ np.array([[c, -s], [s, c]]).T * (1.0, 1.0 / squash) + centre
+
+
+def test_quad_shape_of_a_square_is_isotropic() -> None:
+    for angle in (0.0, 0.4, 2.5):
+        *_, size, mirrored, (sxx, sxy, syy) = quad_pose(_squashed(12.0, angle, 1.0))
+        assert not mirrored and size == pytest.approx(12.0)
+        assert math.sqrt(sxx) == pytest.approx(12.0) and math.sqrt(syy) == pytest.approx(12.0)
+        assert sxy == pytest.approx(0.0, abs=1e-9)
+
+
+def test_quad_shape_sees_foreshortening_whatever_the_heading() -> None:
+    """A square squashed 3:1 vertically: 3 times as wide as tall along the axes, whichever
+    way the marker is turned, while sqrt(area) is the one number between the two."""
+    angles = np.linspace(-3.0, 3.0, 7)
+    quads = np.stack([_squashed(15.0, a, 3.0) for a in angles])
+    x, y, _, size, _, shape = quad_poses(quads)
+    np.testing.assert_allclose(np.column_stack([x, y]), [[300.0, 200.0]] * 7, atol=1e-9)
+    sxx, sxy, syy = shape.T
+    np.testing.assert_allclose(sxx / syy, 9.0, rtol=1e-9)
+    np.testing.assert_allclose(np.sqrt(sxx), 15.0, rtol=1e-9)  # extent along x
+    np.testing.assert_allclose(np.sqrt(syy), 5.0, rtol=1e-9)  # extent along y
+    np.testing.assert_allclose(sxy, 0.0, atol=1e-9)
+    np.testing.assert_allclose(size, math.sqrt(15.0 * 5.0), rtol=1e-9)
+    # sqrt(det S) is the area of the (affine) quad
+    np.testing.assert_allclose(np.sqrt(sxx * syy - sxy * sxy), size**2, rtol=1e-9)
+
+
+def test_quad_shape_of_a_sheared_quad_has_the_cross_term() -> None:
+    """J maps the marker's sides to the quad's: a parallelogram with sides a = (10, 0) and
+    b = (4, 6) has S = a aᵀ + b bᵀ."""
+    a, b = np.array([10.0, 0.0]), np.array([4.0, 6.0])
+    corners = np.array([-a - b, a - b, a + b, b - a]) / 2 + (50.0, 50.0)
+    *_, shape = quad_pose(corners)
+    s = np.outer(a, a) + np.outer(b, b)
+    np.testing.assert_allclose(shape, [s[0, 0], s[0, 1], s[1, 1]], rtol=1e-9)
 
 
 def test_following_known_markers_verifies_their_bits() -> None:
@@ -217,4 +267,4 @@ def test_detection_fields() -> None:
         0.9,
         False,
     )
-    assert d.corners is None
+    assert d.corners is None and d.shape is None

@@ -49,3 +49,18 @@ def test_missed_detections_predict_then_lose_the_track():
     est.update(3.0, np.array([True, False]), np.array([[500.0, 80.0], [0, 0]]), np.array([1.0, 0]))
     assert not est.lost[0]  # reacquired: restarted at the measurement
     np.testing.assert_allclose(est.pos[0], [500, 80])
+
+
+def test_shape_is_smoothed_like_size_and_kept_while_unseen():
+    est = PoseEstimator(2, EstimatorConfig(dt=0.05))
+    pos, phi = np.array([[10.0, 10.0], [50.0, 50.0]]), np.zeros(2)
+    first = np.array([[100.0, 0.0, 25.0], [np.nan, np.nan, np.nan]])  # robot 1: no shape
+    est.update(0.0, np.array([True, True]), pos, phi, np.array([10.0, 12.0]), first)
+    np.testing.assert_array_equal(est.shape[0], first[0])  # the first measurement as is
+    assert np.isnan(est.shape[1]).all()
+    est.update(0.05, np.array([True, False]), pos, phi, np.array([10.0, 12.0]),
+               np.array([[200.0, 10.0, 50.0], [400.0, 0.0, 400.0]]))  # fmt: skip
+    np.testing.assert_allclose(est.shape[0], [120.0, 2.0, 30.0])  # 0.8 old + 0.2 new
+    assert np.isnan(est.shape[1]).all()  # a shape without a detection is not a measurement
+    est.update(0.1, np.array([True, True]), pos, phi)  # a detector without shapes
+    np.testing.assert_allclose(est.shape[0], [120.0, 2.0, 30.0])

@@ -67,6 +67,38 @@ def test_rendered_frames_give_poses_within_half_a_pixel_of_the_truth(style: str)
             assert abs(math.remainder(p.phi - phi[i], math.tau)) < math.radians(2.0)
             assert (p.seq, p.t, p.cam, p.quality) == (k, k * DT, "cam0", quality)
             assert p.vx is not None and p.vy is not None and p.size > 5.0
+            assert (p.shape is None) == (style == "colorbars")  # bars: one length, no shape
+
+
+def test_published_shape_near_the_top_of_a_tilted_view_is_the_foreshortened_one() -> None:
+    """Far robots of a 45-degree view: markers about 14 px wide and 7 px tall, seen by the
+    detector in rendered frames, published as the shape the camera model gives (which the
+    lockstep runner's ideal camera publishes), whatever the heading."""
+    renderer = FrameRenderer(GEOMETRY, "aruco", seed=3)
+    cam = PinholeCamera(GEOMETRY, plane_z=renderer.style.marker_height_m)
+    x, y, th = np.array([-0.6, 0.0, 0.6]), np.array([2.0, 2.1, 1.95]), np.array([0.4, 2.0, -1.2])
+    markers = [3, 8, 21]
+    _, v, *_ = cam.project_pose(x, y, th)
+    assert (v < 0.15 * GEOMETRY.height).all()  # near the top of the picture
+    ideal = cam.marker_shape(x, y, th, renderer.style.marker_side_m)
+    step = VisionStep([1, 2, 3], EstimatorConfig(dt=DT), markers=markers,
+                      tracker=tracker_for("aruco", markers))  # fmt: skip
+    image = renderer.render(x, y, th, markers)
+    for k in range(10):
+        poses = step.observe(k * DT, step.track(image, k * DT), k)
+    assert [p.rid for p in poses] == [1, 2, 3]
+    dirs = [(math.cos(a), math.sin(a)) for a in np.linspace(0.0, math.pi, 8, endpoint=False)]
+    for p, s in zip(poses, ideal, strict=True):
+        assert p.shape is not None
+        horizontal, vertical = p.extent(1.0, 0.0), p.extent(0.0, 1.0)
+        assert horizontal > 1.5 * vertical, (horizontal, vertical)
+        assert vertical < p.size < horizontal  # sqrt(area) lies between the two
+        assert p.shape[0] == pytest.approx(s[0], rel=0.15)
+        assert p.shape[2] == pytest.approx(s[2], rel=0.15)
+        assert abs(p.shape[1] - s[1]) < 0.15 * math.sqrt(s[0] * s[2])
+        for nx, ny in dirs:
+            true = math.sqrt(s[0] * nx * nx + 2 * s[1] * nx * ny + s[2] * ny * ny)
+            assert p.extent(nx, ny) == pytest.approx(true, rel=0.1), (p.rid, nx, ny)
 
 
 def test_a_robot_out_of_sight_is_predicted_then_lost() -> None:
