@@ -51,12 +51,14 @@ class ImpedanceAvoidance:
         active: np.ndarray,
         obstacles: np.ndarray,
         dt: float,
+        vel: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Returns the reference offset (N, 2) and its rate (N, 2) for this step.
 
         ``pos`` (N, 2) measured positions, ``phi`` headings, ``size`` apparent robot sizes
         (px), ``v_d`` desired velocities (N, 2), ``active`` robots present in the picture,
-        ``obstacles`` (M, 3) static circles ``(cx, cy, r)``.
+        ``obstacles`` (M, 3) static circles ``(cx, cy, r)``, ``vel`` (N, 2) the robots'
+        measured velocities (the others' motion: without it they count as standing).
         """
         p = self.p
         n = len(pos)
@@ -90,9 +92,15 @@ class ImpedanceAvoidance:
                 dist = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-9)
                 f = force_law(dist, p.robot_d_min * scale[ii], p.robot_d_max * scale[ii],
                               p.force_a, p.n)  # fmt: skip
-                cos_b = (travel[ii, 0] * ux + travel[ii, 1] * uy) / dist
+                # What pushes is how fast i closes on j, against i's own speed: a robot
+                # ahead going the same way at the same speed does not push at all, a
+                # standing one pushes as the paper's static obstacle does (cos of bearing).
+                rel_x = v_d[ii, 0] - (0.0 if vel is None else vel[jj, 0])
+                rel_y = v_d[ii, 1] - (0.0 if vel is None else vel[jj, 1])
+                closing = (rel_x * ux + rel_y * uy) / dist
+                weight = np.clip(closing / np.maximum(speed[ii], 1e-6), 0.0, 1.0)
                 # other robots are always passed on the right: no lateral side to pick
-                total_t += np.bincount(ii, f * np.clip(cos_b, 0.0, None), minlength=n)
+                total_t += np.bincount(ii, f * weight, minlength=n)
         total_t = np.where(active, total_t, 0.0)
         # Impedance (3.34) driven by the approaching component, semi-implicit Euler.
         acc = (total_t - p.damping * self.x_a_dot - p.stiffness * self.x_a) / p.inertia

@@ -36,6 +36,7 @@ class Measurement:
     size: np.ndarray  # (N,) px, apparent marker side
     fresh: np.ndarray  # (N,) bool, a detection updated the filter this step
     lost: np.ndarray  # (N,) bool, no usable pose: command stop
+    shape: np.ndarray | None = None  # (N, 3) px², apparent marker shapes (safety.extent)
 
 
 @dataclass(slots=True)
@@ -125,7 +126,7 @@ class FleetController:
 
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
-            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt
+            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt, meas.vel
         )
         p_ref = ref.p + offset
         v_ref = ref.v + offset_rate
@@ -141,7 +142,7 @@ class FleetController:
         # unwinds as a roundabout instead of a standstill.
         self.safety.bounds(
             meas.pos, heading, meas.size, meas.vel, usable, usable & ref.active,
-            others or Bodies.none(), obstacles,
+            others or Bodies.none(), obstacles, meas.shape,
         )  # fmt: skip
         self.detour = self._detour(v_cr, usable & ref.active, dt)
         v_cr = rotate_image(v_cr, -self.detour)

@@ -27,7 +27,7 @@ from control.controller import FleetController, Measurement, Targets
 from control.messages import Assignment, Obstacle, Pose, RobotState, WheelCommand
 from control.params import ControllerParams, Gains
 from control.plan import build_references
-from control.safety import Bodies
+from control.safety import Bodies, widest
 from control.specs import GainOverrides
 from control.trajectory import HoldRef, Reference
 
@@ -153,7 +153,7 @@ class FleetCore:
             self.ctrl.match_measurement_filter(*measurement_gains)
         self.ctrl.safety.rank = np.array(self.robots, float)  # one order across processes
         self._seen_pos = np.full((n, 2), np.nan)  # last usable position (stale: an obstacle)
-        self._seen_size = np.ones(n)
+        self._seen_shape = np.ones((n, 3))
         self._seen_t = np.full(n, -np.inf)
         self._assignment: list[Assignment | None] = [None] * n
         self._refs: list[Reference | None] = [None] * n
@@ -161,6 +161,7 @@ class FleetCore:
         self._tau = np.full(n, np.nan)  # s, each robot's progress along its reference
         self._stalled = np.zeros(n)  # s without progress while its reference waits
         self._best_left = np.full(n, np.nan)  # px, closest it came to its reference's end
+        self._path_px = np.zeros(n)  # px of path its waiting reference has run along
         self._t_progress = np.zeros(n)  # when it last came a robot size closer
         self.lag_s = np.zeros(n)  # how long the robot has made its reference wait
         self.blocked = np.zeros(n, bool)
@@ -185,11 +186,15 @@ class FleetCore:
             return False
         self._assignment[i], self._key[i], self._refs[i] = assignment, key, None
         self._tau[i], self._stalled[i], self.lag_s[i] = np.nan, 0.0, 0.0
-        self._best_left[i] = np.nan
+        self._best_left[i], self._path_px[i] = np.nan, 0.0
         self.blocked[i] = False
         live = set(self._key)
         for old in [k for k in self._mission_refs if k not in live]:
             del self._mission_refs[old]
+        groups = {k: g for g, k in enumerate(sorted(
+            {k for k, a in zip(self._key, self._assignment, strict=True)
+             if k is not None and _together(a)}))}  # fmt: skip
+        self.ctrl.safety.group = np.array([groups.get(k, -1) for k in self._key])
         overrides = None if assignment is None else assignment.mission.gains
         self.ctrl.set_gains(i, _gains(self.params.gains, overrides))
         return True
@@ -213,6 +218,7 @@ class FleetCore:
         phi = np.zeros(n)
         omega = np.zeros(n)
         size = np.ones(n)
+        shape = np.ones((n, 3))
         fresh = np.zeros(n, bool)
         lost = np.ones(n, bool)
         t_frame = np.full(n, np.nan)
@@ -228,12 +234,13 @@ class FleetCore:
             else:  # a unicycle moves along its image heading
                 vel[i] = p.v * heading_vector(np.array([p.phi]))[0]
             size[i] = max(p.size, 1.0)
+            shape[i] = _shape_of(p)
             fresh[i] = p.seq == seq and p.quality >= FRESH_QUALITY
             lost[i] = False
             t_frame[i] = p.t
-        self._seen_pos[~lost], self._seen_size[~lost], self._seen_t[~lost] = (
+        self._seen_pos[~lost], self._seen_shape[~lost], self._seen_t[~lost] = (
             pos[~lost],
-            size[~lost],
+            shape[~lost],
             now,
         )
         others = self._others(poses, lost, now)
@@ -244,7 +251,7 @@ class FleetCore:
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
         ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, ~lost, frame_t, dt)
-        meas = Measurement(pos, vel, phi, omega, size, fresh, lost)
+        meas = Measurement(pos, vel, phi, omega, size, fresh, lost, shape)
         cmd = self.ctrl.step(
             meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others
         )
@@ -338,15 +345,16 @@ class FleetCore:
             p = rp.pose
             v = (p.vx, p.vy) if p.vx is not None and p.vy is not None else (
                 p.v * np.cos(p.phi), -p.v * np.sin(p.phi))  # fmt: skip
-            rows.append((p.x, p.y, *v, max(p.size, 1.0), True, rid))
+            rows.append((p.x, p.y, *v, max(p.size, 1.0), True, rid, *_shape_of(p)))
         recent = lost & (now - self._seen_t <= self.settings.stale_obstacle_s)
         for i in np.flatnonzero(recent):
             x, y = self._seen_pos[i]
-            rows.append((x, y, 0.0, 0.0, self._seen_size[i], False, self.robots[i]))
+            sh = self._seen_shape[i]
+            rows.append((x, y, 0.0, 0.0, widest(sh[None])[0], False, self.robots[i], *sh))
         if not rows:
             return Bodies.none()
         a = np.array(rows, float)
-        return Bodies(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5] > 0.5, a[:, 6])
+        return Bodies(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5] > 0.5, a[:, 6], a[:, 7:10])
 
     def _usable(self, rid: int, rp: ReceivedPose | None, now: float) -> bool:
         """A pose that counts: this robot's, recent on arrival, not from the future, with a
@@ -380,6 +388,8 @@ class FleetCore:
         active = np.zeros(n, bool)
         finished = np.zeros(n, bool)
         rate = np.ones(n)
+        behind_px = np.zeros(n)
+        speed_px = np.zeros(n)
         refs: list[Reference | None] = [None] * n
         for i in range(n):
             a = self._assignment[i]
@@ -400,6 +410,7 @@ class FleetCore:
             gap = here.p - pos[i]
             behind = (gap @ here.v) / speed if speed > 1e-6 else 0.0
             behind = behind if usable[i] else np.inf
+            behind_px[i], speed_px[i] = behind, speed
             rate[i] = np.clip((s.wait_lead_px - behind) / (s.wait_lead_px - s.wait_from_px), 0, 1)
             # it creeps on while the robot is held close behind, so the avoidance has a way
             # forward to turn around an obstacle; never beyond the hard lead
@@ -417,8 +428,12 @@ class FleetCore:
             waits = ref.waits
             if waits:
                 self._tau[i] += rate[i] * dt
+                self._path_px[i] += rate[i] * dt * speed_px[i]
                 self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
-                self._track_progress(i, ref, pos[i], t, usable[i])
+                # how far along its path the robot itself is: where its reference is, less
+                # what it lags behind (a curved path's end can stay as far while it goes)
+                self._track_progress(i, ref, pos[i], t, usable[i],
+                                     self._path_px[i] - behind_px[i])  # fmt: skip
             sample = ref.sample(self._tau[i])
             k = rate[i] if waits else 1.0
             ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
@@ -426,15 +441,17 @@ class FleetCore:
             finished[i] = ref.finished(self._tau[i])
         return ref_p, ref_v, ref_a, active, finished
 
-    def _track_progress(self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool) -> None:
-        """Blocked: for ``block_after_s`` the robot came no robot size closer to the end of
-        its reference (wandering around does not count as progress)."""
+    def _track_progress(
+        self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool, along: float
+    ) -> None:
+        """Blocked: for ``block_after_s`` the robot got no robot size further along its
+        waiting reference's path (``along``, px; wandering around does not count)."""
         end = ref.end_time
         if end is None or not seen or ref.finished(self._tau[i]):
             self._stalled[i] = 0.0
             self.blocked[i] = False
             return
-        left = float(np.hypot(*(ref.sample(end).p - pos)))
+        left = -along
         if np.isnan(self._best_left[i]) or left < self._best_left[i] - self.settings.progress_px:
             self._best_left[i], self._t_progress[i] = left, t
         self._stalled[i] = t - self._t_progress[i]
@@ -501,10 +518,20 @@ class FleetCore:
         return f"no progress for {self._stalled[i]:.0f} s{near}"
 
 
+def _shape_of(pose: Pose) -> tuple[float, float, float]:
+    """The pose's apparent marker shape, or a round one of its size where vision sent none."""
+    if pose.shape is not None:
+        return pose.shape
+    s2 = max(pose.size, 1.0) ** 2
+    return (s2, 0.0, s2)
+
+
 def _together(a: Assignment | None) -> bool:
-    """Missions whose robots share one progress: a formation, a convoy."""
+    """Missions whose robots share one progress: a formation, a convoy, a swap (its robots
+    turn around one centre together, as one wheel, so none closes on the one ahead)."""
     m = None if a is None else a.mission
-    return m is not None and (m.formation is not None or m.convoy is not None)
+    return m is not None and (m.formation is not None or m.convoy is not None
+                              or m.swap is not None)  # fmt: skip
 
 
 def _gains(base: Gains, overrides: GainOverrides | None) -> Gains:

@@ -73,11 +73,16 @@ class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """The barrier under every command (control/safety.py): gaps that are never closed."""
 
     enabled: bool = True
-    robot_gap: Pos = 2.0  # robot sizes, centre to centre (bodies touch at 1.25 sizes, 1.5 across a 45° tilt)
-    obstacle_margin_px: NonNeg = 4.0  # px between an obstacle's edge and a robot's body
+    robot_gap: Pos = 1.7  # robot sizes, centre to centre (bodies touch at 1.25 sizes, up to
+    # 1.5 across a 45° tilt; goals are at least 2 apart, so a robot can always reach its own)
+    obstacle_margin_px: NonNeg = 4.0  # px between an obstacle's edge and a robot's body ...
+    obstacle_sizes: NonNeg = 1.5  # ... beyond this many robot sizes from the robot's centre
+    # (its body reaches 0.625, and its marker, seen above the floor, sits off its footprint)
     stale_margin: NonNeg = 1.0  # robot sizes added around a robot whose pose is stale
     gamma: Pos = 1.5  # 1/s, how fast a gap may close: h' >= -gamma h
     lead_s: NonNeg = 0.3  # s, the gap is judged this far ahead at the present closing rate
+    follow_credit: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.8  # part of a
+    # leaving robot's speed the one behind may follow it at
     horizon: Pos = 6.0  # robot sizes of gap beyond which a body is not considered
     priority_split: Annotated[float, msgspec.Meta(ge=0.0, lt=0.5)] = 0.25  # share moved to
     # the lower-ranked robot of a pair (0.5 +- this)

@@ -30,6 +30,7 @@ def assign_goals(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
 
 BULGE = 0.2  # sagitta of a goal path, as a fraction of its length, to its right
 ARC_POINTS = 12
+LANE_WIDEN = 0.12  # a swap's lane swells by this part of its radius midway: room to pass
 
 
 def _straight(start: np.ndarray, goal: np.ndarray, speed: float) -> Reference:
@@ -47,6 +48,41 @@ def _straight(start: np.ndarray, goal: np.ndarray, speed: float) -> Reference:
     # a parabola through start and goal with the given sagitta (close to an arc when shallow)
     pts = start[None, :] + np.outer(s, goal - start) + np.outer(4.0 * sag * s * (1.0 - s), right)
     return make_reference(WaypointsSpec(points=[tuple(p) for p in pts], speed=speed))
+
+
+def _around(
+    start: np.ndarray, goal: np.ndarray, centre: np.ndarray, speed: float, sense: float
+) -> Reference:
+    """Start to goal around ``centre`` in the rotational ``sense`` (+1: counter-clockwise as
+    the picture is seen), angle and radius interpolated together, the lane widened midway by
+    ``LANE_WIDEN``. Every robot of a swap circles the same centre the same way, so no two
+    paths meet head-on, and robots on a ring turn together as one wheel."""
+    a, b = start - centre, goal - centre
+    ra, rb = np.hypot(*a), np.hypot(*b)
+    if min(ra, rb) < 1e-6:
+        return _straight(start, goal, speed)
+    sweep = _sweep(a, b, sense)
+    k = max(2, int(np.ceil(sweep / (np.pi / 16))))
+    s = np.linspace(0.0, 1.0, k + 1)
+    r = ra + (rb - ra) * s + LANE_WIDEN * 0.5 * (ra + rb) * np.sin(np.pi * s)
+    t = np.arctan2(a[1], a[0]) - sense * sweep * s  # image y is down: counter-clockwise is -
+    pts = centre[None, :] + np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+    pts[-1] = goal
+    return make_reference(WaypointsSpec(points=[tuple(p) for p in pts], speed=speed))
+
+
+def _sweep(a: np.ndarray, b: np.ndarray, sense: float) -> float:
+    """Angle (rad, in [0, 2 pi)) from ``a`` to ``b`` turning in ``sense`` as seen."""
+    ta, tb = np.arctan2(a[1], a[0]), np.arctan2(b[1], b[0])
+    return float((sense * (ta - tb)) % (2.0 * np.pi))
+
+
+def _swap_sense(moves: list[tuple[np.ndarray, np.ndarray]], centre: np.ndarray) -> float:
+    """The one rotational sense of a swap: the way its robots turn least in all, counter-
+    clockwise as seen on a tie (the antipodal swap), the way keeping others on the right."""
+    ccw = sum(_sweep(a - centre, b - centre, 1.0) for a, b in moves)
+    cw = sum(_sweep(a - centre, b - centre, -1.0) for a, b in moves)
+    return 1.0 if ccw <= cw + 1e-6 else -1.0
 
 
 def build_references(
@@ -73,15 +109,19 @@ def build_references(
         # as already at its goal; the robot sent to its start then stays where it is.
         n, shift = len(robots), swap_shift(mission.swap, len(robots))
         known = [positions.get(r) for r in robots]
-        refs: dict[int, Reference] = {}
+        moves: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for i, rid in enumerate(robots):
             start, goal = known[i], known[(i + shift) % n]
             if start is None and goal is None:
                 continue  # nothing to go by: the robot gets no reference (it stays idle)
             a = np.array(start if start is not None else goal, float)
             b = np.array(goal if goal is not None else start, float)
-            refs[rid] = _straight(a, b, mission.swap.speed)
-        return refs
+            moves[rid] = (a, b)
+        if not moves:
+            return {}
+        centre = np.mean([a for a, _ in moves.values()], axis=0)
+        sense = _swap_sense(list(moves.values()), centre)
+        return {rid: _around(a, b, centre, mission.swap.speed, sense) for rid, (a, b) in moves.items()}
     if mission.goto is None:  # Mission.__post_init__ guarantees one kind
         raise ValueError("mission: one of trajectory, formation, goto, swap, convoy is required")
     goals = np.array(mission.goto.goals, float)

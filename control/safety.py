@@ -41,11 +41,34 @@ class Bodies:
     size: np.ndarray  # (K,) px, apparent marker side
     yields: np.ndarray  # (K,) bool: runs this safety layer too (takes its share)
     rank: np.ndarray  # (K,) priority: the smaller goes first (the robot id)
+    shape: np.ndarray | None = None  # (K, 3) px², apparent marker shape (see ``extent``)
 
     @classmethod
     def none(cls) -> Bodies:
         return cls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool),
-                   np.zeros(0))  # fmt: skip
+                   np.zeros(0), np.zeros((0, 3)))  # fmt: skip
+
+
+def isotropic(size: np.ndarray) -> np.ndarray:
+    """The shape (sxx, sxy, syy) of a marker that looks ``size`` px across in every way."""
+    s2 = np.square(np.maximum(size, 1.0))
+    return np.column_stack([s2, np.zeros_like(s2), s2])
+
+
+def extent(shape: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Apparent size (px) along unit image directions ``n`` (M, 2) of markers whose shape is
+    ``S = J Jᵀ`` (M, 3: sxx, sxy, syy; J maps a marker side to the picture): sqrt(nᵀ S n).
+    A tilted camera foreshortens one way, so a margin in sizes must be taken along the line
+    between two bodies, not as one number."""
+    q = shape[:, 0] * n[:, 0] ** 2 + 2.0 * shape[:, 1] * n[:, 0] * n[:, 1] + shape[:, 2] * n[:, 1] ** 2
+    return np.sqrt(np.maximum(q, 1.0))
+
+
+def widest(shape: np.ndarray) -> np.ndarray:
+    """The largest apparent size (px) of each shape (M, 3), whichever way."""
+    mid = 0.5 * (shape[:, 0] + shape[:, 2])
+    half = np.hypot(0.5 * (shape[:, 0] - shape[:, 2]), shape[:, 1])
+    return np.sqrt(np.maximum(mid + half, 1.0))
 
 
 class SafetyLayer:
@@ -54,6 +77,7 @@ class SafetyLayer:
     def __init__(self, n: int, params: Safety) -> None:
         self.p = params
         self.rank = np.arange(n, dtype=float)  # priorities of the fleet's own robots
+        self.group = np.full(n, -1)  # robots of one mission moving together share a number
         self.lo = np.full(n, -np.inf)
         self.hi = np.full(n, np.inf)
         self.binding = np.zeros(n, bool)
@@ -69,8 +93,12 @@ class SafetyLayer:
         moving: np.ndarray,
         others: Bodies,
         obstacles: np.ndarray,
+        shape: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)`` speed bounds (px/s along the heading) for every robot.
+
+        ``size`` (N,) apparent marker sides; ``shape`` (N, 3) their apparent shapes where
+        known (``extent``; absent: isotropic ``size``).
 
         ``present``: the robot's pose is usable (it is an obstacle to the others);
         ``moving``: it has a reference and is driven (it takes its share). A robot that is
@@ -85,42 +113,49 @@ class SafetyLayer:
             self.lo, self.hi = lo, hi
             self.binding = np.zeros(n, bool)
             return lo, hi
-        sz = np.maximum(size, 1.0)
+        own_shape = isotropic(size) if shape is None else shape
+        o_shape = isotropic(others.size) if others.shape is None else others.shape
+        sz = widest(own_shape)  # the widest way: what pairs may be near enough to matter
         # -- every other body as rows: the fleet itself, other robots, static obstacles --
         b_pos = np.concatenate([pos, others.pos, obstacles[:, :2]])
         b_vel = np.concatenate([vel, others.vel, np.zeros((len(obstacles), 2))])
-        k_own, k_oth = n, len(others.pos)
-        half_own = 0.5 * p.robot_gap * sz  # half the touching distance, own robots
-        o_sz = np.maximum(others.size, 1.0)
-        stale = ~others.yields
-        reach = np.concatenate([
-            half_own,
-            0.5 * p.robot_gap * o_sz + np.where(stale, p.stale_margin * o_sz, 0.0),
-            obstacles[:, 2] + p.obstacle_margin_px,
-        ])  # fmt: skip
+        k_own, k_oth, k_obs = n, len(others.pos), len(obstacles)
+        b_shape = np.concatenate([own_shape, o_shape, np.ones((k_obs, 3))])
+        b_wide = np.concatenate([sz, widest(o_shape), np.zeros(k_obs)])
+        stale = np.concatenate([np.zeros(k_own, bool), ~others.yields, np.zeros(k_obs, bool)])
+        radius = np.concatenate([np.zeros(k_own + k_oth), obstacles[:, 2] + p.obstacle_margin_px])
         # The share of a closing gap robot i takes against body j: all of it when j does
         # not yield (parked, stale, an obstacle); against another moving robot it is split
         # by priority, so the lower-ranked robot yields more and symmetry cannot stall both.
-        b_rank = np.concatenate([self.rank, others.rank, np.full(len(obstacles), -np.inf)])
-        b_yields = np.concatenate([moving, others.yields, np.zeros(len(obstacles), bool)])
+        b_rank = np.concatenate([self.rank, others.rank, np.full(k_obs, -np.inf)])
+        b_yields = np.concatenate([moving, others.yields, np.zeros(k_obs, bool)])
         lead = p.priority_split
         mine = np.where(self.rank[:, None] < b_rank[None, :], 0.5 - lead, 0.5 + lead)
         share = np.where(b_yields[None, :], mine, 1.0)
-        valid_j = np.concatenate([present, np.ones(k_oth, bool), np.ones(len(obstacles), bool)])
-        robot_body = np.concatenate([np.ones(k_own + k_oth, bool), np.zeros(len(obstacles), bool)])
-        # Candidate pairs: centre distance within the horizon (cheap, all pairs), then the
-        # rest of the work on those pairs only, so the cost follows the crowding, not N*K.
+        valid_j = np.concatenate([present, np.ones(k_oth, bool), np.ones(k_obs, bool)])
+        robot_body = np.concatenate([np.ones(k_own + k_oth, bool), np.zeros(k_obs, bool)])
+        # Candidate pairs: centre distance within the horizon, judged by the widest sizes
+        # (cheap, all pairs), then the rest of the work on those pairs only, so the cost
+        # follows the crowding, not N*K.
         dx = pos[:, None, 0] - b_pos[None, :, 0]
         dy = pos[:, None, 1] - b_pos[None, :, 1]
         d2 = dx * dx + dy * dy
-        reach_i = np.where(robot_body[None, :], half_own[:, None], 0.5 * p.robot_gap * sz[:, None])
-        far = reach[None, :] + reach_i + p.horizon * sz[:, None] + p.lead_s * 200.0
+        wide_j = np.where(robot_body, (0.5 * p.robot_gap + stale * p.stale_margin) * b_wide, radius)
+        own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
+        far = wide_j[None, :] + own_reach * sz[:, None] + p.lead_s * 200.0
         cand = valid_j[None, :] & present[:, None] & (d2 < far * far)
         cand[np.arange(n), np.arange(n)] = False  # not oneself
         ii, jj = np.nonzero(cand)
         dist = np.sqrt(d2[ii, jj])
         nrm = np.stack([dx[ii, jj], dy[ii, jj]], axis=1) / np.maximum(dist, 1e-9)[:, None]
-        h = dist - reach[jj] - reach_i[ii, jj]
+        # Where the bodies would touch, plus the margin, along the line between them: each
+        # robot's apparent size that way (foreshortening differs by direction).
+        ext_i = extent(own_shape[ii], nrm)
+        ext_j = extent(b_shape[jj], nrm)
+        reach_i = np.where(robot_body[jj], 0.5 * p.robot_gap, p.obstacle_sizes) * ext_i
+        reach_j = np.where(robot_body[jj],
+                           (0.5 * p.robot_gap + stale[jj] * p.stale_margin) * ext_j, radius[jj])  # fmt: skip
+        h = dist - reach_i - reach_j
         # The robots answer a command with a lag: judge the gap where the present closing
         # rate takes it within ``lead_s``, so braking starts early enough.
         dv = vel[ii] - b_vel[jj]
@@ -131,7 +166,18 @@ class SafetyLayer:
         share_p = share[ii, jj]
         # what body j's own motion does to the gap, when j does not take a share itself
         j_towards = nrm[:, 0] * b_vel[jj, 0] + nrm[:, 1] * b_vel[jj, 1]
-        rhs = -share_p * p.gamma * h + np.where(share_p >= 1.0, j_towards, 0.0)
+        # Inside the margin (h < 0, e.g. robots that start close) the gap must not close any
+        # further, rather than open at once: parting is not always possible, holding is.
+        # Against a body that does not yield, robot i answers for j's motion too; against a
+        # cooperating robot that is moving away (j_towards < 0), i may follow it at a part of
+        # that speed: j's own constraint never slows its leaving, so the gap still holds.
+        # Only within a mission whose robots share one progress (a convoy, a formation, a
+        # swap): their references move together, so the one ahead does not stop unannounced.
+        b_group = np.concatenate([self.group, np.full(k_oth + len(obstacles), -1)])
+        mates = (self.group[ii] >= 0) & (self.group[ii] == b_group[jj])
+        follow = np.where(mates, p.follow_credit * np.minimum(j_towards, 0.0), 0.0)
+        credit = np.where(share_p >= 1.0, j_towards, follow)
+        rhs = -share_p * p.gamma * np.maximum(h, 0.0) + credit
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
         hi, lo, side_on = self._bounds_along(heading)
         stuck = side_on | (lo > hi)

@@ -73,9 +73,18 @@ def test_swap_goals_are_the_shifted_robots_starts():
             np.testing.assert_allclose(ref.sample(0.0).p, RING[rid])
             goal = RING[robots[(i + expect) % len(robots)]]
             np.testing.assert_allclose(ref.sample(1e6).p, goal)
-            straight = math.dist(RING[rid], goal) / 25.0  # the path bulges right: a bit longer
-            assert ref.waits and straight <= ref.end_time <= 1.12 * straight
+            # the path goes round the ring's centre, the short way for the whole swap (on a
+            # tie, the antipodal swap, counter-clockwise as seen), on a lane widened midway
+            turn = (2 * math.pi / 6) * min(expect, 6 - expect)
+            arc = 200.0 * turn / 25.0
+            assert ref.waits and arc <= ref.end_time <= 1.15 * arc
             assert np.hypot(*ref.sample(1.0).v) == pytest.approx(25.0)
+            angles = np.unwrap([math.atan2(ref.sample(t).p[1] - 360.0, ref.sample(t).p[0] - 640.0)
+                                for t in np.linspace(0.0, ref.end_time, 40)])  # fmt: skip
+            # image y is down: a growing angle turns clockwise as seen, the short way to a
+            # goal 1 or 2 places on; 3 (a tie) and 5 places on turn counter-clockwise
+            grows = 1.0 if expect < 3 else -1.0
+            assert np.all(grows * np.diff(angles) >= -1e-9), (shift, rid)
 
 
 def test_goal_paths_bulge_to_the_right_so_opposite_robots_pass_right():

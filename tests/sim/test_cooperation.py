@@ -86,16 +86,26 @@ SWAPS = [
 
 @pytest.mark.parametrize(("n", "noise", "seed"), SWAPS)
 def test_antipodal_swap(n, noise, seed, lone_s):
-    """No collision at any size. Up to 16 robots every one arrives within 2x a lone robot's
-    time; 32 on a 220 px circle do not all get through yet (a jam on the goal ring, see the
-    issue note), so at 32 only the safety guarantee is asserted."""
+    """One swap mission: no collision, every robot arrives, within 2x a lone robot's time."""
     rep = run_scenario(swap_scenario(n, noise_px=noise, seed=seed, duration=SWAP_S)).report
     fleet = rep["fleet"]
     print(summary(f"swap{n} noise {noise} seed {seed}", rep), f"(lone {lone_s} s)")
     assert fleet["collisions"] == 0
-    if n <= 16:
-        assert fleet["all_arrived"] is True
-        assert fleet["makespan_s"] <= 2.0 * lone_s
+    assert fleet["all_arrived"] is True
+    assert fleet["makespan_s"] <= 2.0 * lone_s
+
+
+@pytest.mark.parametrize(("n", "noise", "seed"), [(8, 0.0, 1), (8, 0.5, 2), (16, 0.0, 1), (16, 0.5, 2)])
+def test_antipodal_swap_by_goto(n, noise, seed, lone_s):
+    """The same exchange as a goto of the opposite points: each robot plans its own path
+    (bulging right), and up to 16 they get through the centre as a roundabout."""
+    scn = swap_scenario(n, noise_px=noise, seed=seed, duration=SWAP_S, kind="goto")
+    rep = run_scenario(scn).report
+    fleet = rep["fleet"]
+    print(summary(f"goto swap{n} noise {noise} seed {seed}", rep), f"(lone {lone_s} s)")
+    assert fleet["collisions"] == 0
+    assert fleet["all_arrived"] is True
+    assert fleet["makespan_s"] <= 2.0 * lone_s
 
 
 # --- two groups through one gap ------------------------------------------------------------

@@ -1,0 +1,120 @@
+"""The safety layer on its own: directional sizes, the margin that never closes, the share
+split, and the follow credit among robots that move together."""
+
+import numpy as np
+import pytest
+
+from control.params import Safety
+from control.safety import Bodies, SafetyLayer, extent, isotropic, widest
+
+EAST, WEST = np.array([1.0, 0.0]), np.array([-1.0, 0.0])
+
+
+def squashed(wide: float, tall: float) -> np.ndarray:
+    """The shape of a marker ``wide`` px across and ``tall`` px high on the picture."""
+    return np.array([wide * wide, 0.0, tall * tall])
+
+
+def two_robots(layer: SafetyLayer, gap_px: float, heading_a=EAST, vel_b=(0.0, 0.0),
+               shape=None, size=10.0, moving=(True, True)):  # fmt: skip
+    """Robot 0 at the origin heading ``heading_a``; robot 1 ``gap_px`` to its east, facing west."""
+    pos = np.array([[0.0, 0.0], [gap_px, 0.0]])
+    heading = np.stack([heading_a, WEST])
+    vel = np.array([[0.0, 0.0], vel_b])
+    return layer.bounds(pos, heading, np.full(2, size), vel, np.ones(2, bool),
+                        np.array(moving), Bodies.none(), np.zeros((0, 3)), shape)  # fmt: skip
+
+
+def test_extent_follows_the_foreshortening():
+    s = squashed(16.0, 5.0)[None]
+    assert extent(s, EAST[None])[0] == pytest.approx(16.0)
+    assert extent(s, np.array([[0.0, 1.0]]))[0] == pytest.approx(5.0)
+    assert widest(s)[0] == pytest.approx(16.0)
+    # a rotated shape: its widest way is along the rotation
+    a = np.radians(30.0)
+    j = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.diag([16.0, 5.0])
+    m = j @ j.T
+    rot = np.array([[m[0, 0], m[0, 1], m[1, 1]]])
+    assert extent(rot, np.array([[np.cos(a), np.sin(a)]]))[0] == pytest.approx(16.0)
+    assert widest(rot)[0] == pytest.approx(16.0)
+    assert np.allclose(isotropic(np.array([9.0])), [[81.0, 0.0, 81.0]])
+
+
+def test_a_foreshortened_pair_is_held_apart_along_its_wide_axis():
+    """Two markers 16 px wide and 5 px tall (sqrt(area) ~ 9 px) side by side, 24 px apart:
+    judged by the scalar size they are 2.7 sizes apart and may close; along the line
+    between them they are 1.5 sizes apart, inside the margin, and may not."""
+    p = Safety()
+    iso = SafetyLayer(2, p)
+    lo, hi = two_robots(iso, 24.0, size=np.sqrt(16.0 * 5.0))
+    assert hi[0] > 1.0
+    shaped = SafetyLayer(2, p)
+    shape = np.stack([squashed(16.0, 5.0)] * 2)
+    lo, hi = two_robots(shaped, 24.0, shape=shape, size=np.sqrt(16.0 * 5.0))
+    assert hi[0] <= 1e-9  # no closing at all
+    assert lo[0] <= 0.0  # backing away stays allowed
+    # the same pair one above the other is far apart in its short sizes: free to close
+    pos = np.array([[0.0, 0.0], [0.0, 24.0]])
+    heading = np.array([[0.0, 1.0], [0.0, -1.0]])
+    lo, hi = shaped.bounds(pos, heading, np.full(2, 9.0), np.zeros((2, 2)), np.ones(2, bool),
+                           np.ones(2, bool), Bodies.none(), np.zeros((0, 3)), shape)  # fmt: skip
+    assert hi[0] > 1.0
+
+
+def test_inside_the_margin_the_gap_is_held_and_stopping_is_allowed():
+    layer = SafetyLayer(2, Safety())
+    lo, hi = two_robots(layer, 15.0)  # 1.5 sizes: inside the 1.7 sizes of the gap
+    assert hi[0] == pytest.approx(0.0, abs=1e-9)
+    assert lo[0] <= 0.0 <= hi[0]
+    # facing away, it may leave at any speed
+    lo, hi = two_robots(layer, 15.0, heading_a=WEST)
+    assert lo[0] <= 0.0 and hi[0] == np.inf
+
+
+def test_the_closing_share_is_split_by_priority_and_taken_whole_against_a_parked_robot():
+    p = Safety(lead_s=0.0)
+    layer = SafetyLayer(2, p)
+    gap = 40.0
+    h = gap - p.robot_gap * 10.0
+    _, hi = two_robots(layer, gap)
+    # robot 0 has the lower id: it goes first, taking the smaller share of the closing
+    assert hi[0] == pytest.approx((0.5 - p.priority_split) * p.gamma * h)
+    _, hi = two_robots(layer, gap, moving=(True, False))
+    assert hi[0] == pytest.approx(p.gamma * h)
+
+
+def test_a_robot_follows_a_leaving_mate_but_not_a_stranger():
+    """Inside the margin behind a robot that drives away at 10 px/s: a robot of the same
+    moving-together mission may follow at ``follow_credit`` of that speed; any other robot
+    may not close at all (it cannot know the one ahead will keep going)."""
+    p = Safety()
+    layer = SafetyLayer(2, p)
+    _, hi = two_robots(layer, 15.0, vel_b=(10.0, 0.0))
+    assert hi[0] == pytest.approx(0.0, abs=1e-9)
+    layer.group = np.array([0, 0])
+    _, hi = two_robots(layer, 15.0, vel_b=(10.0, 0.0))
+    assert hi[0] == pytest.approx(p.follow_credit * 10.0)
+    layer.group = np.array([0, 1])
+    _, hi = two_robots(layer, 15.0, vel_b=(10.0, 0.0))
+    assert hi[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_two_robots_driven_at_each_other_never_close_the_gap():
+    """Kinematic loop: both want 30 px/s head-on; with their speeds clipped into the bounds
+    every step the centre distance never drops below the gap it started outside of."""
+    p = Safety(lead_s=0.0)
+    layer = SafetyLayer(2, p)
+    pos = np.array([[0.0, 0.0], [100.0, 0.0]])
+    heading = np.stack([EAST, WEST])
+    size = np.full(2, 10.0)
+    dt, closest = 0.02, np.inf
+    vel = np.zeros((2, 2))
+    for _ in range(500):
+        layer.bounds(pos, heading, size, vel, np.ones(2, bool), np.ones(2, bool),
+                     Bodies.none(), np.zeros((0, 3)))  # fmt: skip
+        speed = layer.apply(np.full(2, 30.0))
+        vel = heading * speed[:, None]
+        pos = pos + vel * dt
+        closest = min(closest, float(np.hypot(*(pos[1] - pos[0]))))
+    assert closest >= p.robot_gap * 10.0 - 1e-6
+    assert closest < p.robot_gap * 10.0 + 5.0  # they did close in, as far as allowed
