@@ -122,12 +122,15 @@ class ImpedanceAvoidance:
 
     @staticmethod
     def _components(f: np.ndarray, rel: np.ndarray, travel: np.ndarray):
-        """Tangential (approaching) and lateral parts of forces (N, M) on each robot."""
+        """Tangential (approaching) and lateral parts of forces (N, M) on each robot. The
+        lateral part, which picks the side, counts the obstacles ahead only, the ones that
+        drive the turn: one being passed must not send the robot round the next one on its
+        own side (in a field that leads into the pocket between two obstacles)."""
         norm = np.maximum(np.linalg.norm(rel, axis=2), 1e-9)
         ux, uy = rel[..., 0] / norm, rel[..., 1] / norm
         hx, hy = travel[:, None, 0], travel[:, None, 1]
         cos_b = hx * ux + hy * uy
         sin_b = hy * ux - hx * uy  # counter-clockwise as seen (image y is down)
         ft = (f * np.clip(cos_b, 0.0, None)).sum(axis=1)
-        fr = (f * sin_b).sum(axis=1)
+        fr = (f * sin_b * (cos_b > 0.0)).sum(axis=1)
         return ft, fr

@@ -29,7 +29,7 @@ from control.params import ControllerParams, Gains
 from control.plan import build_references
 from control.safety import Bodies
 from control.specs import GainOverrides
-from control.trajectory import HoldRef, Reference
+from control.trajectory import HoldRef, Reference, RefSample
 
 FRESH_QUALITY = 0.99  # a pose at least this good was measured this frame, not predicted
 
@@ -59,6 +59,8 @@ class CoreSettings:
     wait_lead_px: float = 30.0  # ... and stops at this lead: it never runs further ahead
     wait_creep: float = 0.15  # slowest progress rate while the robot is held close behind
     wait_hard_lead_px: float = 90.0  # ... and the lead it never goes beyond
+    wait_detour_rate: float = 0.5  # slowest shared progress while a member only follows its
+    # avoidance detour (formation, convoy): the group slows for it, it does not freeze
     block_after_s: float = 20.0  # no progress this long: the robot is blocked
     progress_px: float = 20.0  # coming this much closer to the end counts as progress
     stale_obstacle_s: float = 10.0  # a robot lost this recently is an obstacle where last seen
@@ -395,16 +397,15 @@ class FleetCore:
             if np.isnan(self._tau[i]):
                 self._tau[i] = max(t - a.t_start, 0.0)
             here = ref.sample(self._tau[i])
-            speed = np.hypot(*here.v)
-            # how far the robot is behind along the path (a sideways detour does not count)
-            gap = here.p - pos[i]
-            behind = (gap @ here.v) / speed if speed > 1e-6 else 0.0
-            behind = behind if usable[i] else np.inf
-            rate[i] = np.clip((s.wait_lead_px - behind) / (s.wait_lead_px - s.wait_from_px), 0, 1)
-            # it creeps on while the robot is held close behind, so the avoidance has a way
-            # forward to turn around an obstacle; never beyond the hard lead
-            if behind < s.wait_hard_lead_px:
-                rate[i] = max(rate[i], s.wait_creep)
+            rate[i] = self._wait_rate(here, pos[i], usable[i])
+            if _together(a):
+                # A member's avoidance detour shifts its reference back along the path
+                # (control.avoidance's offset). Counted as lag it holds the whole group at a
+                # creep while anyone avoids, and at a creep the detour itself crawls: a
+                # member that keeps up with its shifted reference holds the group no slower
+                # than wait_detour_rate; one held beyond its detour still stops it.
+                own = self._wait_rate(here, pos[i] - self.ctrl.avoid.offset[i], usable[i])
+                rate[i] = max(rate[i], min(own, s.wait_detour_rate))
         together = {k for i, k in enumerate(self._key) if k is not None and _together(
                 self._assignment[i])}  # fmt: skip
         for key in together:
@@ -425,6 +426,18 @@ class FleetCore:
             active[i] = True
             finished[i] = ref.finished(self._tau[i])
         return ref_p, ref_v, ref_a, active, finished
+
+    def _wait_rate(self, here: RefSample, pos: np.ndarray, seen: bool) -> float:
+        """Progress rate of a waiting reference sampled ``here`` for a robot at ``pos``."""
+        s = self.settings
+        speed = np.hypot(*here.v)
+        # how far the robot is behind along the path (a sideways detour does not count)
+        behind = ((here.p - pos) @ here.v) / speed if speed > 1e-6 else 0.0
+        behind = behind if seen else np.inf
+        rate = float(np.clip((s.wait_lead_px - behind) / (s.wait_lead_px - s.wait_from_px), 0, 1))
+        # it creeps on while the robot is held close behind, so the avoidance has a way
+        # forward to turn around an obstacle; never beyond the hard lead
+        return max(rate, s.wait_creep) if behind < s.wait_hard_lead_px else rate
 
     def _track_progress(self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool) -> None:
         """Blocked: for ``block_after_s`` the robot came no robot size closer to the end of

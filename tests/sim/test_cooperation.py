@@ -233,7 +233,9 @@ def test_formation_holds_its_shape_on_open_ground_and_never_collides():
     assert open_ground.sum() > 40, f"no open ground before the field (reached at {t_in:.1f} s)"
     assert rms_open <= 5.0
     assert res.report["fleet"]["collisions"] == 0
-    # Recovery after the field is not met yet: the formation crawls through it (issue note).
+    assert after.any(), f"the run ends before 5 s after the field (left it at {t_out:.1f} s)"
+    assert err[after].max() <= 5.0
+    assert res.report["fleet"]["all_arrived"] is True
 
 
 def test_plots_of_a_large_fleet(tmp_path):
