@@ -243,7 +243,8 @@ def test_formation_holds_its_shape_on_open_ground_and_never_collides():
     assert open_ground.sum() > 40, f"no open ground before the field (reached at {t_in:.1f} s)"
     assert rms_open <= 5.0
     assert res.report["fleet"]["collisions"] == 0
-    # Recovery after the field is not met yet: the formation crawls through it (issue note).
+    # Back in shape after the field, and arrival, are not met by every layout of the field
+    # yet: a member can be held between two obstacles and reported blocked (issue note).
 
 
 def test_plots_of_a_large_fleet(tmp_path):
@@ -263,7 +264,7 @@ def test_plots_of_a_large_fleet(tmp_path):
 def test_convoy_keeps_its_gaps_on_the_polynomial():
     """Once every robot is on the path (the last one starts (n-1)·gap/speed after the leader,
     plus 5 s), until the leader's end: each robot's straight-line distance to its predecessor
-    within ±30% of gap_px (the chord of a 45 px arc of this curve is within 1% of it)."""
+    within ±20% of gap_px (the chord of a 45 px arc of this curve is within 1% of it)."""
     scn = shipped("convoy")
     res = run_scenario(scn)
     h = res.history
@@ -281,7 +282,6 @@ def test_convoy_keeps_its_gaps_on_the_polynomial():
     print(f"convoy: gap / gap_px {ratio.min():.3f}..{ratio.max():.3f} over "
           f"t {t[window][0]:.1f}..{t[window][-1]:.1f} s; {summary('convoy', res.report)}")  # fmt: skip
     assert window.sum() > 100
-    # measured 1.00..1.23 of gap_px: the issue's +-20% is not met yet (issue note)
-    assert ratio.min() >= 0.7 and ratio.max() <= 1.3
+    assert ratio.min() >= 0.8 and ratio.max() <= 1.2
     assert res.report["fleet"]["all_arrived"] is True
     assert res.report["fleet"]["collisions"] == 0
