@@ -198,14 +198,14 @@ class FleetController:
         cur = self.detour
         first = np.zeros(len(v_cr))
         open_ahead = self.safety.limit_along(unit) >= want
-        if not open_ahead.all():  # only a crowd pays for the search
-            steps = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
-            found = open_ahead.copy()
-            first = np.where(found, 0.0, steps[-1] if len(steps) else 0.0)
-            for angle in steps:
-                ok = ~found & (self.safety.limit_along(rotate_image(unit, -angle)) >= want)
-                first = np.where(ok, angle, first)
-                found |= ok
+        steps = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
+        if not open_ahead.all() and len(steps):  # only a crowd pays for the search
+            # every candidate turn at once: (K, N) speeds allowed along each
+            turned = rotate_image(unit[None, :, :], -steps[:, None])
+            ok = self.safety.limit_along(turned) >= want
+            ok[:, open_ahead] = False
+            any_ok = ok.any(axis=0)
+            first = np.where(open_ahead, 0.0, np.where(any_ok, steps[ok.argmax(axis=0)], steps[-1]))
         turning = cur > 0.0
         cur_ok = np.ones(len(v_cr), bool)
         if turning.any():

@@ -51,8 +51,10 @@ class Bodies:
 
 def isotropic(size: np.ndarray) -> np.ndarray:
     """The shape (sxx, sxy, syy) of a marker that looks ``size`` px across in every way."""
-    s2 = np.square(np.maximum(size, 1.0))
-    return np.column_stack([s2, np.zeros_like(s2), s2])
+    out = np.zeros((len(size), 3))
+    out[:, 0] = np.maximum(size, 1.0) ** 2
+    out[:, 2] = out[:, 0]
+    return out
 
 
 def extent(shape: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -129,9 +131,6 @@ class SafetyLayer:
         # by priority, so the lower-ranked robot yields more and symmetry cannot stall both.
         b_rank = np.concatenate([self.rank, others.rank, np.full(k_obs, -np.inf)])
         b_yields = np.concatenate([moving, others.yields, np.zeros(k_obs, bool)])
-        lead = p.priority_split
-        mine = np.where(self.rank[:, None] < b_rank[None, :], 0.5 - lead, 0.5 + lead)
-        share = np.where(b_yields[None, :], mine, 1.0)
         valid_j = np.concatenate([present, np.ones(k_oth, bool), np.ones(k_obs, bool)])
         robot_body = np.concatenate([np.ones(k_own + k_oth, bool), np.zeros(k_obs, bool)])
         # Candidate pairs: centre distance within the horizon, judged by the widest sizes
@@ -163,7 +162,9 @@ class SafetyLayer:
         h = h + p.lead_s * np.minimum(closing, 0.0)
         keep = h < p.horizon * sz[ii]
         ii, jj, nrm, h = ii[keep], jj[keep], nrm[keep], h[keep]
-        share_p = share[ii, jj]
+        lead = p.priority_split
+        mine = np.where(self.rank[ii] < b_rank[jj], 0.5 - lead, 0.5 + lead)
+        share_p = np.where(b_yields[jj], mine, 1.0)
         # what body j's own motion does to the gap, when j does not take a share itself
         j_towards = nrm[:, 0] * b_vel[jj, 0] + nrm[:, 1] * b_vel[jj, 1]
         # Inside the margin (h < 0, e.g. robots that start close) the gap must not close any
@@ -179,6 +180,11 @@ class SafetyLayer:
         credit = np.where(share_p >= 1.0, j_towards, follow)
         rhs = -share_p * p.gamma * np.maximum(h, 0.0) + credit
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
+        # ii is sorted (nonzero walks rows in order): each robot's pairs are one segment
+        first = np.ones(len(ii), bool)
+        np.not_equal(ii[1:], ii[:-1], out=first[1:])
+        self._starts = np.flatnonzero(first)
+        self._rows = ii[self._starts]
         hi, lo, side_on = self._bounds_along(heading)
         stuck = side_on | (lo > hi)
         lo = np.where(stuck, 0.0, lo)
@@ -189,28 +195,36 @@ class SafetyLayer:
         return lo, hi
 
     def _bounds_along(self, direction: np.ndarray):
-        """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2):
-        ``c s >= rhs`` gives ``s <= rhs / c`` for ``c < 0`` and ``s >= rhs / c`` for ``c > 0``;
-        a closing gap met side-on (``c ~ 0``) cannot be helped by the speed at all."""
+        """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for
+        K candidate directions at once (K, N, 2) giving (K, N) each: ``c s >= rhs`` gives
+        ``s <= rhs / c`` for ``c < 0`` and ``s >= rhs / c`` for ``c > 0``; a closing gap met
+        side-on (``c ~ 0``) cannot be helped by the speed at all. The pairs are sorted by
+        robot, so each robot's bound is one segment reduction."""
         ii, nrm, rhs, n = self._ii, self._nrm, self._rhs, self._n
-        c = nrm[:, 0] * direction[ii, 0] + nrm[:, 1] * direction[ii, 1]
+        rows, starts = self._rows, self._starts
+        d = direction[..., ii, :]
+        c = nrm[:, 0] * d[..., 0] + nrm[:, 1] * d[..., 1]
         eps = 1e-3
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bound = rhs / c
-        up, down = c < -eps, c > eps
-        hi = np.full(n, np.inf)
-        lo = np.full(n, -np.inf)
-        np.minimum.at(hi, ii[up], bound[up])
-        np.maximum.at(lo, ii[down], bound[down])
-        side_on = np.zeros(n, bool)
-        side_on[ii[(np.abs(c) <= eps) & (rhs > 0.0)]] = True
+        bound = rhs / np.where(np.abs(c) > eps, c, 1.0)  # used only where |c| > eps
+        lead = direction.shape[:-2]
+        hi = np.full((*lead, n), np.inf)
+        lo = np.full((*lead, n), -np.inf)
+        side_on = np.zeros((*lead, n), bool)
+        if len(ii):
+            up = np.where(c < -eps, bound, np.inf)
+            down = np.where(c > eps, bound, -np.inf)
+            blocked = (np.abs(c) <= eps) & (rhs > 0.0)
+            hi[..., rows] = np.minimum.reduceat(up, starts, axis=-1)
+            lo[..., rows] = np.maximum.reduceat(down, starts, axis=-1)
+            side_on[..., rows] = np.logical_or.reduceat(blocked, starts, axis=-1)
         return hi, lo, side_on
 
     def limit_along(self, direction: np.ndarray) -> np.ndarray:
-        """The highest speed each robot could take along ``direction`` (N, 2) under the
-        last step's constraints (what a heading would allow, before turning to it)."""
+        """The highest speed each robot could take along ``direction`` ((N, 2), or (K, N, 2)
+        for K candidates at once) under the last step's constraints (what a heading would
+        allow, before turning to it)."""
         if not self.p.enabled or not hasattr(self, "_ii"):
-            return np.full(len(direction), np.inf)
+            return np.full(direction.shape[:-1], np.inf)
         return self._bounds_along(direction)[0]
 
     def apply(self, speed: np.ndarray) -> np.ndarray:
