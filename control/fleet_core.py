@@ -169,6 +169,7 @@ class FleetCore:
         self.blocked = np.zeros(n, bool)
         self._key: list[tuple[str, float] | None] = [None] * n  # (mission id, t_start)
         self._obstacles = np.zeros((0, 3))
+        self._elsewhere: dict[int, tuple[float, float]] = {}
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
         self._last_frame_t: float | None = None
@@ -246,6 +247,10 @@ class FleetCore:
             now,
         )
         others = self._others(poses, lost, now)
+        self._elsewhere = {  # robots other controllers drive: a swap's goals may be theirs
+            rid: (rp.pose.x, rp.pose.y) for rid, rp in poses.items()
+            if rid not in self.slot and self._usable(rid, rp, now)
+        }  # fmt: skip
         s = self.settings
         frame_t = float(np.nanmax(t_frame)) if np.isfinite(t_frame).any() else now
         dt = s.dt_default_s if self._last_frame_t is None else frame_t - self._last_frame_t
@@ -432,7 +437,7 @@ class FleetCore:
                 self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
                 # how far along its path the robot itself is: where its reference is, less
                 # what it lags behind (a curved path's end can stay as far while it goes)
-                self._track_progress(i, ref, pos[i], t, usable[i],
+                self._track_progress(i, ref, pos[i], t, usable[i] and speed_px[i] > 1e-6,
                                      self._path_px[i] - behind_px[i])  # fmt: skip
             sample = ref.sample(self._tau[i])
             k = rate[i] if waits else 1.0
@@ -456,13 +461,16 @@ class FleetCore:
         return rate, behind, speed
 
     def _track_progress(
-        self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool, along: float
+        self, i: int, ref: Reference, pos: np.ndarray, t: float, going: bool, along: float
     ) -> None:
         """Blocked: for ``block_after_s`` the robot got no robot size further along its
-        waiting reference's path (``along``, px; wandering around does not count)."""
+        waiting reference's path (``along``, px; wandering around does not count). Not
+        ``going`` (unseen, or its reference holds still, e.g. waiting for its turn): the
+        clock restarts."""
         end = ref.end_time
-        if end is None or not seen or ref.finished(self._tau[i]):
+        if end is None or not going or ref.finished(self._tau[i]):
             self._stalled[i] = 0.0
+            self._t_progress[i] = t
             self.blocked[i] = False
             return
         left = -along
@@ -483,7 +491,9 @@ class FleetCore:
                 for rid in a.mission.robots
                 if (j := self.slot.get(rid)) is not None and usable[j]
             }
-            refs = self._mission_refs[key] = build_references(a.mission, here)
+            here.update({rid: self._elsewhere[rid] for rid in a.mission.robots
+                         if rid not in self.slot and rid in self._elsewhere})  # fmt: skip
+            refs = self._mission_refs[key] = build_references(a.mission, here, self._obstacles)
         self._refs[i] = refs.get(self.robots[i])
         return self._refs[i]
 

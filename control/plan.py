@@ -9,10 +9,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from control.route import file_delays, plan_way, way_blocked
 from control.specs import Mission, WaypointsSpec, swap_shift
 from control.trajectory import (
     DelayedRef,
     FormationRef,
+    LaterRef,
     Reference,
     make_reference,
     path_speed,
@@ -28,26 +30,35 @@ def assign_goals(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
     return out
 
 
-BULGE = 0.2  # sagitta of a goal path, as a fraction of its length, to its right
+BULGE = 0.2  # sagitta of a goal path, as a fraction of its length, to its right ...
+BULGE_MAX_PX = 40.0  # ... and at most this: enough to pass on the right, not a detour
 ARC_POINTS = 12
 LANE_WIDEN = 0.12  # a swap's lane swells by this part of its radius midway: room to pass
 
 
 def _straight(start: np.ndarray, goal: np.ndarray, speed: float) -> Reference:
-    """Start to goal at ``speed`` along a shallow arc that bulges to the robot's right as the
-    picture is seen: two robots going opposite ways pass each other on the right by plan, and
-    many meeting at one point turn it into a roundabout instead of a knot. (A robot already
-    there gets a 1e-3 px step that ends.)"""
-    d = np.hypot(*(goal - start))
-    if d < 1e-6:
+    """Start to goal at ``speed`` along ``_arc`` (a robot already there gets a 1e-3 px step
+    that ends)."""
+    if np.hypot(*(goal - start)) < 1e-6:
         return make_reference(WaypointsSpec(points=[tuple(start), tuple(goal + 1e-3)], speed=speed))
-    u = (goal - start) / d
+    return _waypoints(_arc(start, goal), speed)
+
+
+def _arc(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Points of a shallow arc from start to goal that bulges to the robot's right as the
+    picture is seen: two robots going opposite ways pass each other on the right by plan, and
+    many meeting at one point turn it into a roundabout instead of a knot."""
+    d = np.hypot(*(goal - start))
+    u = (goal - start) / max(d, 1e-9)
     right = np.array([-u[1], u[0]])  # image y is down: (-hy, hx) is to the right
-    sag = BULGE * d
+    sag = min(BULGE * d, BULGE_MAX_PX)
     s = np.linspace(0.0, 1.0, ARC_POINTS + 1)
     # a parabola through start and goal with the given sagitta (close to an arc when shallow)
-    pts = start[None, :] + np.outer(s, goal - start) + np.outer(4.0 * sag * s * (1.0 - s), right)
-    return make_reference(WaypointsSpec(points=[tuple(p) for p in pts], speed=speed))
+    return start[None, :] + np.outer(s, goal - start) + np.outer(4.0 * sag * s * (1.0 - s), right)
+
+
+def _waypoints(points: np.ndarray, speed: float) -> Reference:
+    return make_reference(WaypointsSpec(points=[tuple(p) for p in points], speed=speed))
 
 
 def _around(
@@ -86,10 +97,14 @@ def _swap_sense(moves: list[tuple[np.ndarray, np.ndarray]], centre: np.ndarray) 
 
 
 def build_references(
-    mission: Mission, positions: dict[int, tuple[float, float]]
+    mission: Mission,
+    positions: dict[int, tuple[float, float]],
+    obstacles: np.ndarray | None = None,
 ) -> dict[int, Reference]:
     """References of the mission's robots; ``positions`` (px, where the robots are as the
-    mission starts) are used by ``goto`` and ``swap``."""
+    mission starts) are used by ``goto`` and ``swap``, the static ``obstacles`` (M, 3: cx,
+    cy, r px) by ``goto`` paths that would run into them."""
+    obstacles = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, float)
     robots = mission.robots
     if mission.trajectory is not None:
         ref = make_reference(mission.trajectory)
@@ -127,6 +142,25 @@ def build_references(
     goals = np.array(mission.goto.goals, float)
     here = np.array([positions.get(r, goals[i]) for i, r in enumerate(robots)], float)
     order = assign_goals(here, goals) if mission.goto.assign else np.arange(len(goals))
-    return {
-        rid: _straight(here[i], goals[order[i]], mission.goto.speed) for i, rid in enumerate(robots)
-    }
+    speed = mission.goto.speed
+    # Each robot's way: the arc, or where that runs into an obstacle, a planned way through
+    # the field in its right-hand lane; ways through one passage leave one after the other.
+    ways, still = {}, set()
+    for i, rid in enumerate(robots):
+        start, goal = here[i], goals[order[i]]
+        if np.hypot(*(goal - start)) < 1e-6:
+            still.add(rid)
+            continue
+        arc = _arc(start, goal)
+        planned = plan_way(start, goal, obstacles) if way_blocked(arc, obstacles) else None
+        ways[rid] = arc if planned is None else planned
+    moving = [rid for rid in robots if rid not in still]
+    delays = dict(zip(moving, file_delays([ways[r] for r in moving], obstacles, speed), strict=True))
+    refs: dict[int, Reference] = {}
+    for i, rid in enumerate(robots):
+        if rid in still:
+            refs[rid] = _straight(here[i], goals[order[i]], speed)
+            continue
+        ref = _waypoints(ways[rid], speed)
+        refs[rid] = LaterRef(ref, delays[rid]) if delays[rid] > 0.0 else ref
+    return refs

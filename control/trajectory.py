@@ -318,3 +318,23 @@ class DelayedRef(Reference):
         if self.end_time is not None and t >= self.end_time:
             return _ZERO
         return self._ref.jerk(t - self.delay_s) if t > self.delay_s else _ZERO
+
+
+class LaterRef(Reference):
+    """``ref`` started ``delay_s`` later: it holds the path's start until then. Robots of one
+    mission whose ways funnel through the same passage leave one after the other, so they
+    reach it in file instead of all at once."""
+
+    def __init__(self, ref: Reference, delay_s: float) -> None:
+        if not (delay_s >= 0.0 and np.isfinite(delay_s)):
+            raise ValueError("delay_s must be a finite number of seconds >= 0")
+        self._ref = ref
+        self.delay_s = float(delay_s)
+        self.waits = ref.waits
+        self.end_time = None if ref.end_time is None else ref.end_time + self.delay_s
+
+    def sample(self, t: float) -> RefSample:
+        return self._ref.sample(max(t - self.delay_s, 0.0))
+
+    def jerk(self, t: float) -> np.ndarray:
+        return self._ref.jerk(t - self.delay_s) if t > self.delay_s else _ZERO

@@ -93,8 +93,37 @@ def test_goal_paths_bulge_to_the_right_so_opposite_robots_pass_right():
     refs = build_references(m, {1: tuple(a), 2: tuple(b)})
     mid1 = refs[1].sample(refs[1].end_time / 2).p  # going +x: its right is +y (image down)
     mid2 = refs[2].sample(refs[2].end_time / 2).p  # going -x: its right is -y
-    assert mid1[1] > 300.0 + 60.0 and mid2[1] < 300.0 - 60.0
-    assert abs(mid1[1] - mid2[1]) == pytest.approx(2 * plan.BULGE * 400.0, rel=0.05)
+    sag = min(plan.BULGE * 400.0, plan.BULGE_MAX_PX)  # a pass on the right, not a detour
+    assert mid1[1] > 300.0 + 0.9 * sag and mid2[1] < 300.0 - 0.9 * sag
+    assert abs(mid1[1] - mid2[1]) == pytest.approx(2 * sag, rel=0.05)
+
+
+def test_goal_paths_through_a_gap_keep_to_their_right_hand_lane_and_leave_in_file():
+    """Two robots each way through a 100 px gap between two obstacles: the planned ways run
+    through the gap (not around the field), eastbound south of its middle and westbound
+    north of it, clear of both obstacles; robots of one stream reach the gap one after the
+    other (start delays), never two at once."""
+    obstacles = np.array([[640.0, 220.0, 90.0], [640.0, 500.0, 90.0]])
+    pos = {1: (220.0, 340.0), 2: (220.0, 380.0), 3: (1060.0, 340.0), 4: (1060.0, 380.0)}
+    east = Mission(robots=[1, 2], goto=GotoSpec(goals=[(1060.0, 340.0), (1060.0, 380.0)],
+                                                 assign=False))  # fmt: skip
+    west = Mission(robots=[3, 4], goto=GotoSpec(goals=[(220.0, 340.0), (220.0, 380.0)],
+                                                 assign=False))  # fmt: skip
+    refs = {**build_references(east, pos, obstacles), **build_references(west, pos, obstacles)}
+    for rid, ref in refs.items():
+        ts = np.linspace(0.0, ref.end_time, 400)
+        pts = np.array([ref.sample(t).p for t in ts])
+        edge = np.hypot(pts[:, None, 0] - obstacles[None, :, 0],
+                        pts[:, None, 1] - obstacles[None, :, 1]) - obstacles[None, :, 2]  # fmt: skip
+        assert edge.min() > 15.0, rid  # clear of both obstacles all the way
+        at_gap = pts[np.argmin(np.abs(pts[:, 0] - 640.0)), 1]
+        assert 310.0 < at_gap < 410.0, rid  # through the gap
+        if rid in (1, 2):
+            assert at_gap > 360.0, rid  # eastbound: its right is south (image y down)
+        else:
+            assert at_gap < 360.0, rid
+    delays = sorted(getattr(refs[r], "delay_s", 0.0) for r in (1, 2))
+    assert delays[0] == 0.0 and delays[1] > 1.0  # one goes first, the other follows
 
 
 def test_swap_without_a_robots_position_counts_it_at_its_goal():

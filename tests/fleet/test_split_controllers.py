@@ -65,7 +65,8 @@ def test_a_swap_split_between_two_controllers_never_collides():
     floor = np.array([tr.floor[:, :2] for _, tr in sorted(fleet.recorder.truth.items())])
     iu = np.triu_indices(floor.shape[1], 1)
     d = np.linalg.norm(floor[:, :, None] - floor[:, None], axis=3)[:, iu[0], iu[1]]
-    goals = np.array(scn.missions[0].goto.goals)
+    starts = np.array([r.image_pose[:2] for r in scn.robots])
+    goals = np.roll(starts, -len(starts) // 2, axis=0)  # the swap: each to the opposite start
     last = fleet.recorder.truth[max(fleet.recorder.truth)]
     there = int((np.hypot(last.u - goals[:, 0], last.v - goals[:, 1]) < 10.0).sum())
     print(f"split swap16: closest {d.min():.3f} m over {len(floor)} frames, {there}/16 at goal")
