@@ -55,7 +55,7 @@ class CoreSettings:
     dt_min_s: float = 0.005
     dt_max_s: float = 0.2
     max_ahead_s: float = 1.0  # a pose captured further in the future than this is refused
-    wait_from_px: float = 8.0  # a waiting reference slows once the robot is this far behind
+    wait_from_px: float = 20.0  # a waiting reference slows once the robot is this far behind
     wait_lead_px: float = 30.0  # ... and stops at this lead: it never runs further ahead
     wait_creep: float = 0.15  # slowest progress rate while the robot is held close behind
     wait_hard_lead_px: float = 90.0  # ... and the lead it never goes beyond
