@@ -51,12 +51,15 @@ class ImpedanceAvoidance:
         active: np.ndarray,
         obstacles: np.ndarray,
         dt: float,
+        ignore: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Returns the reference offset (N, 2) and its rate (N, 2) for this step.
 
         ``pos`` (N, 2) measured positions, ``phi`` headings, ``size`` apparent robot sizes
         (px), ``v_d`` desired velocities (N, 2), ``active`` robots present in the picture,
-        ``obstacles`` (M, 3) static circles ``(cx, cy, r)``.
+        ``obstacles`` (M, 3) static circles ``(cx, cy, r)``; ``ignore`` (N, N + M): pairs
+        left out of the impedance, the other robots' columns first, then the obstacles' (at
+        a narrow gate, control.passage); the safety layer still keeps them apart.
         """
         p = self.p
         n = len(pos)
@@ -72,6 +75,8 @@ class ImpedanceAvoidance:
             dist = np.linalg.norm(rel, axis=2) - obstacles[None, :, 2]
             self.clearance = dist.min(axis=1)
             f = force_law(dist, np.float64(p.d_min), np.float64(p.d_max), p.force_a, p.n)
+            if ignore is not None:
+                f = np.where(ignore[:, n:], 0.0, f)
             ft, fr = self._components(f, rel, travel)
             total_t += ft
             total_r += fr
@@ -84,6 +89,8 @@ class ImpedanceAvoidance:
             reach = p.robot_d_max * scale[:, None]
             cand = (dx * dx + dy * dy < reach * reach) & active[:, None] & active[None, :]
             np.fill_diagonal(cand, False)
+            if ignore is not None:
+                cand &= ~ignore[:, :n]
             ii, jj = np.nonzero(cand)
             if len(ii):
                 ux, uy = dx[ii, jj], dy[ii, jj]

@@ -99,8 +99,11 @@ class FleetController:
         obstacles: np.ndarray,
         dt: float,
         others: Bodies | None = None,
+        avoid_ignore: np.ndarray | None = None,
     ) -> Command:
-        """One step for every robot; ``others``: robots this controller does not drive."""
+        """One step for every robot; ``others``: robots this controller does not drive;
+        ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
+        out (never the safety layer)."""
         p = self.params
         est = p.estimator
         k1, k2, k3, k, a = self.gains.T
@@ -125,7 +128,7 @@ class FleetController:
 
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
-            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt
+            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt, avoid_ignore
         )
         p_ref = ref.p + offset
         v_ref = ref.v + offset_rate

@@ -26,6 +26,7 @@ from control.angles import heading_vector
 from control.controller import FleetController, Measurement, Targets
 from control.messages import Assignment, Obstacle, Pose, RobotState, WheelCommand
 from control.params import ControllerParams, Gains
+from control.passage import OneWayGates, find_gates
 from control.plan import build_references
 from control.safety import Bodies
 from control.specs import GainOverrides
@@ -166,6 +167,7 @@ class FleetCore:
         self.blocked = np.zeros(n, bool)
         self._key: list[tuple[str, float] | None] = [None] * n  # (mission id, t_start)
         self._obstacles = np.zeros((0, 3))
+        self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
         self._last_frame_t: float | None = None
@@ -187,6 +189,7 @@ class FleetCore:
         self._tau[i], self._stalled[i], self.lag_s[i] = np.nan, 0.0, 0.0
         self._best_left[i] = np.nan
         self.blocked[i] = False
+        self._gates.forget(i)
         live = set(self._key)
         for old in [k for k in self._mission_refs if k not in live]:
             del self._mission_refs[old]
@@ -201,6 +204,11 @@ class FleetCore:
         else:
             rows = [(o.x, o.y, o.radius) for o in obstacles]
             self._obstacles = np.array(rows, float).reshape(-1, 3)
+        reach = self.params.avoidance.d_max  # a robot in a gate feels both obstacles
+        if self._gates.set_gates(find_gates(self._obstacles, reach)):
+            for i, ref in enumerate(self._refs):  # running paths stay; where they cross them
+                if ref is not None and ref.waits and not _together(self._assignment[i]):
+                    self._gates.plan(i, ref)
 
     # -- the frame step ----------------------------------------------------------------
 
@@ -243,11 +251,12 @@ class FleetCore:
         dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
-        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, ~lost, frame_t, dt)
+        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, ~lost, frame_t, dt)
         meas = Measurement(pos, vel, phi, omega, size, fresh, lost)
         cmd = self.ctrl.step(
-            meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others
-        )
+            meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others,
+            self._gates.unfelt(n, len(self._obstacles)),
+        )  # fmt: skip
         self.steps += 1
         c = self.ctrl
         u = np.column_stack([cmd.u_left, cmd.u_right])
@@ -368,7 +377,7 @@ class FleetCore:
         return WheelCommand(rid=rid, seq=self._seq, t=now, t_frame=now, u_left=0.0,
                             u_right=0.0, ttl_ms=self.settings.ttl_ms)  # fmt: skip
 
-    def _references(self, pos, vel, usable, t: float, dt: float):
+    def _references(self, pos, vel, size, usable, t: float, dt: float):
         """Every robot's reference at ``t``. A reference that ``waits`` (goto, waypoints,
         formation, convoy, …) runs on the robot's own progress ``tau``: at full speed while the
         robot keeps within ``wait_from_px`` of it along the path, slower behind, not at all
@@ -410,6 +419,9 @@ class FleetCore:
         for key in together:
             group = [i for i in range(n) if self._key[i] == key and refs[i] is not None]
             rate[group] = rate[group].min()
+        # narrow gates: one way at a time, a queue on each side (control.passage)
+        hold = self._gates.step(self._tau, pos, size, usable, self.ctrl.safety.rank, t)
+        rate[hold] = 0.0
         for i in range(n):
             ref, a = refs[i], self._assignment[i]
             if ref is None:
@@ -418,7 +430,7 @@ class FleetCore:
             if waits:
                 self._tau[i] += rate[i] * dt
                 self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
-                self._track_progress(i, ref, pos[i], t, usable[i])
+                self._track_progress(i, ref, pos[i], t, usable[i], hold[i])
             sample = ref.sample(self._tau[i])
             k = rate[i] if waits else 1.0
             ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
@@ -426,10 +438,15 @@ class FleetCore:
             finished[i] = ref.finished(self._tau[i])
         return ref_p, ref_v, ref_a, active, finished
 
-    def _track_progress(self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool) -> None:
+    def _track_progress(
+        self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool, waiting: bool
+    ) -> None:
         """Blocked: for ``block_after_s`` the robot came no robot size closer to the end of
-        its reference (wandering around does not count as progress)."""
+        its reference (wandering around does not count as progress). Waiting its turn at a
+        gate (``control.passage``) is not being blocked: the clock starts when it may go."""
         end = ref.end_time
+        if waiting:
+            self._best_left[i] = np.nan
         if end is None or not seen or ref.finished(self._tau[i]):
             self._stalled[i] = 0.0
             self.blocked[i] = False
@@ -452,8 +469,10 @@ class FleetCore:
                 for rid in a.mission.robots
                 if (j := self.slot.get(rid)) is not None and usable[j]
             }
-            refs = self._mission_refs[key] = build_references(a.mission, here)
+            refs = self._mission_refs[key] = build_references(a.mission, here, self._gates.gates)
         self._refs[i] = refs.get(self.robots[i])
+        if self._refs[i] is not None and self._refs[i].waits and not _together(a):
+            self._gates.plan(i, self._refs[i])  # a formation or convoy keeps its own order
         return self._refs[i]
 
     def _mode(self, i: int, active: bool, finished: bool, avoiding: bool) -> str:

@@ -6,9 +6,12 @@ in simulation and on the real fleet.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from control.passage import Gate, gate_points
 from control.specs import Mission, WaypointsSpec, swap_shift
 from control.trajectory import (
     DelayedRef,
@@ -32,16 +35,24 @@ BULGE = 0.2  # sagitta of a goal path, as a fraction of its length, to its right
 ARC_POINTS = 12
 
 
-def _straight(start: np.ndarray, goal: np.ndarray, speed: float) -> Reference:
+def _straight(
+    start: np.ndarray, goal: np.ndarray, speed: float, gates: Sequence[Gate] = ()
+) -> Reference:
     """Start to goal at ``speed`` along a shallow arc that bulges to the robot's right as the
     picture is seen: two robots going opposite ways pass each other on the right by plan, and
-    many meeting at one point turn it into a roundabout instead of a knot. (A robot already
-    there gets a 1e-3 px step that ends.)"""
+    many meeting at one point turn it into a roundabout instead of a knot. Where the straight
+    line runs between the two obstacles of a gate, it takes the gate's lanes instead, on
+    straight legs (``control.passage``). (A robot already there gets a 1e-3 px step that
+    ends.)"""
     d = np.hypot(*(goal - start))
     if d < 1e-6:
         return make_reference(WaypointsSpec(points=[tuple(start), tuple(goal + 1e-3)], speed=speed))
     u = (goal - start) / d
     right = np.array([-u[1], u[0]])  # image y is down: (-hy, hx) is to the right
+    via = gate_points(start, goal, list(gates))
+    if via:
+        pts = [start, *via, goal]
+        return make_reference(WaypointsSpec(points=[tuple(p) for p in pts], speed=speed))
     sag = BULGE * d
     s = np.linspace(0.0, 1.0, ARC_POINTS + 1)
     # a parabola through start and goal with the given sagitta (close to an arc when shallow)
@@ -50,10 +61,10 @@ def _straight(start: np.ndarray, goal: np.ndarray, speed: float) -> Reference:
 
 
 def build_references(
-    mission: Mission, positions: dict[int, tuple[float, float]]
+    mission: Mission, positions: dict[int, tuple[float, float]], gates: Sequence[Gate] = ()
 ) -> dict[int, Reference]:
     """References of the mission's robots; ``positions`` (px, where the robots are as the
-    mission starts) are used by ``goto`` and ``swap``."""
+    mission starts) are used by ``goto`` and ``swap``, ``gates`` by their paths."""
     robots = mission.robots
     if mission.trajectory is not None:
         ref = make_reference(mission.trajectory)
@@ -80,7 +91,7 @@ def build_references(
                 continue  # nothing to go by: the robot gets no reference (it stays idle)
             a = np.array(start if start is not None else goal, float)
             b = np.array(goal if goal is not None else start, float)
-            refs[rid] = _straight(a, b, mission.swap.speed)
+            refs[rid] = _straight(a, b, mission.swap.speed, gates)
         return refs
     if mission.goto is None:  # Mission.__post_init__ guarantees one kind
         raise ValueError("mission: one of trajectory, formation, goto, swap, convoy is required")
@@ -88,5 +99,6 @@ def build_references(
     here = np.array([positions.get(r, goals[i]) for i, r in enumerate(robots)], float)
     order = assign_goals(here, goals) if mission.goto.assign else np.arange(len(goals))
     return {
-        rid: _straight(here[i], goals[order[i]], mission.goto.speed) for i, rid in enumerate(robots)
+        rid: _straight(here[i], goals[order[i]], mission.goto.speed, gates)
+        for i, rid in enumerate(robots)
     }

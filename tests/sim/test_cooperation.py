@@ -102,11 +102,14 @@ def test_antipodal_swap(n, noise, seed, lone_s):
 
 
 def test_two_groups_cross_through_a_gap():
+    """The gap is one lane: it serves one direction at a time, a queue on each side
+    (control/passage.py); every robot gets through and parks, and nothing touches."""
     rep = run_scenario(shipped("crossing")).report
     fleet = rep["fleet"]
-    print(summary("crossing", rep))  # arrivals: not all get through the gap yet (issue note)
+    print(summary("crossing", rep))
     assert fleet["robot_collisions"] == 0
     assert fleet["obstacle_collisions"] == 0
+    assert fleet["all_arrived"] is True
 
 
 # --- random fleets -------------------------------------------------------------------------
