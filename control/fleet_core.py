@@ -26,6 +26,7 @@ from control.angles import heading_vector
 from control.controller import FleetController, Measurement, Targets
 from control.messages import Assignment, Obstacle, Pose, RobotState, WheelCommand
 from control.params import ControllerParams, Gains
+from control.passage import OneWayGates, find_gates
 from control.plan import build_references
 from control.safety import Bodies, widest
 from control.specs import GainOverrides
@@ -170,6 +171,7 @@ class FleetCore:
         self._key: list[tuple[str, float] | None] = [None] * n  # (mission id, t_start)
         self._obstacles = np.zeros((0, 3))
         self._elsewhere: dict[int, tuple[float, float]] = {}
+        self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
         self._last_frame_t: float | None = None
@@ -191,6 +193,7 @@ class FleetCore:
         self._tau[i], self._stalled[i], self.lag_s[i] = np.nan, 0.0, 0.0
         self._best_left[i], self._path_px[i] = np.nan, 0.0
         self.blocked[i] = False
+        self._gates.forget(i)
         live = set(self._key)
         for old in [k for k in self._mission_refs if k not in live]:
             del self._mission_refs[old]
@@ -209,6 +212,11 @@ class FleetCore:
         else:
             rows = [(o.x, o.y, o.radius) for o in obstacles]
             self._obstacles = np.array(rows, float).reshape(-1, 3)
+        reach = self.params.avoidance.d_max  # a robot in a gate feels both obstacles
+        if self._gates.set_gates(find_gates(self._obstacles, reach)):
+            for i, ref in enumerate(self._refs):  # running paths stay; where they cross them
+                if ref is not None and ref.waits and not _together(self._assignment[i]):
+                    self._gates.plan(i, ref)
 
     # -- the frame step ----------------------------------------------------------------
 
@@ -257,11 +265,12 @@ class FleetCore:
         dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
-        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, ~lost, frame_t, dt)
+        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, ~lost, frame_t, dt)
         meas = Measurement(pos, vel, phi, omega, size, fresh, lost, shape)
         cmd = self.ctrl.step(
-            meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others
-        )
+            meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others,
+            self._gates.unfelt(n, len(self._obstacles)),
+        )  # fmt: skip
         self.steps += 1
         c = self.ctrl
         u = np.column_stack([cmd.u_left, cmd.u_right])
@@ -383,7 +392,7 @@ class FleetCore:
         return WheelCommand(rid=rid, seq=self._seq, t=now, t_frame=now, u_left=0.0,
                             u_right=0.0, ttl_ms=self.settings.ttl_ms)  # fmt: skip
 
-    def _references(self, pos, vel, usable, t: float, dt: float):
+    def _references(self, pos, vel, size, usable, t: float, dt: float):
         """Every robot's reference at ``t``. A reference that ``waits`` (goto, waypoints,
         formation, convoy, …) runs on the robot's own progress ``tau``: at full speed while the
         robot keeps within ``wait_from_px`` of it along the path, slower behind, not at all
@@ -426,6 +435,9 @@ class FleetCore:
         for key in together:
             group = [i for i in range(n) if self._key[i] == key and refs[i] is not None]
             rate[group] = rate[group].min()
+        # narrow gates: one way at a time, a queue on each side (control.passage)
+        hold = self._gates.step(self._tau, pos, size, usable, self.ctrl.safety.rank, t)
+        rate[hold] = 0.0
         for i in range(n):
             ref, a = refs[i], self._assignment[i]
             if ref is None:
@@ -436,9 +448,10 @@ class FleetCore:
                 self._path_px[i] += rate[i] * dt * speed_px[i]
                 self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
                 # how far along its path the robot itself is: where its reference is, less
-                # what it lags behind (a curved path's end can stay as far while it goes)
-                self._track_progress(i, ref, pos[i], t, usable[i] and speed_px[i] > 1e-6,
-                                     self._path_px[i] - behind_px[i])  # fmt: skip
+                # what it lags behind (a curved path's end can stay as far while it goes);
+                # waiting its turn at a gate (control.passage) is not being blocked
+                going = usable[i] and speed_px[i] > 1e-6 and not hold[i]
+                self._track_progress(i, ref, pos[i], t, going, self._path_px[i] - behind_px[i])
             sample = ref.sample(self._tau[i])
             k = rate[i] if waits else 1.0
             ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
@@ -493,8 +506,11 @@ class FleetCore:
             }
             here.update({rid: self._elsewhere[rid] for rid in a.mission.robots
                          if rid not in self.slot and rid in self._elsewhere})  # fmt: skip
-            refs = self._mission_refs[key] = build_references(a.mission, here, self._obstacles)
+            refs = self._mission_refs[key] = build_references(
+                a.mission, here, self._obstacles, self._gates.gates)
         self._refs[i] = refs.get(self.robots[i])
+        if self._refs[i] is not None and self._refs[i].waits and not _together(a):
+            self._gates.plan(i, self._refs[i])  # a formation or convoy keeps its own order
         return self._refs[i]
 
     def _mode(self, i: int, active: bool, finished: bool, avoiding: bool) -> str:

@@ -76,7 +76,7 @@ class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     robot_gap: Pos = 1.7  # robot sizes, centre to centre (bodies touch at 1.25 sizes, up to
     # 1.5 across a 45° tilt; goals are at least 2 apart, so a robot can always reach its own)
     obstacle_margin_px: NonNeg = 4.0  # px between an obstacle's edge and a robot's body ...
-    obstacle_sizes: NonNeg = 1.5  # ... beyond this many robot sizes from the robot's centre
+    obstacle_sizes: NonNeg = 1.0  # ... beyond this many robot sizes from the robot's centre
     # (its body reaches 0.625, and its marker, seen above the floor, sits off its footprint)
     stale_margin: NonNeg = 1.0  # robot sizes added around a robot whose pose is stale
     gamma: Pos = 1.5  # 1/s, how fast a gap may close: h' >= -gamma h

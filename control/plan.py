@@ -6,9 +6,12 @@ in simulation and on the real fleet.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from control.passage import Gate, gate_points
 from control.route import file_delays, plan_way, way_blocked
 from control.specs import Mission, WaypointsSpec, swap_shift
 from control.trajectory import (
@@ -100,10 +103,12 @@ def build_references(
     mission: Mission,
     positions: dict[int, tuple[float, float]],
     obstacles: np.ndarray | None = None,
+    gates: Sequence[Gate] = (),
 ) -> dict[int, Reference]:
     """References of the mission's robots; ``positions`` (px, where the robots are as the
-    mission starts) are used by ``goto`` and ``swap``, the static ``obstacles`` (M, 3: cx,
-    cy, r px) by ``goto`` paths that would run into them."""
+    mission starts) are used by ``goto`` and ``swap``; goto paths that would run into the
+    static ``obstacles`` (M, 3: cx, cy, r px) are planned around them, or through the lanes
+    of a narrow ``gates`` (control.passage)."""
     obstacles = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, float)
     robots = mission.robots
     if mission.trajectory is not None:
@@ -145,16 +150,21 @@ def build_references(
     speed = mission.goto.speed
     # Each robot's way: the arc, or where that runs into an obstacle, a planned way through
     # the field in its right-hand lane; ways through one passage leave one after the other.
-    ways, still = {}, set()
+    ways, still, gated = {}, set(), set()
     for i, rid in enumerate(robots):
         start, goal = here[i], goals[order[i]]
         if np.hypot(*(goal - start)) < 1e-6:
             still.add(rid)
             continue
+        via = gate_points(start, goal, list(gates))
+        if via:  # through a narrow gate: its lanes, and its queue sets the order
+            ways[rid] = np.array([start, *via, goal])
+            gated.add(rid)
+            continue
         arc = _arc(start, goal)
         planned = plan_way(start, goal, obstacles) if way_blocked(arc, obstacles) else None
         ways[rid] = arc if planned is None else planned
-    moving = [rid for rid in robots if rid not in still]
+    moving = [rid for rid in robots if rid not in still and rid not in gated]
     delays = dict(zip(moving, file_delays([ways[r] for r in moving], obstacles, speed), strict=True))
     refs: dict[int, Reference] = {}
     for i, rid in enumerate(robots):
@@ -162,5 +172,6 @@ def build_references(
             refs[rid] = _straight(here[i], goals[order[i]], speed)
             continue
         ref = _waypoints(ways[rid], speed)
-        refs[rid] = LaterRef(ref, delays[rid]) if delays[rid] > 0.0 else ref
+        later = delays.get(rid, 0.0)
+        refs[rid] = LaterRef(ref, later) if later > 0.0 else ref
     return refs
