@@ -246,8 +246,9 @@ def test_formation_holds_its_shape_on_open_ground_and_never_collides():
     assert open_ground.sum() > 40, f"no open ground before the field (reached at {t_in:.1f} s)"
     assert rms_open <= 5.0
     assert res.report["fleet"]["collisions"] == 0
-    # Back in shape after the field, and arrival, are not met by every layout of the field
-    # yet: a member can be held between two obstacles and reported blocked (issue note).
+    assert res.report["fleet"]["all_arrived"] is True
+    # Back under 5 px within 5 s after the field is not met yet: the members that detoured
+    # rejoin their slots more slowly (issue note).
 
 
 def test_plots_of_a_large_fleet(tmp_path):
