@@ -450,8 +450,9 @@ class FleetCore:
                 # how far along its path the robot itself is: where its reference is, less
                 # what it lags behind (a curved path's end can stay as far while it goes);
                 # waiting its turn at a gate (control.passage) is not being blocked
-                going = usable[i] and speed_px[i] > 1e-6 and not hold[i]
-                self._track_progress(i, ref, pos[i], t, going, self._path_px[i] - behind_px[i])
+                waiting = speed_px[i] <= 1e-6 or hold[i]
+                self._track_progress(i, ref, pos[i], t, usable[i], waiting,
+                                     self._path_px[i] - behind_px[i])  # fmt: skip
             sample = ref.sample(self._tau[i])
             k = rate[i] if waits else 1.0
             ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
@@ -474,14 +475,22 @@ class FleetCore:
         return rate, behind, speed
 
     def _track_progress(
-        self, i: int, ref: Reference, pos: np.ndarray, t: float, going: bool, along: float
-    ) -> None:
+        self, i: int, ref: Reference, pos: np.ndarray, t: float, seen: bool, waiting: bool,
+        along: float,
+    ) -> None:  # fmt: skip
         """Blocked: for ``block_after_s`` the robot got no robot size further along its
-        waiting reference's path (``along``, px; wandering around does not count). Not
-        ``going`` (unseen, or its reference holds still, e.g. waiting for its turn): the
-        clock restarts."""
+        waiting reference's path (``along``, px; wandering around does not count), or, its
+        reference at its end, came no closer to it while held off beyond ``arrive_tol_px``.
+        Unseen, or ``waiting`` (its reference holds still mid-way, e.g. for its turn at a
+        gate): the clock restarts."""
         end = ref.end_time
-        if end is None or not going or ref.finished(self._tau[i]):
+        if end is not None and seen and ref.finished(self._tau[i]):
+            off = float(np.hypot(*(ref.sample(end).p - pos)))
+            if off <= self.settings.arrive_tol_px:
+                end = None  # there: nothing to wait for
+            else:
+                along, waiting = self._path_px[i] - off, False
+        if end is None or not seen or waiting:
             self._stalled[i] = 0.0
             self._t_progress[i] = t
             self.blocked[i] = False
