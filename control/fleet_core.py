@@ -64,6 +64,8 @@ class CoreSettings:
     # avoidance detour (formation, convoy): the group slows for it, it does not freeze
     block_after_s: float = 20.0  # no progress this long: the robot is blocked
     progress_px: float = 20.0  # coming this much closer to the end counts as progress
+    image_w_px: float = 0.0  # the picture's size: robots are kept inside it (0: unknown)
+    image_h_px: float = 0.0
     stale_obstacle_s: float = 10.0  # a robot lost this recently is an obstacle where last seen
     max_seq_jump: int = 300  # frames: a larger jump of the sequence is not believed at once
     resync_s: float = 1.0  # without a step for this long, any sequence is believed again
@@ -155,6 +157,8 @@ class FleetCore:
         if measurement_gains is not None:
             self.ctrl.match_measurement_filter(*measurement_gains)
         self.ctrl.safety.rank = np.array(self.robots, float)  # one order across processes
+        if self.settings.image_w_px > 0 and self.settings.image_h_px > 0:
+            self.ctrl.safety.image = (self.settings.image_w_px, self.settings.image_h_px)
         self._seen_pos = np.full((n, 2), np.nan)  # last usable position (stale: an obstacle)
         self._seen_shape = np.ones((n, 3))
         self._seen_t = np.full(n, -np.inf)

@@ -78,6 +78,8 @@ class Safety(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     obstacle_margin_px: NonNeg = 4.0  # px between an obstacle's edge and a robot's body ...
     obstacle_sizes: NonNeg = 1.0  # ... beyond this many robot sizes from the robot's centre
     # (its body reaches 0.625, and its marker, seen above the floor, sits off its footprint)
+    edge_sizes: NonNeg = 0.5  # robot sizes (and obstacle_margin_px) its centre keeps inside
+    # the picture's edges: the whole marker stays in view
     stale_margin: NonNeg = 1.0  # robot sizes added around a robot whose pose is stale
     gamma: Pos = 1.5  # 1/s, how fast a gap may close: h' >= -gamma h
     lead_s: NonNeg = 0.3  # s, the gap is judged this far ahead at the present closing rate

@@ -80,6 +80,7 @@ class SafetyLayer:
         self.p = params
         self.rank = np.arange(n, dtype=float)  # priorities of the fleet's own robots
         self.group = np.full(n, -1)  # robots of one mission moving together share a number
+        self.image: tuple[float, float] | None = None  # px: the picture's edges are walls
         self.lo = np.full(n, -np.inf)
         self.hi = np.full(n, np.inf)
         self.binding = np.zeros(n, bool)
@@ -151,7 +152,11 @@ class SafetyLayer:
         # robot's apparent size that way (foreshortening differs by direction).
         ext_i = extent(own_shape[ii], nrm)
         ext_j = extent(b_shape[jj], nrm)
-        reach_i = np.where(robot_body[jj], 0.5 * p.robot_gap, p.obstacle_sizes) * ext_i
+        # An obstacle stands on the floor, while a marker is seen above it: across a tilt
+        # the marker is shifted off its footprint along the foreshortened way, so against
+        # obstacles the robot's widest size counts (two markers shift alike: not between
+        # robots).
+        reach_i = np.where(robot_body[jj], 0.5 * p.robot_gap * ext_i, p.obstacle_sizes * sz[ii])
         reach_j = np.where(robot_body[jj],
                            (0.5 * p.robot_gap + stale[jj] * p.stale_margin) * ext_j, radius[jj])  # fmt: skip
         h = dist - reach_i - reach_j
@@ -179,6 +184,8 @@ class SafetyLayer:
         follow = np.where(mates, p.follow_credit * np.minimum(j_towards, 0.0), 0.0)
         credit = np.where(share_p >= 1.0, j_towards, follow)
         rhs = -share_p * p.gamma * np.maximum(h, 0.0) + credit
+        if self.image is not None:  # the picture's four edges, as walls nobody yields
+            ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
         # ii is sorted (nonzero walks rows in order): each robot's pairs are one segment
         first = np.ones(len(ii), bool)
@@ -193,6 +200,30 @@ class SafetyLayer:
         np.minimum.at(self.min_gap, ii, h)
         self.lo, self.hi = lo, hi
         return lo, hi
+
+    def _with_edges(self, pos, vel, sz, present, ii, nrm, h, rhs):
+        """Pairs plus one row per robot and edge of the picture near it: a robot that leaves
+        the picture is lost to the camera, so the edges hold it like a wall: its centre at
+        least ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px``
+        inside. Rows stay sorted by robot."""
+        p = self.p
+        w, hgt = self.image
+        keep = p.edge_sizes * sz + p.obstacle_margin_px
+        gaps = np.column_stack([pos[:, 0], w - pos[:, 0], pos[:, 1], hgt - pos[:, 1]]) - keep[:, None]
+        normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # into the picture
+        near = present[:, None] & (gaps < p.horizon * sz[:, None])
+        ri, ei = np.nonzero(near)
+        if not len(ri):
+            return ii, nrm, h, rhs
+        ne = normals[ei]
+        # judged ahead at the present rate towards the edge, as the pairs are
+        he = gaps[ri, ei] + p.lead_s * np.minimum((ne * vel[ri]).sum(axis=1), 0.0)
+        ii = np.concatenate([ii, ri])
+        order = np.argsort(ii, kind="stable")
+        nrm = np.concatenate([nrm, ne])[order]
+        h = np.concatenate([h, he])[order]
+        rhs = np.concatenate([rhs, -p.gamma * np.maximum(he, 0.0)])[order]
+        return ii[order], nrm, h, rhs
 
     def _bounds_along(self, direction: np.ndarray):
         """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for

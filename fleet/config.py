@@ -18,7 +18,7 @@ import msgspec
 
 from common.errors import BadInput, describe_validation_error, read_input
 from common.keys import DEFAULT_SITE, Name
-from control.fleet_core import RobotSetup
+from control.fleet_core import CoreSettings, RobotSetup
 from control.missions import (
     DEFAULT_FAIL_AFTER_S,
     DEFAULT_FLEET_MISSIONS,
@@ -210,6 +210,11 @@ class FleetConfig(_Cfg):
 
     def robot_setups(self) -> list[RobotSetup]:
         return [RobotSetup(r.id, r.jv0, r.jw0) for r in self.robots]
+
+    def core_settings(self) -> CoreSettings:
+        """The fleet core's rules; the camera's picture bounds where robots may drive."""
+        return CoreSettings(image_w_px=float(self.camera.width),
+                            image_h_px=float(self.camera.height))  # fmt: skip
 
     def estimator_config(self) -> EstimatorConfig:
         """The alpha-beta filters at the camera's rate (vision and the controllers' match)."""

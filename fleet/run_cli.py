@@ -194,7 +194,8 @@ def build_components(bus, cfg, only: Sequence[str], *, client: bool = False) -> 
     if "controller" in only:
         comps.append(
             ControllerService(
-                bus, cfg.robot_setups(), cfg.controller_params(), measurement_gains=est.gains()
+                bus, cfg.robot_setups(), cfg.controller_params(), measurement_gains=est.gains(),
+                settings=cfg.core_settings(),
             )
         )
     if "radio" in only:

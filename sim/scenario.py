@@ -117,7 +117,8 @@ class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         )  # fmt: skip
 
     def core_settings(self) -> CoreSettings:
-        return CoreSettings(arrive_tol_px=self.arrive_tol_px)
+        return CoreSettings(arrive_tol_px=self.arrive_tol_px, image_w_px=float(self.camera.width),
+                            image_h_px=float(self.camera.height))  # fmt: skip
 
     def robot_setups(self) -> list[RobotSetup]:
         return [RobotSetup(r.id, r.jv0, r.jw0) for r in self.robots]

@@ -118,3 +118,30 @@ def test_two_robots_driven_at_each_other_never_close_the_gap():
         closest = min(closest, float(np.hypot(*(pos[1] - pos[0]))))
     assert closest >= p.robot_gap * 10.0 - 1e-6
     assert closest < p.robot_gap * 10.0 + 5.0  # they did close in, as far as allowed
+
+
+def test_the_picture_edges_hold_a_robot_inside():
+    """A robot near the right edge heading out slows to a stop before the margin (beyond,
+    it would be lost to the camera); heading back in it is free; without the picture's
+    size there is no wall."""
+    p = Safety()
+    layer = SafetyLayer(1, p)
+    layer.image = (1280.0, 720.0)
+    args = (np.full(1, 10.0), np.zeros((1, 2)), np.ones(1, bool), np.ones(1, bool),
+            Bodies.none(), np.zeros((0, 3)))  # fmt: skip
+    # 20 px from the edge: its centre must stay half a size + 4 px inside, so 11 px of gap
+    # are left, closed at most at gamma * 11 px/s
+    pos = np.array([[1260.0, 360.0]])
+    _, hi = layer.bounds(pos, EAST[None], *args)
+    assert hi[0] == pytest.approx(p.gamma * (20.0 - p.edge_sizes * 10.0 - p.obstacle_margin_px))
+    _, hi = layer.bounds(np.array([[1275.0, 360.0]]), EAST[None], *args)
+    assert hi[0] <= 1e-9  # inside the edge's margin already: no further out
+    _, hi = layer.bounds(pos, WEST[None], *args)
+    assert hi[0] == np.inf
+    layer.image = None
+    _, hi = layer.bounds(pos, EAST[None], *args)
+    assert hi[0] == np.inf
+    # far from every edge the wall does not bind
+    layer.image = (1280.0, 720.0)
+    _, hi = layer.bounds(np.array([[640.0, 360.0]]), EAST[None], *args)
+    assert hi[0] == np.inf

@@ -189,9 +189,17 @@ def test_random_fleets_never_collide_and_arrive_or_report_blocked(n, n_obstacles
     scn = random_fleet(n, n_obstacles, tilt, seed)
     if scn is None:  # no feasible layout drawn: nothing to test
         return
-    rep = run_scenario(scn).report
-    print(summary(scn.name, rep))  # arrived-or-blocked: not yet for every fleet (issue note)
+    res = run_scenario(scn)
+    rep = res.report
+    print(summary(f"{scn.name} seed {seed}", rep))
     assert rep["fleet"]["collisions"] == 0
+    # every robot arrives, or reports blocked: its mission failed on it, with the reason
+    blocked = set(rep["fleet"]["blocked"])
+    neither = [rid for rid, r in rep["robots"].items() if not r["arrived"] and int(rid) not in blocked]
+    assert not neither, f"neither arrived nor blocked: {neither}"
+    for rid in blocked:
+        st = res.missions[f"go-{rid}"]
+        assert st.status == "failed" and any(e.code == "robot_blocked" for e in st.errors), st
 
 
 # --- formation -----------------------------------------------------------------------------
