@@ -129,7 +129,11 @@ class ImpedanceAvoidance:
         # they caused never holds a robot away from its path for good.
         clear = static_t <= 0.0
         mag = np.linalg.norm(self.offset, axis=1)
-        back = np.minimum(p.return_rate * mag, p.return_speed_ratio * speed + 2.0)
+        cap = p.return_speed_ratio * speed + 2.0
+        # Out of every static obstacle's repulsive zone there is nothing to cut back into:
+        # the offset may go at ``return_speed_clear`` however slowly the reference moves.
+        cap = np.where(self.clearance > p.d_max, np.maximum(cap, p.return_speed_clear), cap)
+        back = np.minimum(p.return_rate * mag, cap)
         back_vel = -self.offset * (back / np.maximum(mag, 1e-9))[:, None]
         rate = rotated - v_d + np.where(clear[:, None], back_vel, 0.0)
         rate = np.where(active[:, None], rate, 0.0)

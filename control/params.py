@@ -64,7 +64,8 @@ class Avoidance(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     stiffness: Pos = 1.5  # K
     psi_max: Annotated[float, msgspec.Meta(gt=0.0, le=3.2)] = 1.2  # rad, rotation limit
     return_rate: Pos = 1.0  # 1/s, how fast the avoidance offset decays once clear
-    return_speed_ratio: Pos = 0.8  # cap of the return speed, fraction of the travel speed
+    return_speed_ratio: Pos = 0.8  # cap of the return speed, fraction of the travel speed ...
+    return_speed_clear: NonNeg = 20.0  # ... or at least this (px/s) beyond every d_max
     robot_d_min: Pos = 1.6  # robot sizes, centre to centre, for other robots
     robot_d_max: Pos = 4.0  # robot sizes
 

@@ -35,6 +35,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--only", metavar="COMPONENTS", default=None,
         help=f"comma-separated subset of {','.join(COMPONENTS)} (default: {','.join(DEFAULT)})",
     )  # fmt: skip
+    run.add_argument(
+        "--robots", metavar="IDS", default=None,
+        help="comma-separated robot ids the controller drives (default: every robot of the "
+             "config); run one controller per subset, each avoids the others' robots from "
+             "their published poses",
+    )  # fmt: skip
     run.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     run.add_argument(
         "--check", action="store_true",
@@ -76,6 +82,7 @@ def _serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s: %(message)s")
     only = parse_only(args.only)
     cfg, settings = load_checked(args, only)  # bad config: exit 2 before anything opens
+    robots = parse_robots(getattr(args, "robots", None), cfg)
     sealer = cfg.security.sealer()
     if sealer is None:
         logging.getLogger("cellfleet.run").warning(
@@ -90,7 +97,7 @@ def _serve(args: argparse.Namespace) -> int:
     client = settings.mode == "client"
     signal.signal(signal.SIGTERM, _stop_before_start)  # the lifecycle takes over once open
     return run_components(
-        settings, lambda bus: build_components(bus, cfg, only, client=client),
+        settings, lambda bus: build_components(bus, cfg, only, client=client, robots=robots),
         duration=args.duration,
         name="cellfleet-" + "+".join(only), sealer=sealer,
     )  # fmt: skip
@@ -99,6 +106,22 @@ def _serve(args: argparse.Namespace) -> int:
 def _stop_before_start(signum: int, frame: object) -> None:
     """SIGTERM while still waiting for the router: a requested stop, exit code 0."""
     raise SystemExit(0)
+
+
+def parse_robots(text: str | None, cfg) -> list[int] | None:
+    """``--robots``: ids of the config's ``[[robots]]`` (None: all of them)."""
+    from common.errors import BadInput
+
+    if text is None:
+        return None
+    known = {r.id for r in cfg.robots}
+    ids: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit() or int(part) not in known:
+            raise BadInput(f"--robots: {part!r} is not a robot id of the config's [[robots]] "
+                           f"({', '.join(str(i) for i in sorted(known)) or 'none'})")  # fmt: skip
+        ids.append(int(part))
+    return ids
 
 
 def load_checked(args: argparse.Namespace, only: Sequence[str]):
@@ -177,9 +200,12 @@ def load_sim_scenario(name: str):
     return parse_scenario(path.read_bytes(), f"sim.scenario ({name})")
 
 
-def build_components(bus, cfg, only: Sequence[str], *, client: bool = False) -> list:
+def build_components(
+    bus, cfg, only: Sequence[str], *, client: bool = False, robots: Sequence[int] | None = None
+) -> list:
     """The components named in ``only`` for config ``cfg``; ``client``: the session is a
-    router's client (the radio then also stops every robot when no router is reachable)."""
+    router's client (the radio then also stops every robot when no router is reachable);
+    ``robots``: the subset the controller drives (its instance is named after it)."""
     from fleet.controller_service import ControllerService
     from fleet.mission_service import MissionService
     from fleet.vision_service import VisionService
@@ -192,10 +218,12 @@ def build_components(bus, cfg, only: Sequence[str], *, client: bool = False) -> 
         comps.append(MissionService.from_config(bus, cfg))
     est = cfg.estimator_config()
     if "controller" in only:
+        setups = [s for s in cfg.robot_setups() if robots is None or s.rid in robots]
         comps.append(
             ControllerService(
-                bus, cfg.robot_setups(), cfg.controller_params(), measurement_gains=est.gains(),
+                bus, setups, cfg.controller_params(), measurement_gains=est.gains(),
                 settings=cfg.core_settings(),
+                instance="0" if robots is None else "r" + "-".join(str(r) for r in robots),
             )
         )
     if "radio" in only:

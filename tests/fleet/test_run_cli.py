@@ -148,3 +148,29 @@ def test_a_session_that_cannot_open_is_one_line_and_exit_1(tmp_path):
     errors = [ln for ln in proc.stderr.splitlines() if "error" in ln]
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert errors == [errors[0]] and "Address already in use" in errors[0]
+
+
+def test_a_controller_can_drive_a_subset_of_the_robots(tmp_path):
+    """``--robots``: one controller per subset (each avoids the other's robots from their
+    published poses); an id the config does not have is refused naming the flag."""
+    cfg = tmp_path / "fleet.toml"
+    cfg.write_text(ROBOT + ROBOT.replace("id = 1", "id = 2").replace("address = 1", "address = 2")
+                   .replace("marker = 1", "marker = 2"))  # fmt: skip
+    proc = cellfleet_run("--config", str(cfg), "--only", "controller", "--robots", "2", "--check")
+    assert proc.returncode == 0, proc.stderr
+    for bad in ("3", "1,x", ""):
+        proc = cellfleet_run("--config", str(cfg), "--only", "controller", "--robots", bad)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+        assert "--robots:" in lines[0] and "(1, 2)" in lines[0], lines[0]
+
+
+def test_build_components_gives_the_controller_only_its_subset():
+    from fleet.config import FleetConfig, RobotConfig
+    from fleet.run_cli import build_components
+
+    cfg = FleetConfig(robots=[RobotConfig(id=i, address=i, marker=i) for i in (1, 2, 3)])
+    (ctl,) = build_components(None, cfg, ["controller"], robots=[1, 3])
+    assert ctl.core.robots == [1, 3] and ctl.instance == "r1-3"
+    (ctl,) = build_components(None, cfg, ["controller"])
+    assert ctl.core.robots == [1, 2, 3] and ctl.instance == "0"

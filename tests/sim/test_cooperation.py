@@ -255,8 +255,8 @@ def test_formation_holds_its_shape_on_open_ground_and_never_collides():
     assert rms_open <= 5.0
     assert res.report["fleet"]["collisions"] == 0
     assert res.report["fleet"]["all_arrived"] is True
-    # Back under 5 px within 5 s after the field is not met yet: the members that detoured
-    # rejoin their slots more slowly (issue note).
+    assert after.any(), f"the run ends before 5 s after the field (left it at {t_out:.1f} s)"
+    assert err[after].max() <= 5.0  # back in shape within 5 s of leaving the field
 
 
 def test_plots_of_a_large_fleet(tmp_path):
