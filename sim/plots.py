@@ -75,7 +75,8 @@ def write_plots(result, out: Path) -> list[Path]:
         lw = max(1.2, 4.5 - 1.7 * i) if n <= 4 else 3.2 - 2.2 * i / (n - 1)
         ax.plot(h["true_pos"][:, i, 0], h["true_pos"][:, i, 1], lw=lw, color=c, alpha=0.75,
                 zorder=2 + i / max(n, 1), label=f"robot {rid}")  # fmt: skip
-        x0, y0 = h["true_pos"][0, i]
+        seen = np.flatnonzero(np.isfinite(h["true_pos"][:, i, 0]))  # a recording starts blind
+        x0, y0 = h["true_pos"][seen[0] if len(seen) else 0, i]
         ax.plot(x0, y0, "o", ms=5, color=c, mec="black", mew=0.5, zorder=4)
         if n > LEGEND_MAX:
             ax.annotate(str(rid), (x0, y0), xytext=(3, 3), textcoords="offset points",
@@ -99,7 +100,9 @@ def write_plots(result, out: Path) -> list[Path]:
     save(fig, "path.png")
 
     # Tracking error (Figs. 8, 12, 16): a distance, so the axis starts at 0.
-    err = np.linalg.norm(h["ref_pos"] - h["true_pos"], axis=2)
+    # A recording carries the controller's own error (states, 10 Hz): poses and references
+    # arrive at different rates, their difference would saw-tooth.
+    err = h["err_px"] if "err_px" in h else np.linalg.norm(h["ref_pos"] - h["true_pos"], axis=2)
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for i, rid in enumerate(ids):
         ax.plot(t, err[:, i], lw=1, color=colors[i], label=f"robot {rid}")
@@ -134,7 +137,8 @@ def write_plots(result, out: Path) -> list[Path]:
     a1.set_ylabel("Ĵ_v·K_v (px/s per u)")
     a2.set_ylabel("Ĵ_ω·K_ω")
     a2.set_xlabel("t (s)")
-    a1.set_title("estimated Jacobians (dotted: local truth)")
+    truth = np.isfinite(h["jv_true"]).any()  # a recording of the bus has none
+    a1.set_title("estimated Jacobians" + (" (dotted: local truth)" if truth else ""))
     save(fig, "jacobians.png")
 
     # Avoidance: rotation angle and fictitious force (Fig. 20).
@@ -151,10 +155,10 @@ def write_plots(result, out: Path) -> list[Path]:
         save(fig, "avoidance.png")
 
     # Closest approaches on the floor, from ground truth: what "collisions" counts.
-    panels = []
-    if n >= 2:
+    panels = []  # none without ground truth (a recording of the bus: fleet/recording.py)
+    if n >= 2 and "floor_xy" in h:
         panels.append("pairs")
-    if len(result.obstacles):
+    if len(result.obstacles) and "floor_xy" in h:
         panels.append("obstacles")
     if panels:
         from sim.report import obstacle_clearance_m
