@@ -131,10 +131,6 @@ async def record_async(session, site: str, path: str | Path,
     return rec
 
 
-class _Stop(Exception):
-    pass
-
-
 def _record(args: argparse.Namespace) -> int:
     from fleet.session import LOCAL_ENDPOINT, SessionError, session, settings_from_args
 
@@ -145,18 +141,18 @@ def _record(args: argparse.Namespace) -> int:
     live = out.isatty() and not args.quiet
     try:
         with session(settings) as s, BusRecorder(s, settings.site, args.file) as rec:
+            # Ctrl-C from here on only asks to stop: an exception raised in the middle of
+            # writing a record could leave a broken chunk behind.
+            signal.signal(signal.SIGINT, lambda *_: stop.set())
             end = None if args.duration is None else time.monotonic() + args.duration
             last = time.monotonic()
-            try:
-                while not stop.is_set() and (end is None or time.monotonic() < end):
-                    rec.drain(timeout=0.1)
-                    now = time.monotonic()
-                    if not args.quiet and now - last >= 1.0:
-                        last = now
-                        print(("\r\x1b[2K" if live else "") + rec.progress_line(), file=out,
-                              end="" if live else "\n", flush=True)  # fmt: skip
-            except KeyboardInterrupt:
-                pass  # Ctrl-C: a requested stop; the with-blocks finish the file
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                rec.drain(timeout=0.1)
+                now = time.monotonic()
+                if not args.quiet and now - last >= 1.0:
+                    last = now
+                    print(("\r\x1b[2K" if live else "") + rec.progress_line(), file=out,
+                          end="" if live else "\n", flush=True)  # fmt: skip
             rec.close()
             print(("\n" if live else "") + f"cellfleet: {args.file}: " + rec.progress_line(),
                   file=out)  # fmt: skip
