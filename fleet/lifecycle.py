@@ -52,7 +52,8 @@ class Component(Protocol):
 
 
 def sd_notify(state: str) -> bool:
-    """Tells systemd (``Type=notify`` units) about ``READY=1`` / ``STOPPING=1``; no-op elsewhere."""
+    """Tells systemd (``Type=notify`` units) about ``READY=1`` / ``STOPPING=1`` /
+    ``WATCHDOG=1``; no-op elsewhere."""
     address = os.environ.get("NOTIFY_SOCKET")
     if not address:
         return False
@@ -66,6 +67,25 @@ def sd_notify(state: str) -> bool:
     except OSError as exc:
         log.warning("sd_notify(%s) failed: %s", state, exc)
         return False
+
+
+def watchdog_interval_s() -> float | None:
+    """Seconds between ``WATCHDOG=1`` pings: half of ``$WATCHDOG_USEC`` (set by systemd from
+    ``WatchdogSec=``), or None (no watchdog) if it is absent, not a positive integer, or meant
+    for another process (``$WATCHDOG_PID``)."""
+    usec = os.environ.get("WATCHDOG_USEC", "").strip()
+    pid = os.environ.get("WATCHDOG_PID", "").strip()
+    if pid and pid != str(os.getpid()):
+        return None
+    try:
+        value = int(usec)
+    except ValueError:
+        if usec:
+            log.warning("WATCHDOG_USEC=%r is not an integer: no watchdog", usec)
+        return None
+    if value <= 0:
+        return None
+    return value / 2e6
 
 
 class Service:
@@ -92,6 +112,8 @@ class Service:
         self._watchdog: threading.Timer | None = None
         self._signals: list[int] = []
         self._run_tasks: list[asyncio.Future[None]] = []
+        self._pinger: asyncio.Task[None] | None = None
+        self.watchdog_pings = 0
         self.ready = threading.Event()  # set once startup succeeded (readable from any thread)
         self.settled = threading.Event()  # set once startup ended, successfully or not
 
@@ -130,6 +152,33 @@ class Service:
         for sig in self._signals:
             loop.remove_signal_handler(sig)
         self._signals.clear()
+
+    # -- systemd watchdog ---------------------------------------------------------------
+
+    def healthy(self) -> bool:
+        """Running as it should: no stop asked for and no component failed."""
+        return not self.should_exit.is_set() and self.exit_code == 0
+
+    async def _ping_watchdog(self, interval: float) -> None:
+        """``WATCHDOG=1`` every ``interval`` s from the loop itself: a blocked loop, a stop
+        or a failure ends the pings, and systemd restarts a unit whose pings stop."""
+        while self.healthy():
+            if sd_notify("WATCHDOG=1"):
+                self.watchdog_pings += 1
+            await asyncio.sleep(interval)
+
+    def _start_watchdog(self) -> None:
+        interval = watchdog_interval_s()
+        if interval is not None and self._pinger is None:
+            log.debug("%s: WATCHDOG=1 every %.3f s", self.name, interval)
+            self._pinger = asyncio.ensure_future(self._ping_watchdog(interval))
+
+    async def _stop_watchdog(self) -> None:
+        if self._pinger is not None:
+            self._pinger.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._pinger
+            self._pinger = None
 
     # -- phases -------------------------------------------------------------------------
 
@@ -219,6 +268,7 @@ class Service:
 
     async def shutdown(self) -> None:
         """Cancels the run tasks, then ``shutdown()`` newest first, all within ``grace_s``."""
+        await self._stop_watchdog()
         sd_notify("STOPPING=1")
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.grace_s
@@ -250,6 +300,7 @@ class Service:
 
     async def serve(self) -> int:
         """startup -> main_loop -> shutdown; returns the exit code."""
+        self._start_watchdog()  # startup counts too: a hung startup is restarted as well
         try:
             if await self.startup() and not self.should_exit.is_set():
                 await self.main_loop()

@@ -9,6 +9,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -156,6 +157,51 @@ def procs(tmp_path):
 def test_the_recipe_files_agree():
     assert one_host_components() == ["vision", "controller", "radio", "missions"]
     assert unit_command("radio", Path("/x.toml"))[-4:] == ["--config", "/x.toml", "--only", "radio"]
+
+
+UNITS = {"cellfleet@.service": "cellfleet@radio.service", "zenoh-router.service": None}
+
+
+def installed_units(tmp: Path) -> list[Path]:
+    """The shipped units as systemd would load them, ExecStart on this interpreter (the
+    install path /opt/cellfleet does not exist here) and the template as one instance."""
+    out = []
+    for name, instance in UNITS.items():
+        text = substitute((DEPLOY / name).read_text(), BIN, sys.executable)
+        unit = tmp / (instance or name)
+        unit.write_text(text)
+        out.append(unit)
+    return out
+
+
+def systemd_analyze() -> str:
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed (package systemd): units not verified")
+    return tool
+
+
+def test_the_units_verify_clean(tmp_path):
+    tool = systemd_analyze()
+    units = installed_units(tmp_path)
+    for unit in units:
+        text = unit.read_text()
+        assert re.search(r"^WatchdogSec=10s$", text, re.M), unit.name
+        assert re.search(r"^Type=notify$", text, re.M), unit.name
+    done = subprocess.run([tool, "verify", *map(str, units)], capture_output=True, text=True)
+    assert (done.returncode, done.stdout + done.stderr) == (0, ""), done
+
+
+def test_the_units_are_hardened(tmp_path):
+    tool = systemd_analyze()
+    for unit in installed_units(tmp_path):
+        done = subprocess.run(
+            [tool, "security", "--offline=true", str(unit)], capture_output=True, text=True
+        )
+        if "--offline" in done.stderr:
+            pytest.skip(f"systemd-analyze too old for security --offline: {done.stderr.strip()}")
+        (score,) = re.findall(r"Overall exposure level for \S+: ([\d.]+)", done.stdout)
+        assert float(score) <= 2.0, done.stdout  # was 8.5 (EXPOSED) before the hardening
 
 
 def test_one_host_recipe_completes_a_mission(tmp_path, procs):
