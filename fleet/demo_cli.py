@@ -13,14 +13,42 @@ import argparse
 import asyncio
 import json
 import sys
+import textwrap
 import time
 from pathlib import Path
+
+
+def demo_title(elapsed_s: float, duration_s: float, stopped: bool, p50_ms: float | None) -> str:
+    """The summary's title: the time the demo really ran (``elapsed_s``, measured), saying
+    so if it was stopped (Ctrl-C) before its ``--duration``."""
+    if stopped and elapsed_s < duration_s:
+        head = f"demo: stopped after {elapsed_s:.0f} s of {duration_s:.0f} s, in real time"
+    else:
+        head = f"demo: {elapsed_s:.0f} s in real time"
+    p50 = "–" if p50_ms is None else f"{p50_ms:.1f}"
+    return f"{head}, capture → command p50 {p50} ms"
+
+
+def _epilog() -> str:
+    from fleet.status_view import LEGEND
+
+    return (
+        "The live table, one row per robot:\n"
+        + textwrap.indent(LEGEND, "  ")
+        + "\n\n"
+        + textwrap.fill(
+            "The summary at the end: rms err px and max err px count only after the settle "
+            "window (the first 20 s, or half of --duration if shorter), once the robots have "
+            "caught their references; a demo stopped before it shows –.",
+            88,
+        )
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser(
         "demo", help="the whole fleet in simulation (embedded zenoh)", description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     demo.add_argument("--robots", type=int, default=4, help="number of robots (default 4)")
     demo.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
@@ -107,6 +135,8 @@ async def _demo(args, settings) -> int:
         return 1
     states = {st.id: st for st in fleet.missions.manager.states()}
     report, _ = realtime_report(scn, fleet, states, time.perf_counter() - wall0)
+    elapsed = service.run_s if service.run_s is not None else 0.0
+    report["elapsed_s"] = round(elapsed, 3)  # ``duration`` is the one asked for
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     import numpy as np
@@ -121,6 +151,6 @@ async def _demo(args, settings) -> int:
         RunResult(scn, h, report, fleet.recorder.ids, obstacles, report["wall_s"]), args.out
     )
     lat = report.get("latency_ms") or {}
-    print_summary(report, args.out, title=f"demo: {args.duration:.0f} s in real time, "
-             f"capture → command p50 {lat.get('p50', float('nan')):.1f} ms")  # fmt: skip
+    title = demo_title(elapsed, args.duration, service.should_exit.is_set(), lat.get("p50"))
+    print_summary(report, args.out, title=title, settle_s=scn.settle)
     return code

@@ -113,6 +113,7 @@ class Service:
         self._signals: list[int] = []
         self._run_tasks: list[asyncio.Future[None]] = []
         self._pinger: asyncio.Task[None] | None = None
+        self.run_s: float | None = None  # how long main_loop ran (the run, startup excluded)
         self.watchdog_pings = 0
         self.ready = threading.Event()  # set once startup succeeded (readable from any thread)
         self.settled = threading.Event()  # set once startup ended, successfully or not
@@ -223,6 +224,8 @@ class Service:
 
     async def main_loop(self) -> None:
         """Runs every component's ``run`` until a stop, the duration, a failure, or all done."""
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
         tasks = {asyncio.ensure_future(c.run()): c for c in self.started}
         stop = asyncio.ensure_future(self.should_exit.wait())
         timer = asyncio.ensure_future(asyncio.sleep(self.duration)) if self.duration else None
@@ -250,6 +253,7 @@ class Service:
                 if tasks and not any(t in waiting for t in tasks):
                     break  # every component finished its work (none: wait for a stop)
         finally:
+            self.run_s = loop.time() - t0
             stop.cancel()
             if timer is not None:
                 timer.cancel()

@@ -13,6 +13,18 @@ import time
 from control.messages import RobotState
 from fleet.bus import Bus
 
+LEGEND_LINES = (
+    "mode: what the controller does (tracking its reference, avoiding,",
+    "  holding, lost: no pose, blocked, stopped)",
+    "err px: reference to where the camera sees the robot, image pixels",
+    "Ĵ_v, Ĵ_ω: the online image-Jacobian estimates (px/s, rad/s per unit",
+    "  of speed and turn command)",
+    "u_L, u_R: the wheel commands (-1..+1)",
+    "latency ms: camera frame to wheel command",
+)
+LEGEND = "\n".join(LEGEND_LINES)
+HEADLESS_LEGEND = "each line: [time since start] robot:mode/err px (the live table's err px)"
+
 
 def _f(x: float | None, fmt: str = "{:.1f}") -> str:
     return "–" if x is None else fmt.format(x)
@@ -35,7 +47,9 @@ class StatusView:
     def table(self):
         from rich.table import Table
 
-        table = Table(title=self.title or None, expand=False)
+        table = Table(
+            title=self.title or None, caption=LEGEND, caption_justify="left", expand=False
+        )
         for col in ("robot", "mode", "mission", "err px", "Ĵ_v", "Ĵ_ω", "u_L", "u_R", "latency ms"):
             table.add_column(col, justify="right")
         for rid in self.robots:
@@ -56,6 +70,7 @@ class StatusView:
     async def run(self) -> None:
         t0 = time.monotonic()
         if self.headless or not sys.stderr.isatty():
+            print(HEADLESS_LEGEND, file=sys.stderr)
             while True:
                 await asyncio.sleep(self.line_every_s)
                 parts = []

@@ -70,7 +70,7 @@ def run_file(file: str, out: Path, plots: bool = True, quiet: bool = False) -> d
 
         write_plots(result, out)
     if not quiet:
-        print_summary(result.report, out)
+        print_summary(result.report, out, settle_s=scn.settle)
     return result.report
 
 
@@ -108,7 +108,21 @@ def _with_progress(run, scn, quiet: bool):
             state["bar"].stop()
 
 
-def print_summary(report: dict, out: Path, title: str | None = None) -> None:
+def summary_legend(settle_s: float | None) -> list[str]:
+    """What the summary table's columns mean; ``settle_s``: the scenario's settle window."""
+    after = f"after the first {settle_s:g} s (settle)" if settle_s else "over the whole run"
+    return [
+        f"rms err px, max err px: distance between each robot's reference and its true "
+        f"position, image pixels, {after}, while it has a mission (–: no such sample)",
+        "Ĵ_v, Ĵ_ω: the image-Jacobian estimates at the end · clearance px: the closest the "
+        "robot came to an obstacle's edge · arrived: its finite mission completed (–: it has "
+        "none)",
+    ]
+
+
+def print_summary(
+    report: dict, out: Path, title: str | None = None, settle_s: float | None = None
+) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -130,4 +144,6 @@ def print_summary(report: dict, out: Path, title: str | None = None) -> None:
         )  # fmt: skip
     console = Console(stderr=True)
     console.print(table)
+    for line in summary_legend(settle_s):
+        console.print(line, highlight=False)
     console.print(f"report and plots in {out}/")

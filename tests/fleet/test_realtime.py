@@ -3,16 +3,22 @@ against the lockstep runner, and the demo as a user starts it."""
 
 import asyncio
 import json
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
 
 import msgspec
 from scenario_helpers import shipped
 
 from fleet.bus import Bus
+from fleet.demo_cli import demo_title
 from fleet.lifecycle import Service
 from fleet.realtime import MissionSubmitter, build_fleet, realtime_report
 from fleet.session import ZenohSettings, free_tcp_endpoint, session
+from fleet.status_view import HEADLESS_LEGEND
 from sim.runner import run_scenario
 
 REPORT_KEYS = {"rms_err_px", "max_err_px", "final_err_px", "jv", "jw",
@@ -50,14 +56,39 @@ def test_realtime_circle_tracks_within_1_5x_of_lockstep():
     assert report["robots"]["1"].keys() >= REPORT_KEYS
 
 
+WIDE = {**os.environ, "COLUMNS": "200"}  # rich wraps the summary's title to its width
+
+
+def test_demo_title_says_how_long_it_really_ran():
+    assert demo_title(60.02, 60.0, False, 12.34) == (
+        "demo: 60 s in real time, capture → command p50 12.3 ms"
+    )
+    assert demo_title(240.4, 900.0, True, 12.34) == (
+        "demo: stopped after 240 s of 900 s, in real time, capture → command p50 12.3 ms"
+    )
+    assert demo_title(3.0, 900.0, True, None).endswith("p50 – ms")
+
+
+def test_demo_help_explains_the_live_table_and_the_settle_window():
+    proc = subprocess.run([sys.executable, "-m", "fleet.cli", "demo", "--help"], env=WIDE,
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    text = " ".join(proc.stdout.split())
+    for column in ("mode:", "err px:", "Ĵ_v, Ĵ_ω:", "u_L, u_R:", "latency ms:"):
+        assert column in text, column
+    assert "settle window (the first 20 s" in text
+
+
 def test_demo_headless_exits_0_and_writes_its_report(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run(
         [sys.executable, "-m", "fleet.cli", "demo", "--headless", "--duration", "20",
          "--out", str(out)],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=120, env=WIDE,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert HEADLESS_LEGEND in proc.stderr
+    assert "demo: 20 s in real time, capture → command p50" in proc.stderr, proc.stderr[-2000:]
+    assert "image pixels, after the first 10 s (settle)" in proc.stderr  # min(20, 20 / 2)
     report = json.loads((out / "report.json").read_text())
     assert set(report["robots"]) == {"1", "2", "3", "4"}
     for r in report["robots"].values():
@@ -65,3 +96,33 @@ def test_demo_headless_exits_0_and_writes_its_report(tmp_path):
         assert r["rms_err_px"] is not None and r["rms_err_px"] < 25.0
     assert report["fleet"]["collisions"] == 0
     assert (out / "path.png").stat().st_size > 10_000
+
+
+def test_demo_stopped_by_ctrl_c_reports_the_time_it_ran(tmp_path):
+    out = tmp_path / "demo"
+    log = tmp_path / "demo.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "fleet.cli", "demo", "--headless", "--duration", "900",
+             "--out", str(out)],
+            stdout=subprocess.DEVNULL, stderr=err, text=True, env=WIDE,
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60
+            while not re.search(r"^\[ *\d", log.read_text(), re.M) and time.monotonic() < deadline:
+                time.sleep(0.2)  # the first headless line: it runs (5 s in)
+            time.sleep(2.0)
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(60) == 0, log.read_text()[-2000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    text = log.read_text()
+    ran = re.findall(r"demo: stopped after (\d+) s of 900 s, in real time", text)
+    assert len(ran) == 1, text[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    print(f"\nstopped after {ran[0]} s of 900 s (elapsed_s {report['elapsed_s']})")
+    assert 5 <= int(ran[0]) <= 15 and abs(report["elapsed_s"] - int(ran[0])) <= 0.5
+    assert "in real time" in text and "900 s in real time" not in text
+    assert "after the first 20 s (settle)" in text  # the rms columns are – : not settled yet
