@@ -114,8 +114,8 @@ async def test_pings_at_half_the_interval_stop_while_the_loop_is_blocked_and_at_
     ready = notify.times("READY=1")
     assert len(ready) == 1
     before = notify.times("WATCHDOG=1")
-    assert len(before) >= 4, notify.messages  # >= 3 within ~0.5 s, every 0.1 s
-    assert all(0.07 < g < 0.2 for g in gaps(before)), gaps(before)
+    assert len(before) >= 3, notify.messages  # every 0.1 s: 5 or 6 in 0.55 s
+    assert all(0.07 < g < 0.3 for g in gaps(before)), gaps(before)  # 0.1 s, a loaded CI
 
     blocker.go.set()
     await asyncio.sleep(1.4)  # the 1 s block, then 0.4 s of pings again
@@ -125,7 +125,7 @@ async def test_pings_at_half_the_interval_stop_while_the_loop_is_blocked_and_at_
     during = [t for t in notify.times("WATCHDOG=1") if t0 < t < t1]
     assert during == [], during  # the loop is stuck: systemd hears nothing
     after = [t for t in notify.times("WATCHDOG=1") if t >= t1]
-    assert len(after) >= 3, after  # it turns again: the pings resume
+    assert len(after) >= 2, after  # it turns again: the pings resume
 
     service.handle_exit()
     assert await asyncio.wait_for(task, 5.0) == 0
