@@ -72,6 +72,8 @@ class FleetController:
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
         self.safety = SafetyLayer(n, p.safety)
         self.detour = np.zeros(n)  # rad, right turn added while the barrier holds a robot
+        sp = self.params.safety  # the right turns tried, 30° apart up to detour_max
+        self._turns = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
         self.phi_r = np.full(n, np.nan)
         self.phi_r_rate_lp = np.zeros(n)
         self.phi_r_acc = np.zeros(n)
@@ -202,7 +204,7 @@ class FleetController:
         cur = self.detour
         first = np.zeros(len(v_cr))
         open_ahead = self.safety.limit_along(unit) >= want
-        steps = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
+        steps = self._turns
         if not open_ahead.all() and len(steps):  # only a crowd pays for the search
             # every candidate turn at once: (K, N) speeds allowed along each
             turned = rotate_image(unit[None, :, :], -steps[:, None])

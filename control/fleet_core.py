@@ -259,10 +259,6 @@ class FleetCore:
             now,
         )
         others = self._others(poses, lost, now)
-        self._elsewhere = {  # robots other controllers drive: a swap's goals may be theirs
-            rid: (rp.pose.x, rp.pose.y) for rid, rp in poses.items()
-            if rid not in self.slot and self._usable(rid, rp, now)
-        }  # fmt: skip
         s = self.settings
         frame_t = float(np.nanmax(t_frame)) if np.isfinite(t_frame).any() else now
         dt = s.dt_default_s if self._last_frame_t is None else frame_t - self._last_frame_t
@@ -357,12 +353,15 @@ class FleetCore:
         """What the safety layer must keep clear of besides this core's robots: robots other
         controllers drive (their published poses; they run the same layer and take their
         share) and this core's robots whose pose went stale lately (where they were last
-        seen, a grown margin, no share)."""
+        seen, a grown margin, no share). Also notes where the other controllers' robots
+        are (``_elsewhere``): a swap's goals may be their starts."""
         rows = []
+        self._elsewhere = {}
         for rid, rp in poses.items():
             if rid in self.slot or not self._usable(rid, rp, now):
                 continue
             p = rp.pose
+            self._elsewhere[rid] = (p.x, p.y)
             v = (p.vx, p.vy) if p.vx is not None and p.vy is not None else (
                 p.v * np.cos(p.phi), -p.v * np.sin(p.phi))  # fmt: skip
             rows.append((p.x, p.y, *v, max(p.size, 1.0), True, rid, *_shape_of(p)))

@@ -61,8 +61,7 @@ def plan_way(start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray) -> np.n
     xs, ys = lo[0] + CELL_PX * np.arange(nx), lo[1] + CELL_PX * np.arange(ny)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     cells = np.column_stack([gx.ravel(), gy.ravel()])
-    edge = (np.hypot(cells[:, None, 0] - obstacles[None, :, 0],
-                     cells[:, None, 1] - obstacles[None, :, 1]) - obstacles[None, :, 2]).min(axis=1)  # fmt: skip
+    edge = _edge(cells, obstacles)
     free = edge > 0.5 * CLEAR_PX  # narrower passages than CLEAR_PX stay open, at a cost
     cost = 1.0 + CROWD_COST * np.clip((COMFORT_PX - edge) / (COMFORT_PX - CLEAR_PX), 0.0, None)
     index = np.arange(nx * ny).reshape(nx, ny)
@@ -89,6 +88,12 @@ def plan_way(start: np.ndarray, goal: np.ndarray, obstacles: np.ndarray) -> np.n
         chain.append(int(pred[chain[-1]]))
     pts = np.vstack([start, cells[chain[::-1]], goal])
     return _in_lane(_resample(_smooth(pts), SPACING_PX), LANE_PX)
+
+
+def _edge(points: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """Distance (px) from each point (K, 2) to the nearest obstacle's rim."""
+    d = np.hypot(points[:, None, 0] - obstacles[None, :, 0], points[:, None, 1] - obstacles[None, :, 1])
+    return (d - obstacles[None, :, 2]).min(axis=1)
 
 
 def _nearest_free(cells: np.ndarray, free: np.ndarray, p: np.ndarray) -> int | None:
@@ -130,9 +135,7 @@ def _in_lane(pts: np.ndarray, lane: float) -> np.ndarray:
 
 def narrowest(way: np.ndarray, obstacles: np.ndarray) -> tuple[np.ndarray, float]:
     """The point of ``way`` nearest to an obstacle's edge, and how far along the way it is."""
-    edge = (np.hypot(way[:, None, 0] - obstacles[None, :, 0],
-                     way[:, None, 1] - obstacles[None, :, 1]) - obstacles[None, :, 2]).min(axis=1)  # fmt: skip
-    k = int(np.argmin(edge))
+    k = int(np.argmin(_edge(way, obstacles)))
     return way[k], float(np.hypot(*np.diff(way[: k + 1], axis=0).T).sum())
 
 

@@ -9,6 +9,7 @@ import math
 import msgspec
 import numpy as np
 import pytest
+from reference_helpers import FD_STEP_S, probe_times
 
 from control import plan
 from control.fleet_core import FleetCore, ReceivedPose, RobotSetup
@@ -167,11 +168,9 @@ def test_formation_on_a_straight_leader_moves_rigidly_with_it():
 @pytest.mark.parametrize("spec", LEADERS, ids=lambda s: type(s).__name__)
 def test_formation_derivatives_match_finite_differences(spec):
     slot = FormationRef(make_reference(spec), (-45.0, 35.0))
-    h = 1e-4
+    h = FD_STEP_S
     corners = {0.0, 300.0 / 15.0}  # the waypoints' corner: the heading turns at once there
-    for t in np.linspace(0.5, 30.0, 31):
-        if slot.end_time is not None and t > slot.end_time - 2 * h:
-            continue
+    for t in probe_times(slot, 31):
         if any(abs(t - c) < 2 * h for c in corners):
             continue
         s, before, after = slot.sample(t), slot.sample(t - h), slot.sample(t + h)
@@ -184,10 +183,8 @@ def test_formation_derivatives_match_finite_differences(spec):
 @pytest.mark.parametrize("spec", LEADERS[1:5], ids=lambda s: type(s).__name__)
 def test_jerk_matches_finite_differences_of_the_acceleration(spec):
     ref = make_reference(spec)
-    h = 1e-4
-    for t in np.linspace(0.5, 30.0, 17):
-        if ref.end_time is not None and t > ref.end_time - 2 * h:
-            continue
+    h = FD_STEP_S
+    for t in probe_times(ref, 17):
         j_num = (ref.sample(t + h).a - ref.sample(t - h).a) / (2 * h)
         np.testing.assert_allclose(ref.jerk(t), j_num, atol=5e-3 * (1 + np.abs(j_num).max()))
 

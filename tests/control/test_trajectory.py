@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from reference_helpers import FD_STEP_S, probe_times
 
 from control.specs import CircleSpec, HoldSpec, LineSpec, PolynomialSpec, WaypointsSpec
 from control.trajectory import make_reference
@@ -19,10 +20,8 @@ SPECS = [
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: type(s).__name__)
 def test_derivatives_match_finite_differences(spec):
     ref = make_reference(spec)
-    h = 1e-4
-    for t in np.linspace(0.5, 30.0, 23):
-        if ref.end_time is not None and t > ref.end_time - 2 * h:
-            continue
+    h = FD_STEP_S
+    for t in probe_times(ref, 23):
         s = ref.sample(t)
         before, after = ref.sample(t - h), ref.sample(t + h)
         v_num = (after.p - before.p) / (2 * h)
