@@ -92,6 +92,8 @@ SERVICES: dict[str, KeySpec] = {
               sealed=False),
         _spec("fleet_state", "fleet/state", "mission manager", 5.0, 2.0, True),
         _spec("radio_state", "radio/{radio}/state", "radio gateway", 1.0, 3.0, True),
+        # extension: an operator's stop-all; the manager, every controller and radio act on it
+        _spec("fleet_stop", "fleet/stop", "operator", None, None, False, sealed=False),
     )
 }
 
@@ -157,6 +159,10 @@ class Keys:
 
     def radio_state(self, radio: str) -> str:
         return self._k("radio_state", radio=radio)
+
+    def fleet_stop(self) -> str:
+        """Extension of §3: a PUT stops every robot (missions canceled, stop-all on the air)."""
+        return self._k("fleet_stop")
 
     def liveliness(self, component: str, name: str) -> str:
         """``@cellfleet_lv/<site>/<component>/<name>``; either may be ``"*"``."""

@@ -178,6 +178,8 @@ class FleetCore:
         self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
+        self.halted = np.zeros(n, bool)  # an operator's stop-all holds it until a new mission
+        self._halt_t = -np.inf  # when the last stop-all came (wall clock, as t_start)
         self._last_frame_t: float | None = None
         self._seq = 0
         self.steps = 0
@@ -190,6 +192,10 @@ class FleetCore:
         i = self.slot.get(rid)
         if i is None:
             return False
+        if assignment is not None and assignment.t_start <= self._halt_t:
+            assignment = None  # began before a stop-all: the manager's null is on its way
+        if assignment is not None:
+            self.halted[i] = False
         key = None if assignment is None else (assignment.mission.id, assignment.t_start)
         if key == self._key[i]:
             return False
@@ -342,6 +348,16 @@ class FleetCore:
             out.commands.append(self._stop(i, now))
             out.states.append(self._state(i, now, mode))
         return out
+
+    def halt(self, now: float) -> Output:
+        """An operator's stop-all: every robot drops its mission and is commanded to stop;
+        each stays ``stopped`` until an assignment that starts after ``now`` arrives (one
+        from before it, still latched, is ignored)."""
+        self._halt_t = max(self._halt_t, now)
+        for rid in self.robots:
+            self.set_assignment(rid, None)
+        self.halted[:] = True
+        return self.stop_all(now)
 
     def idle_states(self, now: float) -> list[RobotState]:
         """Every robot ``idle`` (what a controller reports before its first frame)."""
@@ -527,7 +543,7 @@ class FleetCore:
 
     def _mode(self, i: int, active: bool, finished: bool, avoiding: bool) -> str:
         if not active:
-            return "idle"
+            return "stopped" if self.halted[i] else "idle"
         if self.blocked[i]:
             return "blocked"
         if avoiding:

@@ -218,6 +218,17 @@ class RadioState(_Msg):
     stats: dict[str, Any] = {}
 
 
+class FleetStop(_Msg):
+    """An operator's stop-all (extension, ``P/fleet/stop``): every open mission is canceled,
+    every controller stops its robots (``stopped`` until a mission starts after it) and
+    every radio puts stop-all on the air. Any PUT there stops, even one that fails to
+    decode: stopping is the safe reading of a doubtful request."""
+
+    t: Time
+    reason: Annotated[str, msgspec.Meta(max_length=200)] = ""
+    by: Annotated[str, msgspec.Meta(max_length=64)] = ""
+
+
 class Assignment(_Msg):
     """What the mission manager asks robot ``rid``'s controller to run from ``t_start``.
 

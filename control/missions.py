@@ -551,10 +551,19 @@ class MissionManager:
         out, self._out = self._out, Outbox()
         return out
 
-    def shutdown(self, now: float, detail: str = "mission manager shut down") -> Outbox:
-        """Cancels every open mission (their robots are unassigned) and drains the outbox."""
+    def stop_all(self, now: float, detail: str = "stop-all") -> list[str]:
+        """An operator's stop-all: every queued and underway mission is canceled with
+        ``detail`` (their robots are unassigned, so their controllers stop them). Returns
+        the ids canceled; the states are in the outbox."""
+        ids = []
         for entry in self._open():
             self._finish(entry, "canceled", now, detail)
+            ids.append(entry.state.id)
+        return ids
+
+    def shutdown(self, now: float, detail: str = "mission manager shut down") -> Outbox:
+        """Cancels every open mission (their robots are unassigned) and drains the outbox."""
+        self.stop_all(now, detail)
         out, self._out = self._out, Outbox()
         return out
 

@@ -49,9 +49,10 @@ class LoggedPose(msgspec.Struct, array_like=True, frozen=True):
 
 
 class Step(_Event, tag="step"):
-    """A frame step (``update``), a ``watchdog`` check or a ``stop_all``, with its outputs."""
+    """A frame step (``update``), a ``watchdog`` check, a ``stop_all`` or an operator's
+    ``halt``, with its outputs."""
 
-    call: str  # "update" | "watchdog" | "stop_all"
+    call: str  # "update" | "watchdog" | "stop_all" | "halt"
     now: float
     seq: int = 0
     poses: list[LoggedPose] = []
@@ -121,6 +122,8 @@ def replay(events: Iterable[Event]) -> Iterator[tuple[Step, Output]]:
                     out = core.update(poses, ev.seq, ev.now)
                 elif ev.call == "watchdog":
                     out = core.watchdog(poses, ev.now)
+                elif ev.call == "halt":
+                    out = core.halt(ev.now)
                 else:
                     out = core.stop_all(ev.now)
                 yield ev, out

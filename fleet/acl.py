@@ -101,8 +101,8 @@ ROLES: dict[str, Role] = {
     for r in (
         Role(
             "operator",
-            "submits and cancels missions, watches everything",
-            put=("mission",),
+            "submits and cancels missions, stops the fleet, watches everything",
+            put=("mission", "fleet_stop"),
             read=_READ_ALL,
             get=(*_gettable(), "missions"),
         ),
@@ -119,7 +119,7 @@ ROLES: dict[str, Role] = {
             "publishes wheel commands and robot states",
             put=("robot_cmd", "robot_state"),
             # camera_poses: the per-frame batch of poses, when it lands
-            read=("robot_pose", "camera_poses", "robot_assign", "obstacle"),
+            read=("robot_pose", "camera_poses", "robot_assign", "obstacle", "fleet_stop"),
             get=("robot_assign", "obstacle"),
             token="controller",
         ),
@@ -128,7 +128,7 @@ ROLES: dict[str, Role] = {
             "the mission manager: assignments, mission and fleet states, the missions query",
             put=("robot_assign", "mission_state", "fleet_state"),
             serve=("missions",),
-            read=("mission", "robot_state", "camera_info"),
+            read=("mission", "robot_state", "camera_info", "fleet_stop"),
             get=("camera_info",),
             token="missions",
         ),
@@ -136,7 +136,7 @@ ROLES: dict[str, Role] = {
             "radio",
             "the radio gateway: forwards commands to robots, publishes its state",
             put=("radio_state",),
-            read=("robot_cmd", "robot_state"),
+            read=("robot_cmd", "robot_state", "fleet_stop"),
             get=("robot_state",),
             token="radio",
         ),

@@ -38,6 +38,7 @@ from control.fleet_core import (
 from control.messages import Assignment, Obstacle, Pose, RobotState, WheelCommand
 from control.params import ControllerParams
 from fleet.bus import Bus, WaitTimeout
+from fleet.stops import on_fleet_stop
 
 __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
 
@@ -100,6 +101,7 @@ class ControllerService:
         }
         for state in self.core.idle_states(self.clock()):
             self._publish_state(state, force=True)
+        on_fleet_stop(self.bus, self.name, self._halt)
         self.bus.token("controller", self.instance)
 
     async def run(self) -> None:
@@ -138,6 +140,13 @@ class ControllerService:
         now = self.clock()
         out = self.core.stop_all(now)
         self._log_step("stop_all", now, out)
+        self._publish(out, force=True)
+
+    def _halt(self, reason: str) -> None:
+        """An operator's stop-all: stop now, and ``stopped`` until a mission after it."""
+        now = self.clock()
+        out = self.core.halt(now)
+        self._log_step("halt", now, out)
         self._publish(out, force=True)
 
     # -- frame handling ---------------------------------------------------------------

@@ -40,6 +40,7 @@ from control.missions import DEFAULT_FAIL_AFTER_S, REJECTED_ID, MissionManager, 
 from fleet import config as fleet_config
 from fleet.bus import Bus, Inbox, Received, Request
 from fleet.lifecycle import run_components
+from fleet.stops import on_fleet_stop
 from fleet.session import SessionError, add_zenoh_args, settings_from_args
 
 log = logging.getLogger("cellfleet.missions")
@@ -129,6 +130,7 @@ class MissionService:
         self.assignments = self.bus.latched_table(k.robot_assign("*"))
         self.fleet = self.bus.publisher(k.fleet_state(), FleetState, latched=True)
         self.bus.serve(k.missions(), self._on_query)
+        on_fleet_stop(self.bus, self.name, self._stop_all)
         for rid in sorted(self.manager.robots):  # safety: nothing runs from a previous life
             self.assignments.put(k.robot_assign(rid), None)
         self._publish_fleet(self.clock())
@@ -177,6 +179,12 @@ class MissionService:
             self.manager.cancel(mid, now, answer=True)
         else:
             self.manager.submit(item.payload, now, key_id=mid)
+
+    def _stop_all(self, reason: str) -> None:
+        """An operator's stop-all: every open mission canceled, published at once."""
+        now = self.clock()
+        self.manager.stop_all(now, reason)
+        self._flush(now)
 
     def _on_refused(self, item: Received[bytes]) -> None:
         """A sample the full inbox did not take: answered now, never dropped silently."""

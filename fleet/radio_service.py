@@ -19,6 +19,7 @@ import zenoh
 from common.keys import spec
 from control.messages import RadioState, RobotState, WheelCommand, decode
 from fleet.bus import Bus, Received
+from fleet.stops import on_fleet_stop
 from radio.gateway import RadioGateway
 
 log = logging.getLogger("cellfleet.radio")
@@ -59,6 +60,7 @@ class RadioService:
         self.robot_states = self.bus.latest(k.robot_state("*"), RobotState, fetch=True)
         sub = self.bus.session.declare_subscriber(k.robot_cmd("*"), self._on_sample)
         self.bus._track(sub)
+        on_fleet_stop(self.bus, self.name, lambda _reason: self.gateway.on_operator_stop())
         self.bus.token("radio", self.radio)
         log.info(
             "%s: %s at %d baud for robots %s; while the port is down nothing is sent and the "

@@ -105,6 +105,7 @@ class RadioGateway:
         self._frames_dropped = 0
         self._bytes_queued = 0
         self._stop_all_frames = 0
+        self._operator_stops = 0
         self._frames_superseded = 0
         self._superseded: dict[int, int] = {}  # per address
         self._session_losses = 0
@@ -144,6 +145,13 @@ class RadioGateway:
         ``stop`` for every robot until new commands come. Thread-safe, returns at once."""
         with self._lock:
             self._session_losses += 1
+            self._send_stop_all()
+
+    def on_operator_stop(self) -> None:
+        """An operator's stop-all (``P/fleet/stop``): stop-all on the air now, ahead of
+        anything queued. Thread-safe, returns at once."""
+        with self._lock:
+            self._operator_stops += 1
             self._send_stop_all()
 
     def _send_stop_all(self) -> bool:
@@ -310,6 +318,7 @@ class RadioGateway:
                 "frames_dropped": self._frames_dropped,
                 "bytes_queued": self._bytes_queued,
                 "stop_all_frames": self._stop_all_frames,
+                "operator_stops": self._operator_stops,
                 "frames_superseded": self._frames_superseded,
                 "session_losses": self._session_losses,
                 "shutdown_stop_all_written": self._shutdown_written,

@@ -117,3 +117,34 @@ def test_a_robot_another_controller_drives_is_kept_clear_of():
     assert alone.u_left + alone.u_right > 0.1  # alone, it drives on towards its point
     assert beside.u_left + beside.u_right < 0.5 * (alone.u_left + alone.u_right)
     assert [c.rid for c in core.update({1: mine, 2: theirs}, 2, 0.05).commands] == [1]
+
+
+def test_a_stop_all_stops_every_robot_until_a_mission_that_starts_after_it():
+    core = FleetCore([RobotSetup(1), RobotSetup(2)])
+    m = Mission(id="c", robots=[1, 2], trajectory=CircleSpec(center=(300.0, 300.0), radius=50.0,
+                                                             omega=0.2))  # fmt: skip
+    before = assign(m, t_start=0.0)
+    for rid, a in before.items():
+        core.set_assignment(rid, a)
+
+    def frame(seq: int, t: float):
+        poses = {r: ReceivedPose(pose(r, seq, t, 350.0, 300.0 + 20 * r), t) for r in (1, 2)}
+        return core.update(poses, seq, t)
+
+    moving = frame(1, 0.0)
+    assert any(abs(c.u_left) + abs(c.u_right) > 0 for c in moving.commands)
+    halt = core.halt(1.0)
+    assert {(c.rid, c.u_left, c.u_right) for c in halt.commands} == {(1, 0.0, 0.0), (2, 0.0, 0.0)}
+    assert [s.mode for s in halt.states] == ["stopped", "stopped"]
+    # the mission's latched assignment, from before the stop, is still there: ignored
+    for rid, a in before.items():
+        assert not core.set_assignment(rid, a)
+    after = frame(2, 1.05)
+    assert [s.mode for s in after.states] == ["stopped", "stopped"]
+    assert all(c.u_left == c.u_right == 0.0 for c in after.commands)
+    # a mission that starts after the stop drives robot 1 again; robot 2 stays stopped
+    again = Mission(id="c2", robots=[1], trajectory=HoldSpec(point=(400.0, 300.0)))
+    assert core.set_assignment(1, assign(again, t_start=1.1)[1])
+    resumed = frame(3, 1.2)
+    assert [s.mode for s in resumed.states] == ["holding", "stopped"]
+    assert abs(resumed.commands[0].u_left) + abs(resumed.commands[0].u_right) > 0
