@@ -40,8 +40,8 @@ from control.missions import DEFAULT_FAIL_AFTER_S, REJECTED_ID, MissionManager, 
 from fleet import config as fleet_config
 from fleet.bus import Bus, Inbox, Received, Request
 from fleet.lifecycle import run_components
-from fleet.stops import on_fleet_stop
 from fleet.session import SessionError, add_zenoh_args, settings_from_args
+from fleet.stops import on_fleet_stop
 
 log = logging.getLogger("cellfleet.missions")
 

@@ -440,7 +440,7 @@ def test_router_secure_is_generated_from_the_role_table():
 def test_the_role_table_gives_each_role_its_job_and_each_kind_one_owner():
     jobs = {name: (set(r.put), set(r.serves())) for name, r in acl.ROLES.items()}
     assert jobs == {
-        "operator": ({"mission"}, set()),
+        "operator": ({"mission", "fleet_stop"}, set()),
         "observer": (set(), set()),
         "vision": (
             {"robot_pose", "camera_poses", "camera_info", "obstacle"},
