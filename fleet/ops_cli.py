@@ -1,4 +1,5 @@
-"""Operator commands over zenoh (README): ``router``, ``mission submit|cancel|list``, ``status``.
+"""Operator commands over zenoh (README): ``router``, ``mission submit|cancel|list``, ``stop``,
+``status``.
 
 They are plain zenoh clients of the running fleet: the mission manager answers
 ``P/missions`` queries and keeps every state latched, so each command is one session, one or
@@ -285,6 +286,33 @@ def cmd_cancel(args: argparse.Namespace) -> int:
 
 
 @_runtime_errors
+def cmd_stop(args: argparse.Namespace) -> int:
+    """PUT on P/fleet/stop, then waits until no robot on the site is moving under a
+    mission (every state ``stopped``, ``idle`` or ``lost``)."""
+    from control.messages import FleetStop, RobotState
+    from fleet.bus import get_sync
+
+    settings = _operator_settings(args)
+    keys = Keys(settings.site)
+    stop = FleetStop(t=time.time(), reason=args.reason, by=socket.gethostname()[:64])
+    with session(settings) as z:
+        z.put(keys.fleet_stop(), encode(stop))
+        deadline = time.monotonic() + args.timeout
+        moving: list[int] = []
+        while time.monotonic() < deadline:
+            replies = get_sync(z, keys.robot_state("*"), RobotState, timeout=0.5)
+            states = [r.value for r in replies if r.ok and isinstance(r.value, RobotState)]
+            moving = sorted(s.rid for s in states if s.mode not in ("stopped", "idle", "lost"))
+            if states and not moving:
+                print(f"stop-all: {len(states)} robots stopped on site {settings.site!r}")
+                return 0
+            time.sleep(0.1)
+    if moving:
+        return _fail(f"stop-all sent, but robots {moving} still report moving")
+    return _fail(f"stop-all sent; no controller answered within {args.timeout:g} s")
+
+
+@_runtime_errors
 def cmd_list(args: argparse.Namespace) -> int:
     """Every mission whose state the manager keeps (a get on P/mission/*/state)."""
     from fleet.bus import get_sync
@@ -526,6 +554,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     _common(ls)
     ls.set_defaults(func=cmd_list)
+
+    sp = subparsers.add_parser(
+        "stop",
+        help="stop every robot (stop-all)",
+        description="Stop the whole fleet: a PUT on cellfleet/<site>/fleet/stop. Every open "
+        "mission is canceled, every controller stops its robots (they stay stopped until a "
+        "new mission) and every radio puts stop-all on the air. Waits until no robot reports "
+        "moving; exit 1 if that is not confirmed within --timeout.",
+    )
+    sp.add_argument("--reason", default="", help="why (shown in the canceled missions)")
+    _common(sp)
+    sp.set_defaults(func=cmd_stop)
 
     st = subparsers.add_parser(
         "status",

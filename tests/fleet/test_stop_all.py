@@ -3,6 +3,7 @@ manager (missions canceled), the controller (robots ``stopped``) and the radio (
 the air, applied by the robots' firmware)."""
 
 import asyncio
+import sys
 import time
 
 import msgspec
@@ -73,6 +74,15 @@ async def _stop_all_run() -> dict:
                 await asyncio.sleep(0.3)
                 seen["after"] = {r.id: states.get(bus.keys.robot_state(r.id)).mode
                                  for r in scn.robots}  # fmt: skip
+            # The operator's command line does the same, and waits for the confirmation.
+            cli = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "fleet.cli", "stop", "--connect", endpoint,
+                "--site", "stop", "--reason", "the cli", "--timeout", "5",
+                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT,
+            )  # fmt: skip
+            seen["cli_out"] = (await cli.communicate())[0].decode()
+            seen["cli_code"] = cli.returncode
+            seen["after_cli"] = missions.get(bus.keys.mission_state("after"))
         finally:
             service.should_exit.set()
             await serving
@@ -90,3 +100,6 @@ def test_stop_all_from_an_operator_stops_every_robot_through_every_path():
     first, *rest = sorted(seen["after"])
     assert seen["after"][first] == "holding"
     assert {seen["after"][r] for r in rest} == {"stopped"}
+    assert seen["cli_code"] == 0, seen["cli_out"]
+    assert "3 robots stopped" in seen["cli_out"]
+    assert seen["after_cli"].status == "canceled" and "the cli" in seen["after_cli"].detail
