@@ -576,6 +576,8 @@ class FleetCore:
             y=_finite(pos[1]) if pos is not None else None,
             detail=self._detail(i, mode),
             lag_s=_finite(self.lag_s[i]) if key else None,
+            psi=_finite(self.ctrl.avoid.psi[i]) if key else None,
+            force=_finite(self.ctrl.avoid.force[i]) if key else None,
         )
 
     def _detail(self, i: int, mode: str) -> str:

@@ -150,6 +150,9 @@ class RobotState(_Msg):
     y: Px | None = None
     detail: str = ""
     lag_s: Finite | None = None  # how long the robot has made a waiting reference wait
+    # the visual impedance at this step: rotation angle psi (rad) and fictitious force
+    psi: Finite | None = None
+    force: Finite | None = None
 
 
 class MissionError(_Msg):

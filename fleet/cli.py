@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "fleet.ops_cli",  # router, mission, status
     "fleet.run_cli",  # run --config FILE --only COMPONENTS
     "fleet.record_cli",  # record FILE.mcap, plot FILE.mcap --out DIR
+    "fleet.dashboard_cli",  # dashboard
 ]
 
 

@@ -67,8 +67,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="commands straight to the simulated robots (default: through the radio bytes)",
     )  # fmt: skip
     demo.add_argument("--out", type=Path, default=Path("demo-report"), help="report folder")
-    demo.add_argument("--dashboard-port", type=int, default=None, help=argparse.SUPPRESS)
-    demo.add_argument("--no-dashboard", action="store_true", help="(there is no dashboard yet)")
+    demo.add_argument(
+        "--dashboard-port", type=int, default=8080, metavar="N",
+        help="the web dashboard's port on 127.0.0.1 (default 8080; a free one if taken)",
+    )  # fmt: skip
+    demo.add_argument("--no-dashboard", action="store_true", help="no web dashboard")
     demo.set_defaults(func=_run)
 
 
@@ -82,6 +85,8 @@ def _run(args: argparse.Namespace) -> int:
         raise BadInput("--duration: must be positive")
     if not 1.0 <= args.fps <= 60.0:
         raise BadInput("--fps: must be between 1 and 60")
+    if not 0 <= args.dashboard_port <= 65535:
+        raise BadInput("--dashboard-port: must be 0..65535")
     listen = tuple(args.listen) or (_default_listen(),)
     settings = ZenohSettings(mode="peer", listen=listen, site=args.site)
     return asyncio.run(_demo(args, settings))
@@ -103,6 +108,21 @@ def _default_listen() -> str:
     return "tcp/127.0.0.1:7447"
 
 
+def _free_port(port: int) -> int:
+    """``port`` on 127.0.0.1 if it is free, else one the system picks (said on stderr)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return s.getsockname()[1]
+        except OSError:
+            s.bind(("127.0.0.1", 0))
+            free = s.getsockname()[1]
+    print(f"cellfleet demo: port {port} is taken, the dashboard is on {free}", file=sys.stderr)
+    return free
+
+
 async def _demo(args, settings) -> int:
     from fleet.bus import Bus
     from fleet.lifecycle import Service
@@ -118,10 +138,17 @@ async def _demo(args, settings) -> int:
         bus = Bus(s, settings.site, sealer=Sealer.random())  # only this process holds the key
         fleet = build_fleet(bus, scn, fps=args.fps, radio=not args.no_radio)
         submitter = MissionSubmitter(bus, fleet, scn)
-        view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless,
-                          title=f"cellfleet demo — listening on {', '.join(settings.listen)}")  # fmt: skip
+        extra = []
+        title = f"cellfleet demo — listening on {', '.join(settings.listen)}"
+        if not args.no_dashboard:
+            from fleet.dashboard.server import Dashboard
+
+            port = _free_port(args.dashboard_port)
+            extra.append(Dashboard(bus, port=port, params=scn.controller_params()))
+            title += f" — dashboard http://127.0.0.1:{port}/"
+        view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless, title=title)
         service = Service(
-            [*fleet.components, submitter, view], bus=bus, session=s,
+            [*fleet.components, submitter, *extra, view], bus=bus, session=s,
             duration=args.duration, name="demo",
         )  # fmt: skip
         service.install_signal_handlers()

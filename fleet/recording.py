@@ -337,6 +337,8 @@ def history_from_recording(rec: Recording, dt: float = 0.05) -> SimpleNamespace:
         "err_px": ("states", ("err_px",), 1.0),
         "jv": ("states", ("jv",), 1.0),
         "jw": ("states", ("jw",), 1.0),
+        "psi": ("states", ("psi",), 1.0),
+        "force": ("states", ("force",), 1.0),
         "u": ("cmds", ("u_left", "u_right"), 0.5),
     }
     for name, (src, fields, gap) in cols.items():
@@ -348,8 +350,8 @@ def history_from_recording(rec: Recording, dt: float = 0.05) -> SimpleNamespace:
         h[name] = arr if len(fields) > 1 else arr[:, :, 0]
     h["jv_true"] = np.full((T, n), np.nan)
     h["jw_true"] = np.full((T, n), np.nan)
-    h["psi"] = np.zeros((T, n))  # not published: no avoidance figure
-    h["force"] = np.zeros((T, n))
+    for name in ("psi", "force"):  # absent from a state: no avoidance acting, 0
+        h[name] = np.nan_to_num(h[name], nan=0.0)
     if rec.camera is not None:
         width, height = rec.camera.width, rec.camera.height
     elif rec.frame_size is not None:

@@ -593,3 +593,64 @@ def test_known_limit_a_wildcard_inside_the_roles_own_family_passes(report: Repor
 
 def test_the_batch_is_quick(report: Report):
     assert report.seconds < 15.0
+
+
+# ------------------------------------------------------------------------------ dashboard
+
+
+async def _dashboard_answers(settings: ZenohSettings, read_only: bool) -> tuple[dict, dict]:
+    """Runs a dashboard on a session of ``settings``; (hello, the answer to a stop-all)."""
+    import json
+
+    import aiohttp
+
+    from fleet.bus import Bus
+    from fleet.dashboard.server import Dashboard
+
+    s = open_session(settings)
+    try:
+        dash = Dashboard(Bus(s, SITE), port=0, read_only=read_only, announce=False)
+        await dash.startup()
+        try:
+            async with aiohttp.ClientSession() as http, http.ws_connect(f"{dash.url}ws") as ws:
+                hello = json.loads((await ws.receive(timeout=5)).data)
+                await ws.send_str(json.dumps({"type": "stop", "req": 1, "reason": "acl test"}))
+                while True:
+                    msg = json.loads((await ws.receive(timeout=5)).data)
+                    if msg["type"] == "result":
+                        return hello, msg
+        finally:
+            await dash.shutdown()
+    finally:
+        close(s)
+
+
+def test_a_dashboard_is_read_only_for_the_observer_user_and_acts_for_the_operator(net: Net):
+    import asyncio
+
+    from fleet.dashboard_cli import zenoh_user
+
+    stops: list[bytes] = []
+    sub = net.router.declare_subscriber(acl.key_expr("fleet_stop", SITE),
+                                        lambda x: stops.append(x.payload.to_bytes()))  # fmt: skip
+    try:
+        observer = net.client("observer")
+        assert zenoh_user(observer) == "observer"
+        hello, answer = asyncio.run(_dashboard_answers(observer, read_only=True))
+        assert hello["role"] == "observer"
+        assert not answer["ok"] and "read-only" in answer["errors"][0]["detail"]
+        # a dashboard told to act with the observer's user anyway: the router drops the put
+        _, answer = asyncio.run(_dashboard_answers(observer, read_only=False))
+        assert answer["ok"]
+        time.sleep(0.5)
+        assert stops == []
+        operator = net.client("operator")
+        assert zenoh_user(operator) == "operator"
+        hello, answer = asyncio.run(_dashboard_answers(operator, read_only=False))
+        assert hello["role"] == "operator" and answer["ok"]
+        deadline = time.monotonic() + 5.0
+        while not stops and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(stops) == 1 and b"acl test" in stops[0]  # through the secure router
+    finally:
+        sub.undeclare()

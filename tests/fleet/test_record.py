@@ -16,6 +16,7 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
+import msgspec
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -28,6 +29,7 @@ from fleet.record_cli import record_async
 from fleet.recording import FRAME_SCHEMA_NAME, channel_for
 from fleet.session import free_tcp_endpoint, loopback, session
 from sim.fleet_scenarios import swap_scenario
+from sim.scenario import ObstacleSection
 
 ROOT = Path(__file__).resolve().parents[2]
 SITE = "rec"
@@ -35,7 +37,13 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 async def _record_fleet(tmp: Path) -> tuple[Path, Path, bytes]:
-    scn = swap_scenario(2, duration=30.0)
+    # two robots turning around a centre with an obstacle on each side of it: within
+    # seconds each feels the obstacle ahead (an avoidance figure to plot)
+    scn = msgspec.structs.replace(
+        swap_scenario(2, radius_px=80.0, duration=30.0),
+        obstacles=[ObstacleSection(center=(640.0, 285.0), radius=10.0),
+                   ObstacleSection(center=(640.0, 435.0), radius=10.0)],
+    )  # fmt: skip
     ep = free_tcp_endpoint()
     in_proc, sub_file = tmp / "inproc.mcap", tmp / "sub.mcap"
     with (
@@ -142,3 +150,20 @@ def test_unknown_keys_get_a_generic_object_schema():
     assert spec.kind is None and spec.schema["type"] == "object"
     state = channel_for(Keys(SITE), f"cellfleet/{SITE}/robot/3/state")
     assert {"rid", "t", "mode"} <= set(state.schema["required"])
+
+
+def test_the_avoidance_angle_and_force_are_recorded_and_plotted(recorded, tmp_path):
+    from fleet.recording import history_from_recording, read_recording
+
+    path, _, _ = recorded
+    with path.open("rb") as f:
+        rec = read_recording(f)
+    states = [s for rid in rec.states for s in rec.states[rid] if s.mission_id is not None]
+    assert states and all(s.psi is not None and s.force is not None for s in states)
+    h = history_from_recording(rec).history
+    print(f"recorded avoidance: |psi| max {np.degrees(np.abs(h['psi']).max()):.1f} deg, "
+          f"force max {h['force'].max():.2f}")  # fmt: skip
+    assert np.isfinite(h["psi"]).all() and np.isfinite(h["force"]).all()
+    assert np.abs(h["psi"]).max() > 1e-3  # the swap's two robots meet: the impedance acts
+    assert main(["plot", str(path), "--out", str(tmp_path / "plots")]) == 0
+    assert (tmp_path / "plots" / "avoidance.png").read_bytes()[:8] == PNG

@@ -1,0 +1,1 @@
+"""The web dashboard: the camera picture with the fleet drawn on it (server.py, static/)."""

@@ -1,0 +1,352 @@
+"""The dashboard component: a zenoh client like any operator's, serving one web page.
+
+It subscribes to the site's keys (frames, poses, states, assignments, missions, obstacles,
+cameras, radios) and serves ``static/`` with aiohttp. Each browser holds one WebSocket:
+
+* server -> page: ``hello`` (role, site, avoidance rings), ``state`` (10 Hz: robots,
+  missions, obstacles, planned paths), ``result`` (the answer to an action), and camera
+  frames as binary messages (JPEG bytes). A frame is sent only after the page has acked
+  the previous one: a slow browser gets the latest frame and drops the rest, nothing is
+  queued.
+* page -> server: ``ack``, and for operators ``submit`` (a mission, answered by the
+  mission manager's ``P/missions`` query with its state or its field errors), ``cancel``
+  (DELETE on ``P/mission/<id>``) and ``stop`` (PUT on ``P/fleet/stop``).
+
+An ``observer`` dashboard (its zenoh user is an observer, or ``--read-only``) serves a page
+without actions and refuses them. A page's message that is not JSON, too big, of an unknown
+type or sent too often is answered with an error naming what is wrong; nothing else stops.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from aiohttp import WSMsgType, web
+
+from common.errors import BadInput
+from common.keys import check_chunk, spec
+from control.messages import (
+    Assignment,
+    CameraInfo,
+    FleetStop,
+    MissionState,
+    Obstacle,
+    Pose,
+    RadioState,
+    RobotState,
+    encode,
+)
+from control.params import ControllerParams
+from fleet.bus import Bus, Latest, Received
+from fleet.dashboard.model import (
+    link_of,
+    mission_order,
+    mission_row,
+    obstacle_row,
+    planned_path,
+    robot_row,
+)
+from vision.sources import frame_meta
+
+log = logging.getLogger("cellfleet.dashboard")
+
+STATIC = Path(__file__).parent / "static"
+STATE_HZ = 10.0  # state messages per second to each page
+MAX_MESSAGE = 256 * 1024  # bytes of one message from a page (a mission of 10000 points fits)
+ACTIONS_PER_S = 5.0  # actions a page may send per second (a burst of 10)
+MISSIONS_SHOWN = 50
+
+
+@dataclass(eq=False)  # one per socket: identity is its equality (a set member)
+class _Page:
+    """One open page: its socket, whether it has drawn the last frame, its action budget."""
+
+    ws: web.WebSocketResponse
+    frame_acked: bool = True
+    tokens: float = 10.0
+    t_tokens: float = field(default_factory=time.monotonic)
+
+    def take_token(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(10.0, self.tokens + (now - self.t_tokens) * ACTIONS_PER_S)
+        self.t_tokens = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+
+class Dashboard:
+    """Lifecycle component ``dashboard``: the page on ``http://host:port/``."""
+
+    name = "dashboard"
+
+    def __init__(
+        self,
+        bus: Bus,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        read_only: bool = False,
+        params: ControllerParams | None = None,
+        announce: bool = True,
+    ) -> None:
+        self.bus, self.host, self.port = bus, host, port
+        self.read_only = read_only
+        self.params = params or ControllerParams()
+        self.announce = announce
+        self.pages: set[_Page] = set()
+        self.frame: bytes | None = None
+        self.frame_meta: dict[str, Any] = {}
+        self.frames_in = 0
+        self.frames_out = 0
+        self.frames_dropped = 0  # frames a page did not take (it had not drawn the last one)
+        self._paths: dict[tuple[int, str, float], list[list[float]]] = {}
+        self._runner: web.AppRunner | None = None
+        self._sending: set[asyncio.Future] = set()  # frames on their way (one per page)
+        self.url = ""
+
+    # -- lifecycle ----------------------------------------------------------------------
+
+    async def startup(self) -> None:
+        k = self.bus.keys
+        self.poses = self.bus.latest(k.robot_pose("*"), Pose)
+        self.states = self.bus.latest(k.robot_state("*"), RobotState, fetch=True)
+        self.assigns = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
+        self.missions = self.bus.latest(k.mission_state("*"), MissionState, fetch=True)
+        self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
+        self.cameras = self.bus.latest(k.camera_info("*"), CameraInfo, fetch=True)
+        self.radios = self.bus.latest(k.radio_state("*"), RadioState, fetch=True)
+        self.bus.subscribe(k.camera_frame("*"), bytes, self._on_frame)
+        app = web.Application(client_max_size=MAX_MESSAGE)
+        app.add_routes([
+            web.get("/", self._index),
+            web.get("/ws", self._socket),
+            web.static("/static", STATIC, show_index=False),
+        ])  # fmt: skip
+        self._runner = web.AppRunner(app, access_log=None)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port)
+        try:
+            await site.start()
+        except OSError as exc:
+            await self._runner.cleanup()
+            raise BadInput(f"--port: cannot listen on {self.host}:{self.port}: {exc}") from exc
+        port = self._runner.addresses[0][1]
+        self.url = f"http://{self.host}:{port}/"
+        if self.announce:
+            mode = " (read-only: observer)" if self.read_only else ""
+            print(f"cellfleet dashboard: {self.url}{mode}", flush=True)
+
+    async def run(self) -> None:
+        period = 1.0 / STATE_HZ
+        while True:
+            await asyncio.sleep(period)
+            if self.pages:
+                text = json.dumps(self.snapshot())
+                for page in list(self.pages):
+                    await self._send_text(page, text)
+
+    async def shutdown(self) -> None:
+        for page in list(self.pages):
+            with contextlib.suppress(Exception):
+                await page.ws.close(code=1001, message=b"dashboard shutting down")
+        if self._runner is not None:
+            await self._runner.cleanup()
+
+    # -- bus -> pages -------------------------------------------------------------------
+
+    def _on_frame(self, item: Received[bytes]) -> None:
+        """Latest frame wins: each page that has drawn the last one gets this one now."""
+        if not item.ok or not item.payload:
+            return
+        self.frames_in += 1
+        self.frame = item.payload
+        t, seq = frame_meta(item.attachment, time.time())
+        self.frame_meta = {"t": t, "seq": seq}
+        for page in self.pages:
+            if page.frame_acked:
+                page.frame_acked = False
+                self.frames_out += 1
+                task = asyncio.ensure_future(self._send_frame(page, item.payload))
+                self._sending.add(task)
+                task.add_done_callback(self._sending.discard)
+            else:
+                self.frames_dropped += 1
+
+    async def _send_frame(self, page: _Page, data: bytes) -> None:
+        try:
+            await page.ws.send_bytes(data)
+        except (ConnectionError, RuntimeError):
+            self.pages.discard(page)
+
+    async def _send_text(self, page: _Page, text: str) -> None:
+        try:
+            await page.ws.send_str(text)
+        except (ConnectionError, RuntimeError):
+            self.pages.discard(page)
+
+    def snapshot(self) -> dict:
+        """Everything the page draws, in image px (model.py)."""
+        now = time.time()
+        k = self.bus.keys
+        radio_stale = spec("radio_state").stale_s or 3.0
+        radios = _values(self.radios)
+        rids = sorted({r for key in self.poses.items if (r := k.rid_of(key, "robot_pose"))
+                       is not None} | {r for key in self.states.items
+                                       if (r := k.rid_of(key)) is not None})  # fmt: skip
+        positions = {}
+        robots = []
+        for rid in rids:
+            pose = self.poses.get(k.robot_pose(rid))
+            state = self.states.get(k.robot_state(rid))
+            row = robot_row(rid, pose, state, link_of(rid, radios, now, radio_stale), now)
+            if row.get("x") is not None:
+                positions[rid] = (row["x"], row["y"])
+            robots.append(row)
+        obstacles = _values(self.obstacles)
+        paths = self._planned(positions, obstacles)
+        missions = sorted(_values(self.missions), key=mission_order)
+        cams = _values(self.cameras)
+        cam = cams[0] if cams else None
+        return {
+            "type": "state",
+            "t": now,
+            "camera": None if cam is None else _camera_row(cam),
+            "frame": self.frame_meta,
+            "robots": robots,
+            "paths": paths,
+            "obstacles": [obstacle_row(o) for o in obstacles],
+            "missions": [mission_row(m) for m in missions[:MISSIONS_SHOWN]],
+            "frames": {"in": self.frames_in, "sent": self.frames_out, "dropped": self.frames_dropped},
+        }
+
+    def _planned(self, positions: dict, obstacles: list[Obstacle]) -> dict[str, list]:
+        """Each assigned robot's planned path, computed once per (robot, mission, start)."""
+        out: dict[str, list] = {}
+        live = set()
+        obs = np.array([(o.x, o.y, o.radius) for o in obstacles], float).reshape(-1, 3)
+        for a in _values(self.assigns):
+            key = (a.rid, a.mission.id, a.t_start)
+            live.add(key)
+            if key not in self._paths:
+                try:
+                    self._paths[key] = planned_path(a, positions, obs)
+                except Exception:  # a path the page cannot draw must not stop the page
+                    log.exception("planned path of robot %s", a.rid)
+                    self._paths[key] = []
+            out[str(a.rid)] = self._paths[key]
+        for old in set(self._paths) - live:
+            del self._paths[old]
+        return out
+
+    # -- pages -> bus -------------------------------------------------------------------
+
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def _socket(self, request: web.Request) -> web.WebSocketResponse:
+        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
+        await ws.prepare(request)
+        page = _Page(ws)
+        self.pages.add(page)
+        av = self.params.avoidance
+        await ws.send_str(json.dumps({
+            "type": "hello", "role": "observer" if self.read_only else "operator",
+            "site": self.bus.keys.site, "d_min": av.d_min, "d_max": av.d_max,
+        }))  # fmt: skip
+        await ws.send_str(json.dumps(self.snapshot()))
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    reply = await self._on_message(page, msg.data)
+                    if reply is not None:
+                        await ws.send_str(json.dumps(reply))
+                elif msg.type == WSMsgType.BINARY:
+                    await ws.send_str(json.dumps(_error(None, "message", "binary messages "
+                                                        "are not understood")))  # fmt: skip
+        finally:
+            self.pages.discard(page)
+        return ws
+
+    async def _on_message(self, page: _Page, text: str) -> dict | None:
+        """One message from a page; the answer to send back (None for an ack)."""
+        try:
+            msg = json.loads(text)
+        except ValueError as exc:
+            return _error(None, "message", f"not JSON: {exc}")
+        if not isinstance(msg, dict):
+            return _error(None, "message", "must be a JSON object")
+        kind, req = msg.get("type"), msg.get("req")
+        if not isinstance(req, (int, str, type(None))) or isinstance(req, bool):
+            req = None
+        if kind == "ack":
+            page.frame_acked = True  # the next frame goes out as it arrives
+            return None
+        if kind not in ("submit", "cancel", "stop"):
+            return _error(req, "type", f"unknown message type {kind!r}")
+        if self.read_only:
+            return _error(req, "type", "this dashboard is read-only (observer): no actions")
+        if not page.take_token():
+            return _error(req, "type", f"too many actions: at most {ACTIONS_PER_S:g} a second")
+        try:
+            if kind == "submit":
+                return await self._submit(req, msg.get("mission"))
+            if kind == "cancel":
+                return await self._cancel(req, msg.get("id"))
+            return self._stop(req, msg.get("reason", ""))
+        except Exception as exc:  # an action that fails is answered, never raised
+            log.exception("dashboard action %s failed", kind)
+            return _error(req, kind, f"failed: {exc}")
+
+    async def _submit(self, req, mission: Any) -> dict:
+        """Through the mission manager's query: its answer is the state or the rejection."""
+        if not isinstance(mission, dict):
+            return _error(req, "mission", "must be a mission object")
+        payload = json.dumps(mission).encode()
+        replies = await self.bus.get(self.bus.keys.missions(), MissionState, payload=payload,
+                                     timeout=3.0)  # fmt: skip
+        for r in replies:
+            if r.ok and isinstance(r.value, MissionState):
+                st = r.value
+                return {"type": "result", "req": req, "action": "submit",
+                        "ok": st.status != "rejected", "state": mission_row(st)}  # fmt: skip
+        return _error(req, "mission", "no mission manager answered within 3 s (is it "
+                                      "running, and may this dashboard's user submit?)")  # fmt: skip
+
+    async def _cancel(self, req, mid: Any) -> dict:
+        try:
+            mid = check_chunk(mid if isinstance(mid, str) else "", "id")
+        except ValueError as exc:
+            return _error(req, "id", str(exc))
+        self.bus.session.delete(self.bus.keys.mission(mid))
+        return {"type": "result", "req": req, "action": "cancel", "ok": True, "id": mid}
+
+    def _stop(self, req, reason: Any) -> dict:
+        text = reason if isinstance(reason, str) else ""
+        stop = FleetStop(t=time.time(), reason=text[:200] or "dashboard", by="dashboard")
+        self.bus.session.put(self.bus.keys.fleet_stop(), encode(stop))
+        return {"type": "result", "req": req, "action": "stop", "ok": True}
+
+
+def _camera_row(cam: CameraInfo) -> dict:
+    return {"cam": cam.cam, "width": cam.width, "height": cam.height, "fps": cam.fps}
+
+
+def _values(latest: Latest[Any]) -> list[Any]:
+    """The current values of a Latest (deleted or null ones left out)."""
+    return [it.value for it in list(latest.items.values()) if it.value is not None]
+
+
+def _error(req, field_: str, detail: str) -> dict:
+    """An answer the page shows: what was wrong, naming the field."""
+    return {"type": "result", "req": req, "ok": False,
+            "errors": [{"field": field_, "code": "invalid", "detail": detail}]}  # fmt: skip
