@@ -66,6 +66,35 @@ class BusRecorder:
         self._lock = threading.Lock()
         self.t_start = time.monotonic()
         self._sub = session.declare_subscriber(f"{self.sink.keys.prefix}/**", self._on_sample)
+        self._fetch_latched(session, site)
+
+    def _fetch_latched(self, session, site: str) -> None:
+        """A recorder that joins late still records the present: the latched values
+        (obstacles, camera info, assignments, mission states…) published before it came
+        are asked for once, with a ``get`` per latched kind."""
+        import zenoh
+
+        from common.keys import SERVICES
+        from fleet.acl import key_expr
+
+        def on_reply(reply) -> None:
+            ok = reply.ok
+            if ok is None:
+                return
+            att = ok.attachment
+            self._put((str(ok.key_expr), ok.payload.to_bytes(),
+                       None if att is None else att.to_bytes(), time.time()))  # fmt: skip
+
+        for kind, spec in SERVICES.items():
+            if spec.latched:
+                session.get(key_expr(kind, site), zenoh.handlers.Callback(on_reply),
+                            timeout=2.0)  # fmt: skip
+
+    def _put(self, item) -> None:
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
 
     def _on_sample(self, sample) -> None:
         import zenoh
@@ -73,12 +102,8 @@ class BusRecorder:
         if sample.kind == zenoh.SampleKind.DELETE:
             return
         att = sample.attachment
-        item = (str(sample.key_expr), sample.payload.to_bytes(),
-                None if att is None else att.to_bytes(), time.time())  # fmt: skip
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            self.dropped += 1
+        self._put((str(sample.key_expr), sample.payload.to_bytes(),
+                   None if att is None else att.to_bytes(), time.time()))  # fmt: skip
 
     def drain(self, timeout: float = 0.0) -> int:
         """Writes the queued samples (waiting up to ``timeout`` for the first); their count."""

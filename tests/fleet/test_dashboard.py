@@ -207,6 +207,61 @@ def test_a_drawing_off_the_picture_shows_the_rejection(page: Page):
     assert "rejected" in shown and "outside" in shown, shown
 
 
+async def _hostile(url: str) -> dict:
+    """What a buggy or hostile client sends to the dashboard's socket, and the answers."""
+    import aiohttp
+
+    ws_url = url.replace("http", "ws", 1) + "ws"
+    answers: list[dict] = []
+    sent = [
+        "not json {", "[1, 2]", '{"type": 5}', '{"type": "frobnicate"}',
+        '{"type": "submit", "req": 1, "mission": "circle please"}',
+        '{"type": "submit", "req": 2, "mission": {"robots": [99], "trajectory": {"kind":'
+        ' "hold", "point": [1e400, 0]}}}',
+        '{"type": "cancel", "req": 3, "id": "../../etc"}',
+        '{"type": "cancel", "req": 4, "id": {"$gt": ""}}',
+    ]
+    async with aiohttp.ClientSession() as http:
+        async with http.ws_connect(ws_url) as ws:
+            await ws.send_bytes(b"\x00\xff binary garbage")
+            for text in sent:
+                await ws.send_str(text)
+            for _ in range(30):  # a burst of actions: the excess is refused, not queued
+                await ws.send_str('{"type": "cancel", "req": 9, "id": "nothing-here"}')
+            while len(answers) < 1 + len(sent) + 30:
+                msg = await ws.receive(timeout=10)
+                if msg.type == aiohttp.WSMsgType.TEXT and json.loads(msg.data)["type"] == "result":
+                    answers.append(json.loads(msg.data))
+        async with http.ws_connect(ws_url, max_msg_size=0) as ws:  # one message too big
+            await ws.send_str('{"type": "submit", "mission": "' + "x" * 400_000 + '"}')
+            while (closed := await ws.receive(timeout=10)).type == aiohttp.WSMsgType.TEXT:
+                pass  # hello, states: until the server closes this socket
+        async with http.ws_connect(ws_url) as ws:  # and the dashboard still serves
+            kinds = set()
+            while "state" not in kinds:
+                kinds.add(json.loads((await ws.receive(timeout=10)).data)["type"])
+    return {"answers": answers, "closed": closed}
+
+
+def test_hostile_messages_get_answers_naming_the_field_and_nothing_stops(demo):
+    import asyncio
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:  # Playwright's sync API holds this thread's loop
+        out = pool.submit(asyncio.run, _hostile(demo["url"])).result(60)
+    answers = out["answers"]
+    assert all(not a["ok"] or a.get("action") == "cancel" for a in answers)
+    errors = [e for a in answers for e in a.get("errors", []) + a.get("state", {}).get(
+        "errors", [])]  # fmt: skip
+    fields = [e["field"] for e in errors]
+    assert fields[:5] == ["message", "message", "message", "type", "type"]
+    assert "mission" in fields and "id" in fields
+    assert any(f.startswith("trajectory") or f == "robots" for f in fields), fields
+    assert sum("too many actions" in e["detail"] for e in errors) >= 15  # 10 burst, 5 a second
+    closed = out["closed"]  # too big: that socket is closed (1009), and only that one
+    assert closed.type.name in ("CLOSE", "CLOSED", "CLOSING") and closed.data == 1009, closed
+
+
 def test_stop_all_stops_every_robot(page: Page):
     page.locator("#stop-all").click()
     page.wait_for_function(

@@ -167,3 +167,29 @@ def test_the_avoidance_angle_and_force_are_recorded_and_plotted(recorded, tmp_pa
     assert np.abs(h["psi"]).max() > 1e-3  # the swap's two robots meet: the impedance acts
     assert main(["plot", str(path), "--out", str(tmp_path / "plots")]) == 0
     assert (tmp_path / "plots" / "avoidance.png").read_bytes()[:8] == PNG
+
+
+async def _late_recording(path: Path) -> None:
+    from control.messages import Obstacle
+
+    ep = free_tcp_endpoint()
+    with (
+        session(loopback(ep, listen=True, site=SITE)) as s_main,
+        session(loopback(ep, listen=False, site=SITE)) as s_rec,
+    ):
+        bus = Bus(s_main, SITE)
+        pub = bus.publisher(bus.keys.obstacle("o1"), Obstacle, latched=True)
+        pub.put(Obstacle(oid="o1", cam="cam0", x=300.0, y=200.0, radius=25.0))
+        await asyncio.sleep(0.3)  # published, and long gone, before the recorder joins
+        await record_async(s_rec, SITE, path, duration=1.5)
+
+
+def test_a_recorder_that_joins_late_records_the_latched_values(tmp_path):
+    from fleet.recording import read_recording
+
+    path = tmp_path / "late.mcap"
+    asyncio.run(_late_recording(path))
+    with path.open("rb") as f:
+        rec = read_recording(f)
+    assert [(o.oid, o.x, o.y, o.radius) for o in rec.obstacles.values()] == [
+        ("o1", 300.0, 200.0, 25.0)]  # fmt: skip
