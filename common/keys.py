@@ -81,6 +81,7 @@ SERVICES: dict[str, KeySpec] = {
         _spec("camera_frame", "camera/{cam}/frame", "sim camera", 30.0, 0.5, False, "image/jpeg",
               sealed=False),
         _spec("camera_info", "camera/{cam}/info", "vision", None, None, True),
+        _spec("camera_poses", "camera/{cam}/poses", "vision", 30.0, 0.25, False),
         _spec("robot_pose", "robot/{rid}/pose", "vision", 30.0, 0.25, False),
         _spec("robot_cmd", "robot/{rid}/cmd", "controller", 30.0, 0.25, False),
         _spec("robot_state", "robot/{rid}/state", "controller", 10.0, 1.0, True),
@@ -128,6 +129,10 @@ class Keys:
 
     def camera_info(self, cam: str) -> str:
         return self._k("camera_info", cam=cam)
+
+    def camera_poses(self, cam: str) -> str:
+        """Every robot camera ``cam`` saw in one frame, one message (:class:`PoseBatch`)."""
+        return self._k("camera_poses", cam=cam)
 
     def robot_pose(self, rid: int | str) -> str:
         return self._k("robot_pose", rid=rid)

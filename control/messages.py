@@ -104,6 +104,24 @@ class Pose(_Msg):
         return math.sqrt(max(q, 0.0))
 
 
+class PoseBatch(_Msg):
+    """Every robot camera ``cam`` saw in frame ``seq`` (captured at ``t``), in one message
+    (``P/camera/<cam>/poses``): a controller steps on it at once, instead of waiting for a
+    burst of per-robot poses. The per-robot keys carry the same poses for one-robot clients."""
+
+    cam: Name
+    seq: Seq
+    t: Time
+    poses: Annotated[list[Pose], msgspec.Meta(max_length=4096)] = []
+
+    def __post_init__(self) -> None:
+        for i, p in enumerate(self.poses):
+            if p.cam != self.cam:
+                raise ValueError(f"poses[{i}].cam must be the batch's camera {self.cam!r}")
+        if len({p.rid for p in self.poses}) != len(self.poses):
+            raise ValueError("poses must hold each robot once")
+
+
 class WheelCommand(_Msg):
     """Normalised wheel voltages answering the pose captured at ``t_frame``; void after ttl."""
 
@@ -268,7 +286,7 @@ class BadMessage:
 
 _decoders: dict[Any, msgspec.json.Decoder] = {}
 # "<word> must ..." in a __post_init__ message names the field below the error's path.
-_LEADING_FIELD = re.compile(r"^([a-z_][a-z0-9_.]*) (must|needs|and)\b")
+_LEADING_FIELD = re.compile(r"^([a-z_][a-z0-9_.\[\]]*) (must|needs|and)\b")
 _UNKNOWN_FIELD = re.compile(r"(?:unknown|missing required) field `([^`]+)`")
 
 

@@ -43,7 +43,7 @@ from common.keys import LIVELINESS_ROOT, ROOT, SERVICES
 
 # Kinds another change is adding to common/keys.py: owned here already, so the router allows
 # them the day they appear. A kind found in SERVICES wins; drop the entry then.
-PENDING_TEMPLATES: dict[str, str] = {"camera_poses": "camera/{cam}/poses"}
+PENDING_TEMPLATES: dict[str, str] = {}
 
 ALL = "*all*"  # in ``read``: every cellfleet key (readers may subscribe to cellfleet/**)
 
@@ -118,7 +118,7 @@ ROLES: dict[str, Role] = {
             "controller",
             "publishes wheel commands and robot states",
             put=("robot_cmd", "robot_state"),
-            # camera_poses: the per-frame batch of poses, when it lands
+            # camera_poses: the per-frame batch it steps on; robot_pose: robots others drive
             read=("robot_pose", "camera_poses", "robot_assign", "obstacle", "fleet_stop"),
             get=("robot_assign", "obstacle"),
             token="controller",

@@ -1,13 +1,15 @@
 """The controller component: a thin zenoh shell around :class:`control.fleet_core.FleetCore`.
 
-Inputs: ``P/robot/*/pose`` (latest wins), ``P/robot/*/assign`` (the mission manager's
-assignments, latched), ``P/obstacle/*`` (latched). Outputs: ``P/robot/<rid>/cmd`` once per
-camera frame and ``P/robot/<rid>/state`` (latched, throttled to the table's rate).
+Inputs: ``P/camera/*/poses`` (one batch per frame and camera), ``P/robot/*/pose`` (latest
+wins), ``P/robot/*/assign`` (the mission manager's assignments, latched), ``P/obstacle/*``
+(latched), ``P/fleet/stop``. Outputs: ``P/robot/<rid>/cmd`` once per camera frame and
+``P/robot/<rid>/state`` (latched, throttled to the table's rate).
 
 Everything the fleet decides is in the core (references, gains, modes, arrival, the stops
 of stale robots); this shell subscribes, hands the core the latest values with the wall
-clock, and publishes what it returns. Poses of one frame arrive as a burst: the shell waits
-for it (a few milliseconds at most) before it steps. A watchdog task asks the core between
+clock, and publishes what it returns. It steps as soon as a camera's pose batch arrives.
+Only where no batches come (a vision that publishes per-robot poses alone) does it wait for
+a frame's burst of per-robot poses (a few milliseconds at most) before it steps. A watchdog task asks the core between
 frames which robots must stop, and shutdown commands stop to all: any doubt ends in a stop.
 With ``log`` every call into the core and its outputs are written as JSON lines
 (``control.replay``), so a run can be replayed through the core exactly.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import BinaryIO
@@ -35,7 +38,7 @@ from control.fleet_core import (
     RobotSetup,
     StepRecord,
 )
-from control.messages import Assignment, Obstacle, Pose, RobotState, WheelCommand
+from control.messages import Assignment, Obstacle, Pose, PoseBatch, RobotState, WheelCommand
 from control.params import ControllerParams
 from fleet.bus import Bus, WaitTimeout
 from fleet.stops import on_fleet_stop
@@ -82,6 +85,9 @@ class ControllerService:
         self._rid_of: dict[str, int | None] = {}
         self._gate_logged = 0
         self.frame_latency_ms: list[float] = []
+        self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
+        self._batch_poses: dict[int, tuple[Pose, float]] = {}  # rid -> last batched pose
+        self._t_batch = -math.inf  # monotonic time of the last batch
 
     @property
     def steps(self) -> int:
@@ -93,6 +99,7 @@ class ControllerService:
         self._pose_key = {r: k.robot_pose(r) for r in self.robots}  # built once: hot path
         self._assign_key = {r: k.robot_assign(r) for r in self.robots}
         self.poses = self.bus.latest(k.robot_pose("*"), Pose)
+        self.batches = self.bus.latest(k.camera_poses("*"), PoseBatch)
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
         self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
@@ -105,20 +112,52 @@ class ControllerService:
         self.bus.token("controller", self.instance)
 
     async def run(self) -> None:
-        watchdog = asyncio.create_task(self._watchdog())
-        restarts = asyncio.create_task(self._watch_vision())
+        tasks = [asyncio.create_task(c) for c in (self._watchdog(), self._watch_vision(),
+                                                  self._on_batches())]  # fmt: skip
         try:
             while True:
                 await self.poses.updated.wait()
                 self.poses.updated.clear()
+                if self._batched():
+                    continue  # the batches drive the steps; these poses only refresh
                 self._maybe_step()
                 if self._frame_pending():
                     with contextlib.suppress(WaitTimeout):
                         await self.poses.wait_for(self._frame_complete, 0.004, "frame burst")
-                    self._maybe_step(force=True)
+                    if not self._batched():
+                        self._maybe_step(force=True)
         finally:
-            watchdog.cancel()
-            restarts.cancel()
+            for t in tasks:
+                t.cancel()
+
+    # -- pose batches -------------------------------------------------------------------
+    async def _on_batches(self) -> None:
+        """Steps as soon as a camera's batch of a new frame arrives: one message per frame,
+        no burst to wait for. Each camera numbers its own frames (a gate per camera)."""
+        seen: dict[str, int] = {}
+        while True:
+            await self.batches.updated.wait()
+            self.batches.updated.clear()
+            for key, item in list(self.batches.items.items()):
+                batch = item.value
+                if batch is None or seen.get(key) == item.t_recv:
+                    continue
+                seen[key] = item.t_recv
+                if self.bus.keys.chunk(key, "camera_poses") != batch.cam:
+                    self.bus.refuse(key, "cam_mismatch")  # camera/a/poses must not speak for b
+                    continue
+                for pose in batch.poses:
+                    self._batch_poses[pose.rid] = (pose, item.t_recv)
+                self._t_batch = time.monotonic()
+                gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
+                if gate.newest((batch.seq,), self.clock()) is None:
+                    continue  # an old or unbelievable frame number
+                gate.stepped(batch.seq, self.clock())
+                self._step(batch.seq)
+
+    def _batched(self) -> bool:
+        """Batches are arriving (one within the pose staleness): they drive the steps."""
+        return time.monotonic() - self._t_batch <= self.core.settings.pose_stale_s
 
     async def _watch_vision(self) -> None:
         """A vision process that (re)starts numbers its frames afresh: believe it at once."""
@@ -131,6 +170,8 @@ class ControllerService:
                 if alive.present - seen:
                     log.info("vision (re)started: frame numbering reset")
                     self.gate.reset()
+                    for gate in self._gates.values():
+                        gate.reset()
                 seen = set(alive.present)
         finally:
             alive.close()
@@ -183,10 +224,15 @@ class ControllerService:
         return newest is None or all(seq >= newest for seq in self._fresh_seqs())
 
     def _maybe_step(self, force: bool = False) -> None:
+        """The per-robot path (a vision that publishes no batches): once the burst of a
+        frame is complete, or was waited for long enough."""
         newest = self._newest_seq()
         if newest is None or not (force or self._frame_complete()):
             return
         self.gate.stepped(newest, self.clock())
+        self._step(newest)
+
+    def _step(self, newest: int) -> None:
         self._sync_inputs()
         now = self.clock()
         poses = self._received(now)
@@ -218,6 +264,10 @@ class ControllerService:
                 rid = self._rid_of[key] = self.bus.keys.rid_of(key, "robot_pose")
             if rid is not None and it.value is not None and it.value.rid == rid:
                 out[rid] = ReceivedPose(it.value, now - (now_m - it.t_recv))
+        for rid, (pose, t_recv) in self._batch_poses.items():  # the newer of the two wins
+            have = out.get(rid)
+            if have is None or pose.t >= have.pose.t:
+                out[rid] = ReceivedPose(pose, now - (now_m - t_recv))
         return out
 
     def _sync_inputs(self) -> None:

@@ -3,6 +3,7 @@
 Frames come from the simulated camera over zenoh (``P/camera/<cam>/frame``, JPEG) or from a
 local ``cv2.VideoCapture`` source (device, file, URL). Each frame is decoded, searched by the
 ROI tracker around the alpha-beta predictions, and the filters' estimates are published as
+``P/camera/<cam>/poses`` (all of a frame's robots in one message, what controllers step on) and
 ``P/robot/<rid>/pose`` (only for robots whose track is not lost: a silent pose is how the
 controllers learn to stop). Tracking and filtering are ``vision.pipeline.VisionStep``, the
 step the lockstep runner runs too, so a pose means the same thing in both. Decoding and
@@ -20,7 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common.errors import BadInput
-from control.messages import CameraInfo, Obstacle, Pose
+from control.messages import CameraInfo, Obstacle, Pose, PoseBatch
 from fleet.bus import RAW, Bus
 from vision.estimation import EstimatorConfig
 from vision.pipeline import VisionStep, tracker_for
@@ -80,6 +81,7 @@ class VisionService:
     async def startup(self) -> None:
         self.step.tracker = tracker_for(self.detector_kind, self.markers)
         k = self.bus.keys
+        self.batch_pub = self.bus.publisher(k.camera_poses(self.cam), PoseBatch, express=True)
         self.pose_pub = {r: self.bus.publisher(k.robot_pose(r), Pose) for r in self.rids}
         self.info_pub = self.bus.publisher(k.camera_info(self.cam), CameraInfo, latched=True)
         self._publish_info()
@@ -182,7 +184,10 @@ class VisionService:
         if found.any() and (sightings.mirrored > found.sum() / 2) != self.mirrored:
             self.mirrored = not self.mirrored
             self.bus.post(self._publish_info)
-        for pose in self.step.observe(t, sightings, seq):
+        poses = self.step.observe(t, sightings, seq)
+        # the batch first: the controllers step on it; the per-robot keys are for the rest
+        self.batch_pub.put(PoseBatch(cam=self.cam, seq=seq, t=t, poses=poses))
+        for pose in poses:
             self.pose_pub[pose.rid].put(pose)
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
         del self.process_ms[:-4096]

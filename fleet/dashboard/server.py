@@ -343,7 +343,7 @@ def _camera_row(cam: CameraInfo) -> dict:
 
 def _values(latest: Latest[Any]) -> list[Any]:
     """The current values of a Latest (deleted or null ones left out)."""
-    return [it.value for it in list(latest.items.values()) if it.value is not None]
+    return list(latest.values().values())
 
 
 def _error(req, field_: str, detail: str) -> dict:

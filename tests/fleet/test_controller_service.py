@@ -164,3 +164,36 @@ async def test_one_pose_with_a_huge_seq_does_not_stop_the_fleet(rig):
     after = [c for c in drain(rig) if abs(c.u_left) + abs(c.u_right) > 0.0]
     per_robot = {r: sum(1 for c in after if c.rid == r) for r in (1, 2)}
     assert min(per_robot.values()) >= 10, per_robot  # ~20 frames in that second
+
+
+async def test_a_pose_batch_is_stepped_on_at_once_one_step_per_frame(rig):
+    """Vision's batch (P/camera/<cam>/poses) drives the steps: each batch one step, with no
+    per-robot pose at all, and a batch on another camera's key is not believed."""
+    from control.messages import PoseBatch
+
+    test = rig["test"]
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    pub = test.publisher(test.keys.camera_poses("cam0"), PoseBatch)
+    ctrl = rig["ctrl"]
+    await asyncio.sleep(0.3)
+    steps0, waits = ctrl.steps, []
+    for seq in range(1, 41):
+        t = time.time()
+        poses = [Pose(rid=r, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + r, phi=math.pi / 2,
+                      size=14.0) for r in (1, 2)]  # fmt: skip
+        pub.put(PoseBatch(cam="cam0", seq=seq, t=t, poses=poses))
+        _, cmd = await next_cmd(rig, lambda c, s=t: c.rid == 2 and c.t_frame == s)
+        waits.append((cmd.t - t) * 1e3)
+        await asyncio.sleep(0.03)
+    assert ctrl.steps - steps0 == 40  # one step per batch, none waiting for a burst
+    waits.sort()
+    print(f"batch -> command issued: median {waits[20]:.2f} ms, max {waits[-1]:.2f} ms")
+    # a batch of cam0's robots put on cam1's key: refused, no step
+    refused = ctrl.bus.refused.get("cam_mismatch", 0)
+    t = time.time()
+    test.session.put(test.keys.camera_poses("cam1"), msgspec.json.encode(PoseBatch(
+        cam="cam0", seq=41, t=t, poses=[Pose(rid=1, cam="cam0", seq=41, t=t, x=715.0,
+                                             y=361.0, phi=0.0, size=14.0)])))  # fmt: skip
+    await asyncio.sleep(0.3)
+    assert ctrl.bus.refused.get("cam_mismatch", 0) == refused + 1
