@@ -12,24 +12,31 @@ from sim.scenario import CameraSection, RobotSection, Scenario
 
 
 def circles_scenario(
-    n: int, duration: float = 60.0, seed: int = 1, tilt_deg: float = 45.0
+    n: int, duration: float = 60.0, seed: int = 1, tilt_deg: float = 45.0,
+    radius: float | None = 40.0,
 ) -> Scenario:
-    """``n`` robots, each on its own 40 px circle on a grid that fits a 1280×720 image."""
+    """``n`` robots, each on its own ``radius`` px circle on a grid that fits a 1280×720
+    image (None: a third of the grid's spacing, so that neighbours stay apart however many
+    robots there are)."""
     cols = int(np.ceil(np.sqrt(n * 16 / 9)))
     rows = int(np.ceil(n / cols))
     xs = np.linspace(170, 1090, cols) if cols > 1 else np.array([640.0])
     ys = np.linspace(170, 590, rows) if rows > 1 else np.array([360.0])
+    if radius is None:
+        spacing = min(np.diff(xs).min() if cols > 1 else 300.0, np.diff(ys).min() if rows > 1
+                      else 300.0)  # fmt: skip
+        radius = float(min(40.0, spacing / 3.0))
     robots, missions = [], []
     for i in range(n):
         cx, cy = float(xs[i % cols]), float(ys[i // cols])
         rid = i + 1
-        robots.append(RobotSection(id=rid, image_pose=(cx + 45.0, cy, 1.5)))
+        robots.append(RobotSection(id=rid, image_pose=(cx + radius + 5.0, cy, 1.5)))
         omega = 0.25 if i % 2 == 0 else -0.25
         missions.append(
             Mission(
                 id=f"circle-{rid}",
                 robots=[rid],
-                trajectory=CircleSpec(center=(cx, cy), radius=40.0, omega=omega),
+                trajectory=CircleSpec(center=(cx, cy), radius=radius, omega=omega),
             )
         )
     return Scenario(
@@ -38,11 +45,22 @@ def circles_scenario(
     )  # fmt: skip
 
 
+DESIGNED_MAX = 16  # beyond it the demo is a grid of circles (DEMO_MAX robots at most)
+DEMO_MAX = 64
+
+
 def demo_scenario(n: int = 4, duration: float = 60.0, seed: int = 1) -> Scenario:
     """The demo: two robots sharing a circle, a loop around an obstacle, a polynomial sweep
-    that crosses it (robots avoid each other), then more circles for fleets beyond four."""
+    that crosses it (robots avoid each other), then more circles for fleets beyond four.
+    Beyond DESIGNED_MAX robots there is no room left for those: every robot gets a circle
+    of its own on one grid over the picture (a third of the spacing across)."""
     from control.specs import PolynomialSpec, WaypointsSpec
     from sim.scenario import ObstacleSection
+
+    if n > DESIGNED_MAX:
+        grid = circles_scenario(n, duration, seed, radius=None)
+        return msgspec.structs.replace(
+            grid, name="demo", camera=CameraSection(tilt_deg=45.0, yaw_deg=30.0))
 
     designed = [
         (RobotSection(id=1, image_pose=(425.0, 360.0, 1.6)),

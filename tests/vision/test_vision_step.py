@@ -168,6 +168,7 @@ def test_vision_service_and_pixels_path_give_the_same_poses(detector: str) -> No
     )  # fmt: skip
     service.step.tracker = tracker_for(detector, [1])
     service.pose_pub = {1: _Collect()}
+    service.batch_pub = _Collect()
     service.info_pub = _Collect()
     from_runner = []
     for k in range(12):  # a robot driving a gentle arc
@@ -181,6 +182,8 @@ def test_vision_service_and_pixels_path_give_the_same_poses(detector: str) -> No
         service._process_frame(image, t, k, False)
     assert service.frames == 12 and service.corrupt == 0
     assert service.pose_pub[1].got == from_runner
+    assert [p for b in service.batch_pub.got for p in b.poses] == from_runner  # one per frame
+    assert [b.seq for b in service.batch_pub.got] == list(range(12))
     assert marker_style(detector) == world.renderer.style.style
     service._process_frame(image[:10], 1.0, 99, False)  # the service's own size check
     assert service.corrupt == 1 and len(service.pose_pub[1].got) == 12
