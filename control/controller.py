@@ -146,11 +146,13 @@ class FleetController:
         # Where the barrier would hold a robot back along the way it wants to go, it takes
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
+        go = usable & ref.active
+        speed, probes = self._detour_probes(v_cr)
         self.safety.bounds(
-            meas.pos, heading, meas.size, meas.vel, usable, usable & ref.active,
-            others or Bodies.none(), obstacles, meas.shape,
+            meas.pos, heading, meas.size, meas.vel, usable, go,
+            others or Bodies.none(), obstacles, meas.shape, probes,
         )  # fmt: skip
-        self.detour = self._detour(v_cr, usable & ref.active, dt)
+        self.detour = self._detour(speed, self.safety.probed, go, dt)
         v_cr = rotate_image(v_cr, -self.detour)
         a_cr = rotate_image(a_cr, -self.detour)
         v_r = np.hypot(v_cr[:, 0], v_cr[:, 1])
@@ -178,7 +180,6 @@ class FleetController:
         v_err = v_r - v_meas
         u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / self.jv
 
-        go = usable & ref.active
         # The safety layer bounds the speed along the heading; turning stays free.
         u_plus = np.where(go, self.safety.apply(u_plus * self.jv) / self.jv, 0.0)
         u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), m.u_max)
@@ -192,30 +193,45 @@ class FleetController:
         return Command(u_left, u_right, err, avoiding & go)
 
 
-    def _detour(self, v_cr: np.ndarray, go: np.ndarray, dt: float) -> np.ndarray:
+    def _detour_probes(self, v_cr: np.ndarray):
+        """``(speed, probes)`` of the desired velocities: the directions the detour
+        asks the barrier about (K + 2, N, 2): straight on, each right turn of ``_turns``,
+        and the turn now taken; judged in the safety layer's own pass over its pairs."""
+        speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
+        unit = v_cr / np.maximum(speed, 1e-9)[:, None]
+        k = len(self._turns)
+        probes = np.empty((k + 2, len(v_cr), 2))
+        probes[0] = unit
+        psi = np.empty((k + 1, len(v_cr)))
+        psi[:k] = -self._turns[:, None]
+        psi[k] = -self.detour
+        c, s = np.cos(psi), np.sin(psi)  # rotate_image's rotation, into the buffer
+        x, y = unit[:, 0], unit[:, 1]
+        probes[1:, :, 0] = c * x + s * y
+        probes[1:, :, 1] = -s * x + c * y
+        return speed, probes
+
+    def _detour(self, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
         """Right turn (rad) of each robot's desired velocity: the smallest of 0, 30°, 60°, …
         ``detour_max`` along which the barrier allows a useful speed (the widest when none
         does). A turn that still works is kept, relaxing towards the first open one at
-        ``detour_decay``, so the choice does not chatter from frame to frame."""
+        ``detour_decay``, so the choice does not chatter from frame to frame. ``allowed``
+        (K + 2, N): the barrier's highest speeds along the probes of ``_detour_probes``."""
         sp = self.params.safety
-        speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
         want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
-        unit = v_cr / np.maximum(speed, 1e-9)[:, None]
         cur = self.detour
-        first = np.zeros(len(v_cr))
-        open_ahead = self.safety.limit_along(unit) >= want
         steps = self._turns
-        if not open_ahead.all() and len(steps):  # only a crowd pays for the search
-            # every candidate turn at once: (K, N) speeds allowed along each
-            turned = rotate_image(unit[None, :, :], -steps[:, None])
-            ok = self.safety.limit_along(turned) >= want
-            ok[:, open_ahead] = False
-            any_ok = ok.any(axis=0)
-            first = np.where(open_ahead, 0.0, np.where(any_ok, steps[ok.argmax(axis=0)], steps[-1]))
+        ok = allowed >= want
+        open_ahead = ok[0]
+        first = np.zeros(len(speed))
+        if len(steps):  # the first open turn, for the robots held back straight on
+            turn_ok = ok[1:-1]
+            turn_ok[:, open_ahead] = False
+            any_ok = turn_ok.any(axis=0)
+            first = np.where(open_ahead, 0.0,
+                             np.where(any_ok, steps[turn_ok.argmax(axis=0)], steps[-1]))  # fmt: skip
         turning = cur > 0.0
-        cur_ok = np.ones(len(v_cr), bool)
-        if turning.any():
-            cur_ok = self.safety.limit_along(rotate_image(unit, -cur)) >= want
+        cur_ok = ok[-1]
         target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
         return np.where(go & (speed > 1e-6), target, 0.0)
 

@@ -30,6 +30,16 @@ import numpy as np
 
 from control.params import Safety
 
+# Columns of the body table ``SafetyLayer.bounds`` works on: one row per body (the fleet's
+# robots, other controllers' robots, static obstacles), so that one gather per side of the
+# candidate pairs gives every property at once.
+_X, _Y, _VX, _VY, _S0, _S1, _S2, _WIDE, _RANK, _YIELDS, _GROUP = range(11)
+_STALE, _RADIUS, _ROBOT, _VALID, _GAP = range(11, 16)
+_COLS = 16
+# an obstacle's row from _VX up to _RADIUS: standing, unit shape, no width, the lowest
+# rank, does not yield, no group, not stale
+_OBSTACLE_ROW = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, -np.inf, 0.0, -1.0, 0.0])
+
 
 @dataclass(slots=True)
 class Bodies:
@@ -85,6 +95,7 @@ class SafetyLayer:
         self.hi = np.full(n, np.inf)
         self.binding = np.zeros(n, bool)
         self.min_gap = np.full(n, np.inf)  # px, smallest h of each robot this step
+        self.probed: np.ndarray | None = None  # (K, N) highest speeds along the last probes
 
     def bounds(
         self,
@@ -97,6 +108,7 @@ class SafetyLayer:
         others: Bodies,
         obstacles: np.ndarray,
         shape: np.ndarray | None = None,
+        probes: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)`` speed bounds (px/s along the heading) for every robot.
 
@@ -106,6 +118,10 @@ class SafetyLayer:
         ``present``: the robot's pose is usable (it is an obstacle to the others);
         ``moving``: it has a reference and is driven (it takes its share). A robot that is
         present but not moving does not yield: the moving ones take all of it.
+
+        ``probes`` (K, N, 2): other unit directions to judge in the same pass; the highest
+        speed each allows is left in ``probed`` (K, N), what :meth:`limit_along` would give
+        for them (the controller's detour search asks for several at every step).
         """
         p = self.p
         n = len(pos)
@@ -115,63 +131,89 @@ class SafetyLayer:
         if not p.enabled or n == 0:
             self.lo, self.hi = lo, hi
             self.binding = np.zeros(n, bool)
+            self.probed = None if probes is None else np.full(probes.shape[:-1], np.inf)
             return lo, hi
         own_shape = isotropic(size) if shape is None else shape
-        o_shape = isotropic(others.size) if others.shape is None else others.shape
         sz = widest(own_shape)  # the widest way: what pairs may be near enough to matter
-        # -- every other body as rows: the fleet itself, other robots, static obstacles --
-        b_pos = np.concatenate([pos, others.pos, obstacles[:, :2]])
-        b_vel = np.concatenate([vel, others.vel, np.zeros((len(obstacles), 2))])
-        k_own, k_oth, k_obs = n, len(others.pos), len(obstacles)
-        b_shape = np.concatenate([own_shape, o_shape, np.ones((k_obs, 3))])
-        b_wide = np.concatenate([sz, widest(o_shape), np.zeros(k_obs)])
-        stale = np.concatenate([np.zeros(k_own, bool), ~others.yields, np.zeros(k_obs, bool)])
-        radius = np.concatenate([np.zeros(k_own + k_oth), obstacles[:, 2] + p.obstacle_margin_px])
+        # -- every body as one row of a table: the fleet itself, other robots, static
+        # obstacles; one gather per pair side then gives every column at once --
+        k_oth, k_obs = len(others.pos), len(obstacles)
+        b = np.empty((n + k_oth + k_obs, _COLS))
+        b[:n, _X:_Y + 1] = pos
+        b[:n, _VX:_VY + 1] = vel
+        b[:n, _S0:_S2 + 1] = own_shape
+        b[:n, _WIDE] = sz
+        b[:n, _RANK] = self.rank
         # The share of a closing gap robot i takes against body j: all of it when j does
         # not yield (parked, stale, an obstacle); against another moving robot it is split
         # by priority, so the lower-ranked robot yields more and symmetry cannot stall both.
-        b_rank = np.concatenate([self.rank, others.rank, np.full(k_obs, -np.inf)])
-        b_yields = np.concatenate([moving, others.yields, np.zeros(k_obs, bool)])
-        valid_j = np.concatenate([present, np.ones(k_oth, bool), np.ones(k_obs, bool)])
-        robot_body = np.concatenate([np.ones(k_own + k_oth, bool), np.zeros(k_obs, bool)])
+        b[:n, _YIELDS] = moving
+        b[:n, _GROUP] = self.group
+        b[:n, _STALE:_ROBOT + 1] = (0.0, 0.0, 1.0)  # not stale, no radius, a robot
+        b[:n, _VALID] = present
+        if k_oth:
+            o_shape = isotropic(others.size) if others.shape is None else others.shape
+            o = b[n:n + k_oth]
+            o[:, _X:_Y + 1] = others.pos
+            o[:, _VX:_VY + 1] = others.vel
+            o[:, _S0:_S2 + 1] = o_shape
+            o[:, _WIDE] = widest(o_shape)
+            o[:, _RANK] = others.rank
+            o[:, _YIELDS] = others.yields
+            o[:, _GROUP] = -1.0
+            o[:, _STALE] = ~others.yields
+            o[:, _RADIUS:_VALID + 1] = (0.0, 1.0, 1.0)
+        if k_obs:
+            o = b[n + k_oth:]
+            o[:, _X:_Y + 1] = obstacles[:, :2]
+            o[:, _VX:_RADIUS] = _OBSTACLE_ROW
+            o[:, _RADIUS] = obstacles[:, 2] + p.obstacle_margin_px
+            o[:, _ROBOT:_VALID + 1] = (0.0, 1.0)
+        b[:, _GAP] = 0.5 * p.robot_gap + b[:, _STALE] * p.stale_margin
+        robot_body = b[:, _ROBOT] > 0.5
         # Candidate pairs: centre distance within the horizon, judged by the widest sizes
         # (cheap, all pairs), then the rest of the work on those pairs only, so the cost
         # follows the crowding, not N*K.
-        dx = pos[:, None, 0] - b_pos[None, :, 0]
-        dy = pos[:, None, 1] - b_pos[None, :, 1]
+        dx = pos[:, None, 0] - b[None, :, _X]
+        dy = pos[:, None, 1] - b[None, :, _Y]
         d2 = dx * dx + dy * dy
-        wide_j = np.where(robot_body, (0.5 * p.robot_gap + stale * p.stale_margin) * b_wide, radius)
+        wide_j = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
         own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
         far = wide_j[None, :] + own_reach * sz[:, None] + p.lead_s * 200.0
-        cand = valid_j[None, :] & present[:, None] & (d2 < far * far)
-        cand[np.arange(n), np.arange(n)] = False  # not oneself
+        cand = (b[:, _VALID] > 0.5)[None, :] & present[:, None] & (d2 < far * far)
+        cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
         ii, jj = np.nonzero(cand)
-        dist = np.sqrt(d2[ii, jj])
-        nrm = np.stack([dx[ii, jj], dy[ii, jj]], axis=1) / np.maximum(dist, 1e-9)[:, None]
+        a, bj = b[ii], b[jj]
+        dx = a[:, _X] - bj[:, _X]
+        dy = a[:, _Y] - bj[:, _Y]
+        dist = np.sqrt(dx * dx + dy * dy)
+        nrm = np.empty((len(ii), 2))
+        far = np.maximum(dist, 1e-9)
+        np.divide(dx, far, out=nrm[:, 0])
+        np.divide(dy, far, out=nrm[:, 1])
         # Where the bodies would touch, plus the margin, along the line between them: each
         # robot's apparent size that way (foreshortening differs by direction).
-        ext_i = extent(own_shape[ii], nrm)
-        ext_j = extent(b_shape[jj], nrm)
+        ext_i = extent(a[:, _S0:_S2 + 1], nrm)
+        ext_j = extent(bj[:, _S0:_S2 + 1], nrm)
         # An obstacle stands on the floor, while a marker is seen above it: across a tilt
         # the marker is shifted off its footprint along the foreshortened way, so against
         # obstacles the robot's widest size counts (two markers shift alike: not between
         # robots).
-        reach_i = np.where(robot_body[jj], 0.5 * p.robot_gap * ext_i, p.obstacle_sizes * sz[ii])
-        reach_j = np.where(robot_body[jj],
-                           (0.5 * p.robot_gap + stale[jj] * p.stale_margin) * ext_j, radius[jj])  # fmt: skip
+        robot_j = bj[:, _ROBOT] > 0.5
+        reach_i = np.where(robot_j, 0.5 * p.robot_gap * ext_i, p.obstacle_sizes * a[:, _WIDE])
+        reach_j = np.where(robot_j, bj[:, _GAP] * ext_j, bj[:, _RADIUS])
         h = dist - reach_i - reach_j
         # The robots answer a command with a lag: judge the gap where the present closing
         # rate takes it within ``lead_s``, so braking starts early enough.
-        dv = vel[ii] - b_vel[jj]
+        dv = a[:, _VX:_VY + 1] - bj[:, _VX:_VY + 1]
         closing = nrm[:, 0] * dv[:, 0] + nrm[:, 1] * dv[:, 1]
         h = h + p.lead_s * np.minimum(closing, 0.0)
-        keep = h < p.horizon * sz[ii]
-        ii, jj, nrm, h = ii[keep], jj[keep], nrm[keep], h[keep]
+        keep = h < p.horizon * a[:, _WIDE]
         lead = p.priority_split
-        mine = np.where(self.rank[ii] < b_rank[jj], 0.5 - lead, 0.5 + lead)
-        share_p = np.where(b_yields[jj], mine, 1.0)
+        mine = np.where(a[:, _RANK] < bj[:, _RANK], 0.5 - lead, 0.5 + lead)
+        share_p = np.where(bj[:, _YIELDS] > 0.5, mine, 1.0)
         # what body j's own motion does to the gap, when j does not take a share itself
-        j_towards = nrm[:, 0] * b_vel[jj, 0] + nrm[:, 1] * b_vel[jj, 1]
+        j_towards = nrm[:, 0] * bj[:, _VX] + nrm[:, 1] * bj[:, _VY]
         # Inside the margin (h < 0, e.g. robots that start close) the gap must not close any
         # further, rather than open at once: parting is not always possible, holding is.
         # Against a body that does not yield, robot i answers for j's motion too; against a
@@ -179,11 +221,12 @@ class SafetyLayer:
         # that speed: j's own constraint never slows its leaving, so the gap still holds.
         # Only within a mission whose robots share one progress (a convoy, a formation, a
         # swap): their references move together, so the one ahead does not stop unannounced.
-        b_group = np.concatenate([self.group, np.full(k_oth + len(obstacles), -1)])
-        mates = (self.group[ii] >= 0) & (self.group[ii] == b_group[jj])
+        mates = (a[:, _GROUP] >= 0.0) & (a[:, _GROUP] == bj[:, _GROUP])
         follow = np.where(mates, p.follow_credit * np.minimum(j_towards, 0.0), 0.0)
         credit = np.where(share_p >= 1.0, j_towards, follow)
         rhs = -share_p * p.gamma * np.maximum(h, 0.0) + credit
+        # every pair was worked on (fewer, larger calls); those beyond the horizon drop now
+        ii, nrm, h, rhs = ii[keep], nrm[keep], h[keep], rhs[keep]
         if self.image is not None:  # the picture's four edges, as walls nobody yields
             ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
@@ -192,7 +235,11 @@ class SafetyLayer:
         np.not_equal(ii[1:], ii[:-1], out=first[1:])
         self._starts = np.flatnonzero(first)
         self._rows = ii[self._starts]
-        hi, lo, side_on = self._bounds_along(heading)
+        # the heading and every probe direction in one pass over the pairs
+        dirs = heading if probes is None else np.concatenate([heading[None], probes])
+        hi, lo, side_on = self._bounds_along(dirs)
+        if probes is not None:
+            hi, self.probed = hi[0], hi[1:]
         stuck = side_on | (lo > hi)
         lo = np.where(stuck, 0.0, lo)
         hi = np.where(stuck, 0.0, hi)
@@ -225,29 +272,32 @@ class SafetyLayer:
         rhs = np.concatenate([rhs, -p.gamma * np.maximum(he, 0.0)])[order]
         return ii[order], nrm, h, rhs
 
-    def _bounds_along(self, direction: np.ndarray):
+    def _bounds_along(self, direction: np.ndarray, lower: bool = True):
         """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for
-        K candidate directions at once (K, N, 2) giving (K, N) each: ``c s >= rhs`` gives
+        K candidate directions at once (K, N, 2) giving hi (K, N): ``c s >= rhs`` gives
         ``s <= rhs / c`` for ``c < 0`` and ``s >= rhs / c`` for ``c > 0``; a closing gap met
-        side-on (``c ~ 0``) cannot be helped by the speed at all. The pairs are sorted by
-        robot, so each robot's bound is one segment reduction."""
+        side-on (``c ~ 0``) cannot be helped by the speed at all. ``lo`` and ``side_on`` (N,)
+        are of the first direction only, and only with ``lower`` (else None): the heading's,
+        the one the speed is clipped along. The pairs are sorted by robot, so each robot's
+        bound is one segment reduction."""
         ii, nrm, rhs, n = self._ii, self._nrm, self._rhs, self._n
         rows, starts = self._rows, self._starts
         d = direction[..., ii, :]
         c = nrm[:, 0] * d[..., 0] + nrm[:, 1] * d[..., 1]
         eps = 1e-3
         bound = rhs / np.where(np.abs(c) > eps, c, 1.0)  # used only where |c| > eps
-        lead = direction.shape[:-2]
-        hi = np.full((*lead, n), np.inf)
-        lo = np.full((*lead, n), -np.inf)
-        side_on = np.zeros((*lead, n), bool)
+        hi = np.full(direction.shape[:-1], np.inf)
         if len(ii):
-            up = np.where(c < -eps, bound, np.inf)
-            down = np.where(c > eps, bound, -np.inf)
-            blocked = (np.abs(c) <= eps) & (rhs > 0.0)
-            hi[..., rows] = np.minimum.reduceat(up, starts, axis=-1)
-            lo[..., rows] = np.maximum.reduceat(down, starts, axis=-1)
-            side_on[..., rows] = np.logical_or.reduceat(blocked, starts, axis=-1)
+            hi[..., rows] = np.minimum.reduceat(np.where(c < -eps, bound, np.inf), starts, axis=-1)
+        if not lower:
+            return hi, None, None
+        c0, bound0 = (c, bound) if c.ndim == 1 else (c[0], bound[0])
+        lo = np.full(n, -np.inf)
+        side_on = np.zeros(n, bool)
+        if len(ii):
+            lo[rows] = np.maximum.reduceat(np.where(c0 > eps, bound0, -np.inf), starts)
+            blocked = (np.abs(c0) <= eps) & (rhs > 0.0)
+            side_on[rows] = np.logical_or.reduceat(blocked, starts)
         return hi, lo, side_on
 
     def limit_along(self, direction: np.ndarray) -> np.ndarray:
@@ -256,7 +306,7 @@ class SafetyLayer:
         allow, before turning to it)."""
         if not self.p.enabled or not hasattr(self, "_ii"):
             return np.full(direction.shape[:-1], np.inf)
-        return self._bounds_along(direction)[0]
+        return self._bounds_along(direction, lower=False)[0]
 
     def apply(self, speed: np.ndarray) -> np.ndarray:
         """The commanded speeds clipped into the last bounds (``binding`` where changed)."""
