@@ -25,9 +25,9 @@ from control.params import Avoidance
 def force_law(d: np.ndarray, d_min: np.ndarray, d_max: np.ndarray, a: float, n: float):
     """(3.35) with (3.36): ``a`` at ``d_min`` and closer, 0 from ``d_max`` on."""
     b = a / np.power(d_max - d_min, n)
-    inside = np.clip(d - d_min, 0.0, None)
+    inside = np.maximum(d - d_min, 0.0)  # np.clip's bounds, without its per-call overhead
     f = a - b * np.power(inside, n)
-    return np.where(d < d_max, np.clip(f, 0.0, a), 0.0)
+    return np.where(d < d_max, np.minimum(np.maximum(f, 0.0), a), 0.0)
 
 
 class ImpedanceAvoidance:
@@ -53,6 +53,7 @@ class ImpedanceAvoidance:
         dt: float,
         vel: np.ndarray | None = None,
         ignore: np.ndarray | None = None,
+        heading: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Returns the reference offset (N, 2) and its rate (N, 2) for this step.
 
@@ -62,28 +63,33 @@ class ImpedanceAvoidance:
         measured velocities (the others' motion: without it they count as standing);
         ``ignore`` (N, N + M): pairs left out of the impedance, the other robots' columns
         first, then the obstacles' (at a narrow gate, control.passage); the safety layer
-        still keeps them apart.
+        still keeps them apart. ``heading``: ``heading_vector(phi)`` where the caller has it.
         """
         p = self.p
         n = len(pos)
-        speed = np.linalg.norm(v_d, axis=1)
+        vx, vy = v_d[:, 0], v_d[:, 1]
+        speed = np.sqrt(vx * vx + vy * vy)  # |v_d| (np.linalg.norm's sum, without its overhead)
         travel = np.where(
-            (speed > 1e-6)[:, None], v_d / np.maximum(speed, 1e-9)[:, None], heading_vector(phi)
-        )
+            (speed > 1e-6)[:, None], v_d / np.maximum(speed, 1e-9)[:, None],
+            heading_vector(phi) if heading is None else heading,
+        )  # fmt: skip
         total_t = np.zeros(n)
         total_r = np.zeros(n)
         self.clearance = np.full(n, np.inf)
         if p.enabled and len(obstacles):
-            rel = obstacles[None, :, :2] - pos[:, None, :]  # (N, M, 2)
-            dist = np.linalg.norm(rel, axis=2) - obstacles[None, :, 2]
+            rx = obstacles[None, :, 0] - pos[:, None, 0]  # (N, M) from robot to obstacle
+            ry = obstacles[None, :, 1] - pos[:, None, 1]
+            centre = np.sqrt(rx * rx + ry * ry)
+            dist = centre - obstacles[None, :, 2]
             self.clearance = dist.min(axis=1)
-            f = force_law(dist, np.float64(p.d_min), np.float64(p.d_max), p.force_a, p.n)
-            if ignore is not None:
-                f = np.where(ignore[:, n:], 0.0, f)
-            ft, fr = self._components(f, rel, travel)
-            total_t += ft
-            total_r += fr
-        static_t = total_t.copy()
+            if (dist < p.d_max).any():  # beyond d_max every force is 0: nothing to add
+                f = force_law(dist, np.float64(p.d_min), np.float64(p.d_max), p.force_a, p.n)
+                if ignore is not None:
+                    f = np.where(ignore[:, n:], 0.0, f)
+                ft, fr = self._components(f, rx, ry, centre, travel)
+                total_t += ft
+                total_r += fr
+        static_t = total_t
         if p.enabled and n > 1:
             # pairs within the repulsive zone only: the cost follows the crowding
             dx = pos[None, :, 0] - pos[:, None, 0]  # from robot i to robot j
@@ -108,17 +114,17 @@ class ImpedanceAvoidance:
                 closing = (rel_x * ux + rel_y * uy) / dist
                 weight = np.clip(closing / np.maximum(speed[ii], 1e-6), 0.0, 1.0)
                 # other robots are always passed on the right: no lateral side to pick
-                total_t += np.bincount(ii, f * weight, minlength=n)
+                total_t = total_t + np.bincount(ii, f * weight, minlength=n)
         total_t = np.where(active, total_t, 0.0)
         # Impedance (3.34) driven by the approaching component, semi-implicit Euler.
         acc = (total_t - p.damping * self.x_a_dot - p.stiffness * self.x_a) / p.inertia
         self.x_a_dot += acc * dt
         self.x_a += self.x_a_dot * dt
-        self.x_a = np.clip(self.x_a, 0.0, p.psi_max)
+        self.x_a = np.minimum(np.maximum(self.x_a, 0.0), p.psi_max)
         self.x_a_dot = np.where(self.x_a <= 0.0, np.maximum(self.x_a_dot, 0.0), self.x_a_dot)
         side = np.where(total_r < 0.0, -1.0, 1.0)  # sign(f_r) with sign(0) = +1
         # Hold the side while the rotation lasts, so noise cannot flip it mid-manoeuvre.
-        keep = (self.x_a > 1e-3) & (np.sign(self.psi) != 0)
+        keep = (self.x_a > 1e-3) & (self.psi != 0.0)  # sign(psi) != 0
         side = np.where(keep & (total_r == 0.0), -np.sign(self.psi), side)
         self.psi = -self.x_a * side
         self.force = total_t
@@ -128,7 +134,8 @@ class ImpedanceAvoidance:
         # it passed. Other robots move on and the safety layer keeps the gaps, so an offset
         # they caused never holds a robot away from its path for good.
         clear = static_t <= 0.0
-        mag = np.linalg.norm(self.offset, axis=1)
+        ox, oy = self.offset[:, 0], self.offset[:, 1]
+        mag = np.sqrt(ox * ox + oy * oy)
         cap = p.return_speed_ratio * speed + 2.0
         # Out of every static obstacle's repulsive zone there is nothing to cut back into:
         # the offset may go at ``return_speed_clear`` however slowly the reference moves.
@@ -141,16 +148,18 @@ class ImpedanceAvoidance:
         return self.offset, rate
 
     @staticmethod
-    def _components(f: np.ndarray, rel: np.ndarray, travel: np.ndarray):
+    def _components(f: np.ndarray, rx: np.ndarray, ry: np.ndarray, centre: np.ndarray,
+                    travel: np.ndarray):  # fmt: skip
         """Tangential (approaching) and lateral parts of forces (N, M) on each robot. The
         lateral part, which picks the side, counts the obstacles ahead only, the ones that
         drive the turn: one being passed must not send the robot round the next one on its
-        own side (in a field that leads into the pocket between two obstacles)."""
-        norm = np.maximum(np.linalg.norm(rel, axis=2), 1e-9)
-        ux, uy = rel[..., 0] / norm, rel[..., 1] / norm
+        own side (in a field that leads into the pocket between two obstacles). ``rx, ry``
+        (N, M): robot to obstacle centre, ``centre`` its length."""
+        norm = np.maximum(centre, 1e-9)
+        ux, uy = rx / norm, ry / norm
         hx, hy = travel[:, None, 0], travel[:, None, 1]
         cos_b = hx * ux + hy * uy
         sin_b = hy * ux - hx * uy  # counter-clockwise as seen (image y is down)
-        ft = (f * np.clip(cos_b, 0.0, None)).sum(axis=1)
+        ft = (f * np.maximum(cos_b, 0.0)).sum(axis=1)
         fr = (f * sin_b * (cos_b > 0.0)).sum(axis=1)
         return ft, fr

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.angles import heading_vector, rotate_image, wrap
+from control.angles import heading_vector, wrap
 from control.avoidance import ImpedanceAvoidance
 from control.jacobian import update_jacobian
 from control.mixing import saturate, to_wheels
@@ -71,6 +71,7 @@ class FleetController:
         self.jw = np.full(n, p.model.jw0)
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
         self.safety = SafetyLayer(n, p.safety)
+        self._no_bodies = Bodies.none()  # others, when there are none (not rebuilt per step)
         self.detour = np.zeros(n)  # rad, right turn added while the barrier holds a robot
         sp = self.params.safety  # the right turns tried, 30° apart up to detour_max
         self._turns = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
@@ -111,6 +112,7 @@ class FleetController:
         est = p.estimator
         k1, k2, k3, k, a = self.gains.T
         usable = ~meas.lost
+        go = usable & ref.active
         heading = heading_vector(meas.phi)
         v_meas = np.einsum("ij,ij->i", meas.vel, heading)  # signed along the heading
 
@@ -131,9 +133,9 @@ class FleetController:
 
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
-            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt, meas.vel,
-            avoid_ignore,
-        )
+            meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
+            heading,
+        )  # fmt: skip
         p_ref = ref.p + offset
         v_ref = ref.v + offset_rate
 
@@ -146,24 +148,26 @@ class FleetController:
         # Where the barrier would hold a robot back along the way it wants to go, it takes
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
-        go = usable & ref.active
         speed, probes = self._detour_probes(v_cr)
         self.safety.bounds(
             meas.pos, heading, meas.size, meas.vel, usable, go,
-            others or Bodies.none(), obstacles, meas.shape, probes,
+            others or self._no_bodies, obstacles, meas.shape, probes,
         )  # fmt: skip
         self.detour = self._detour(speed, self.safety.probed, go, dt)
-        v_cr = rotate_image(v_cr, -self.detour)
-        a_cr = rotate_image(a_cr, -self.detour)
-        v_r = np.hypot(v_cr[:, 0], v_cr[:, 1])
+        # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
+        c, s = np.cos(-self.detour), np.sin(-self.detour)
+        vx, vy, ax, ay = v_cr[:, 0], v_cr[:, 1], a_cr[:, 0], a_cr[:, 1]
+        vx, vy = c * vx + s * vy, -s * vx + c * vy
+        ax, ay = c * ax + s * ay, -s * ax + c * ay
+        v_r = np.hypot(vx, vy)
         moving = v_r > p.v_r_min
-        phi_new = np.arctan2(-v_cr[:, 1], v_cr[:, 0])
+        phi_new = np.arctan2(-vy, vx)
         phi_r = np.where(moving | np.isnan(self.phi_r), phi_new, self.phi_r)
         phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
         v2 = np.maximum(v_r * v_r, 1e-9)
-        phi_r_rate = np.where(moving, (v_cr[:, 1] * a_cr[:, 0] - v_cr[:, 0] * a_cr[:, 1]) / v2, 0.0)
-        phi_r_rate = np.clip(phi_r_rate, -p.phi_r_rate_max, p.phi_r_rate_max)
-        v_r_rate = np.where(moving, np.einsum("ij,ij->i", v_cr, a_cr) / np.maximum(v_r, 1e-9), 0.0)
+        phi_r_rate = np.where(moving, (vy * ax - vx * ay) / v2, 0.0)
+        phi_r_rate = np.minimum(np.maximum(phi_r_rate, -p.phi_r_rate_max), p.phi_r_rate_max)
+        v_r_rate = np.where(moving, (vx * ax + vy * ay) / np.maximum(v_r, 1e-9), 0.0)
         # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
         fresh_start = ~self._primed
         self.phi_r_rate_lp = np.where(fresh_start, phi_r_rate, self.phi_r_rate_lp)
@@ -189,7 +193,8 @@ class FleetController:
         self._primed = go.copy()  # a robot that stops restarts its filtered derivative
         u_left, u_right = to_wheels(u_plus, u_minus)
         err = np.hypot(*(ref.p - meas.pos).T)
-        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (np.linalg.norm(offset, axis=1) > 1.0)
+        off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
+        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
         return Command(u_left, u_right, err, avoiding & go)
 
 

@@ -29,4 +29,4 @@ def update_jacobian(
     gate = mask & (np.abs(model) > excite) & np.isfinite(measured)
     step = alpha * model * (measured - model * j) / (eps + model * model)
     out = np.where(gate, j + step, j)
-    return np.clip(out, bounds[0], bounds[1])
+    return np.minimum(np.maximum(out, bounds[0]), bounds[1])  # np.clip, without its overhead

@@ -17,9 +17,9 @@ def saturate(
     u_plus = np.where(np.isfinite(u_plus), u_plus, 0.0)
     u_minus = np.where(np.isfinite(u_minus), u_minus, 0.0)
     lim = 2.0 * u_max
-    u_minus = np.clip(u_minus, -lim, lim)
+    u_minus = np.minimum(np.maximum(u_minus, -lim), lim)  # np.clip, without its overhead
     room = lim - np.abs(u_minus)
-    return np.clip(u_plus, -room, room), u_minus
+    return np.minimum(np.maximum(u_plus, -room), room), u_minus
 
 
 def to_wheels(u_plus: np.ndarray, u_minus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

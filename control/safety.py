@@ -310,6 +310,6 @@ class SafetyLayer:
 
     def apply(self, speed: np.ndarray) -> np.ndarray:
         """The commanded speeds clipped into the last bounds (``binding`` where changed)."""
-        safe = np.clip(speed, self.lo, self.hi)
+        safe = np.minimum(np.maximum(speed, self.lo), self.hi)  # np.clip, without its overhead
         self.binding = np.abs(safe - speed) > 1e-6
         return safe
