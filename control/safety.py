@@ -34,8 +34,8 @@ from control.params import Safety
 # robots, other controllers' robots, static obstacles), so that one gather per side of the
 # candidate pairs gives every property at once.
 _X, _Y, _VX, _VY, _S0, _S1, _S2, _WIDE, _RANK, _YIELDS, _GROUP = range(11)
-_STALE, _RADIUS, _ROBOT, _VALID, _GAP = range(11, 16)
-_COLS = 16
+_STALE, _RADIUS, _ROBOT, _VALID, _GAP, _SPEED = range(11, 17)
+_COLS = 17
 # an obstacle's row from _VX up to _RADIUS: standing, unit shape, no width, the lowest
 # rank, does not yield, no group, not stale
 _OBSTACLE_ROW = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, -np.inf, 0.0, -1.0, 0.0])
@@ -170,6 +170,8 @@ class SafetyLayer:
             o[:, _RADIUS] = obstacles[:, 2] + p.obstacle_margin_px
             o[:, _ROBOT:_VALID + 1] = (0.0, 1.0)
         b[:, _GAP] = 0.5 * p.robot_gap + b[:, _STALE] * p.stale_margin
+        bvx, bvy = b[:, _VX], b[:, _VY]
+        b[:, _SPEED] = np.sqrt(bvx * bvx + bvy * bvy)
         robot_body = b[:, _ROBOT] > 0.5
         # Candidate pairs: centre distance within the horizon, judged by the widest sizes
         # (cheap, all pairs), then the rest of the work on those pairs only, so the cost
@@ -179,7 +181,13 @@ class SafetyLayer:
         d2 = dx * dx + dy * dy
         wide_j = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
         own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
-        far = wide_j[None, :] + own_reach * sz[:, None] + p.lead_s * 200.0
+        # The gap is judged ``lead_s`` ahead at the closing rate, which is at most the two
+        # speeds together: a pair further apart than that can never pass the horizon test
+        # below (1 px spare for rounding), so it is not worked on. Never beyond a closing
+        # rate of 200 px/s, as ever.
+        ahead = np.minimum(p.lead_s * 200.0,
+                           p.lead_s * (b[None, :n, _SPEED].T + b[None, :, _SPEED]) + 1.0)  # fmt: skip
+        far = wide_j[None, :] + own_reach * sz[:, None] + ahead
         cand = (b[:, _VALID] > 0.5)[None, :] & present[:, None] & (d2 < far * far)
         cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
         ii, jj = np.nonzero(cand)
@@ -187,10 +195,11 @@ class SafetyLayer:
         dx = a[:, _X] - bj[:, _X]
         dy = a[:, _Y] - bj[:, _Y]
         dist = np.sqrt(dx * dx + dy * dy)
-        nrm = np.empty((len(ii), 2))
+        pair = np.empty((len(ii), 4))  # nrm (2), h, rhs: one boolean index keeps them all
+        nrm = pair[:, 0:2]
         far = np.maximum(dist, 1e-9)
-        np.divide(dx, far, out=nrm[:, 0])
-        np.divide(dy, far, out=nrm[:, 1])
+        np.divide(dx, far, out=pair[:, 0])
+        np.divide(dy, far, out=pair[:, 1])
         # Where the bodies would touch, plus the margin, along the line between them: each
         # robot's apparent size that way (foreshortening differs by direction).
         ext_i = extent(a[:, _S0:_S2 + 1], nrm)
@@ -224,9 +233,11 @@ class SafetyLayer:
         mates = (a[:, _GROUP] >= 0.0) & (a[:, _GROUP] == bj[:, _GROUP])
         follow = np.where(mates, p.follow_credit * np.minimum(j_towards, 0.0), 0.0)
         credit = np.where(share_p >= 1.0, j_towards, follow)
-        rhs = -share_p * p.gamma * np.maximum(h, 0.0) + credit
+        pair[:, 2] = h
+        pair[:, 3] = -share_p * p.gamma * np.maximum(h, 0.0) + credit
         # every pair was worked on (fewer, larger calls); those beyond the horizon drop now
-        ii, nrm, h, rhs = ii[keep], nrm[keep], h[keep], rhs[keep]
+        ii, pair = ii[keep], pair[keep]
+        nrm, h, rhs = pair[:, 0:2], pair[:, 2], pair[:, 3]
         if self.image is not None:  # the picture's four edges, as walls nobody yields
             ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
