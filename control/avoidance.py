@@ -96,8 +96,10 @@ class ImpedanceAvoidance:
             dy = pos[None, :, 1] - pos[:, None, 1]
             scale = np.maximum(size, 1.0)
             reach = p.robot_d_max * scale[:, None]
-            cand = (dx * dx + dy * dy < reach * reach) & active[:, None] & active[None, :]
-            np.fill_diagonal(cand, False)
+            cand = dx * dx + dy * dy < reach * reach
+            if not active.all():  # (all present is the common case: two passes saved)
+                cand &= active[:, None] & active[None, :]
+            cand.reshape(-1)[:: n + 1] = False  # not oneself
             if ignore is not None:
                 cand &= ~ignore[:, :n]
             ii, jj = np.nonzero(cand)
@@ -112,7 +114,7 @@ class ImpedanceAvoidance:
                 rel_x = v_d[ii, 0] - (0.0 if vel is None else vel[jj, 0])
                 rel_y = v_d[ii, 1] - (0.0 if vel is None else vel[jj, 1])
                 closing = (rel_x * ux + rel_y * uy) / dist
-                weight = np.clip(closing / np.maximum(speed[ii], 1e-6), 0.0, 1.0)
+                weight = np.minimum(np.maximum(closing / np.maximum(speed[ii], 1e-6), 0.0), 1.0)
                 # other robots are always passed on the right: no lateral side to pick
                 total_t = total_t + np.bincount(ii, f * weight, minlength=n)
         total_t = np.where(active, total_t, 0.0)

@@ -200,20 +200,20 @@ class FleetController:
 
     def _detour_probes(self, v_cr: np.ndarray):
         """``(speed, probes)`` of the desired velocities: the directions the detour
-        asks the barrier about (K + 2, N, 2): straight on, each right turn of ``_turns``,
+        asks the barrier about (N, K + 2, 2): straight on, each right turn of ``_turns``,
         and the turn now taken; judged in the safety layer's own pass over its pairs."""
         speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
         unit = v_cr / np.maximum(speed, 1e-9)[:, None]
         k = len(self._turns)
-        probes = np.empty((k + 2, len(v_cr), 2))
-        probes[0] = unit
-        psi = np.empty((k + 1, len(v_cr)))
-        psi[:k] = -self._turns[:, None]
-        psi[k] = -self.detour
+        probes = np.empty((len(v_cr), k + 2, 2))
+        probes[:, 0] = unit
+        psi = np.empty((len(v_cr), k + 1))
+        psi[:, :k] = -self._turns
+        psi[:, k] = -self.detour
         c, s = np.cos(psi), np.sin(psi)  # rotate_image's rotation, into the buffer
-        x, y = unit[:, 0], unit[:, 1]
-        probes[1:, :, 0] = c * x + s * y
-        probes[1:, :, 1] = -s * x + c * y
+        x, y = unit[:, 0, None], unit[:, 1, None]
+        probes[:, 1:, 0] = c * x + s * y
+        probes[:, 1:, 1] = -s * x + c * y
         return speed, probes
 
     def _detour(self, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
@@ -221,22 +221,22 @@ class FleetController:
         ``detour_max`` along which the barrier allows a useful speed (the widest when none
         does). A turn that still works is kept, relaxing towards the first open one at
         ``detour_decay``, so the choice does not chatter from frame to frame. ``allowed``
-        (K + 2, N): the barrier's highest speeds along the probes of ``_detour_probes``."""
+        (N, K + 2): the barrier's highest speeds along the probes of ``_detour_probes``."""
         sp = self.params.safety
         want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
         cur = self.detour
         steps = self._turns
-        ok = allowed >= want
-        open_ahead = ok[0]
+        ok = allowed >= want[:, None]
+        open_ahead = ok[:, 0]
         first = np.zeros(len(speed))
         if len(steps):  # the first open turn, for the robots held back straight on
-            turn_ok = ok[1:-1]
-            turn_ok[:, open_ahead] = False
-            any_ok = turn_ok.any(axis=0)
+            turn_ok = ok[:, 1:-1]
+            turn_ok[open_ahead] = False
+            any_ok = turn_ok.any(axis=1)
             first = np.where(open_ahead, 0.0,
-                             np.where(any_ok, steps[turn_ok.argmax(axis=0)], steps[-1]))  # fmt: skip
+                             np.where(any_ok, steps[turn_ok.argmax(axis=1)], steps[-1]))  # fmt: skip
         turning = cur > 0.0
-        cur_ok = ok[-1]
+        cur_ok = ok[:, -1]
         target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
         return np.where(go & (speed > 1e-6), target, 0.0)
 

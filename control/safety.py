@@ -95,7 +95,7 @@ class SafetyLayer:
         self.hi = np.full(n, np.inf)
         self.binding = np.zeros(n, bool)
         self.min_gap = np.full(n, np.inf)  # px, smallest h of each robot this step
-        self.probed: np.ndarray | None = None  # (K, N) highest speeds along the last probes
+        self.probed: np.ndarray | None = None  # (N, K) highest speeds along the last probes
 
     def bounds(
         self,
@@ -119,9 +119,10 @@ class SafetyLayer:
         ``moving``: it has a reference and is driven (it takes its share). A robot that is
         present but not moving does not yield: the moving ones take all of it.
 
-        ``probes`` (K, N, 2): other unit directions to judge in the same pass; the highest
-        speed each allows is left in ``probed`` (K, N), what :meth:`limit_along` would give
-        for them (the controller's detour search asks for several at every step).
+        ``probes`` (N, K, 2): K other unit directions of each robot to judge in the same
+        pass; the highest speed each allows is left in ``probed`` (N, K), what
+        :meth:`limit_along` would give for them (the controller's detour search asks for
+        several at every step).
         """
         p = self.p
         n = len(pos)
@@ -188,7 +189,9 @@ class SafetyLayer:
         ahead = np.minimum(p.lead_s * 200.0,
                            p.lead_s * (b[None, :n, _SPEED].T + b[None, :, _SPEED]) + 1.0)  # fmt: skip
         far = wide_j[None, :] + own_reach * sz[:, None] + ahead
-        cand = (b[:, _VALID] > 0.5)[None, :] & present[:, None] & (d2 < far * far)
+        cand = d2 < far * far
+        if not present.all():  # a robot without a pose is neither judged nor in the way
+            cand &= (b[:, _VALID] > 0.5)[None, :] & present[:, None]
         cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
         ii, jj = np.nonzero(cand)
         a, bj = b[ii], b[jj]
@@ -247,10 +250,10 @@ class SafetyLayer:
         self._starts = np.flatnonzero(first)
         self._rows = ii[self._starts]
         # the heading and every probe direction in one pass over the pairs
-        dirs = heading if probes is None else np.concatenate([heading[None], probes])
+        dirs = heading if probes is None else np.concatenate([heading[:, None], probes], axis=1)
         hi, lo, side_on = self._bounds_along(dirs)
         if probes is not None:
-            hi, self.probed = hi[0], hi[1:]
+            hi, self.probed = hi[:, 0], hi[:, 1:]
         stuck = side_on | (lo > hi)
         lo = np.where(stuck, 0.0, lo)
         hi = np.where(stuck, 0.0, hi)
@@ -285,24 +288,28 @@ class SafetyLayer:
 
     def _bounds_along(self, direction: np.ndarray, lower: bool = True):
         """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for
-        K candidate directions at once (K, N, 2) giving hi (K, N): ``c s >= rhs`` gives
-        ``s <= rhs / c`` for ``c < 0`` and ``s >= rhs / c`` for ``c > 0``; a closing gap met
-        side-on (``c ~ 0``) cannot be helped by the speed at all. ``lo`` and ``side_on`` (N,)
-        are of the first direction only, and only with ``lower`` (else None): the heading's,
-        the one the speed is clipped along. The pairs are sorted by robot, so each robot's
-        bound is one segment reduction."""
+        R directions of each robot at once (N, R, 2, robot first: one row gather per pair)
+        giving hi (N, R): ``c s >= rhs`` gives ``s <= rhs / c`` for ``c < 0`` and
+        ``s >= rhs / c`` for ``c > 0``; a closing gap met side-on (``c ~ 0``) cannot be
+        helped by the speed at all. ``lo`` and ``side_on`` (N,) are of the first direction
+        only, and only with ``lower`` (else None): the heading's, the one the speed is
+        clipped along. The pairs are sorted by robot, so each robot's bound is one segment
+        reduction."""
         ii, nrm, rhs, n = self._ii, self._nrm, self._rhs, self._n
         rows, starts = self._rows, self._starts
-        d = direction[..., ii, :]
-        c = nrm[:, 0] * d[..., 0] + nrm[:, 1] * d[..., 1]
+        d = direction[ii]
+        many = d.ndim == 3
+        nx, ny, r = (nrm[:, 0, None], nrm[:, 1, None], rhs[:, None]) if many else (
+            nrm[:, 0], nrm[:, 1], rhs)  # fmt: skip
+        c = nx * d[..., 0] + ny * d[..., 1]
         eps = 1e-3
-        bound = rhs / np.where(np.abs(c) > eps, c, 1.0)  # used only where |c| > eps
+        bound = r / np.where(np.abs(c) > eps, c, 1.0)  # used only where |c| > eps
         hi = np.full(direction.shape[:-1], np.inf)
         if len(ii):
-            hi[..., rows] = np.minimum.reduceat(np.where(c < -eps, bound, np.inf), starts, axis=-1)
+            hi[rows] = np.minimum.reduceat(np.where(c < -eps, bound, np.inf), starts, axis=0)
         if not lower:
             return hi, None, None
-        c0, bound0 = (c, bound) if c.ndim == 1 else (c[0], bound[0])
+        c0, bound0 = (c[:, 0], bound[:, 0]) if many else (c, bound)
         lo = np.full(n, -np.inf)
         side_on = np.zeros(n, bool)
         if len(ii):
@@ -317,6 +324,8 @@ class SafetyLayer:
         allow, before turning to it)."""
         if not self.p.enabled or not hasattr(self, "_ii"):
             return np.full(direction.shape[:-1], np.inf)
+        if direction.ndim == 3:
+            return self._bounds_along(direction.transpose(1, 0, 2), lower=False)[0].T
         return self._bounds_along(direction, lower=False)[0]
 
     def apply(self, speed: np.ndarray) -> np.ndarray:
