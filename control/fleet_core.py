@@ -604,6 +604,6 @@ def _finite(x, lo: float | None = None) -> float | None:
     if x is None:
         return None
     x = float(x)
-    if not np.isfinite(x):
+    if not math.isfinite(x):  # (np.isfinite on one float costs ~1 us, for every field)
         return None
     return max(x, lo) if lo is not None else x
