@@ -69,6 +69,12 @@ class FleetController:
         self.matched: tuple[MatchedRate, MatchedRate] | None = None
         self.jv = np.full(n, p.model.jv0)
         self.jw = np.full(n, p.model.jw0)
+        est = p.estimator  # update_jacobian's constants as (2, 1) columns: rows v, omega
+        self._estimator_rows = (
+            _column(est.alpha_v, est.alpha_w), _column(est.eps_v, est.eps_w),
+            _column(est.excite_v, est.excite_w),
+            (_column(est.jv_min, est.jw_min), _column(est.jv_max, est.jw_max)),
+        )  # fmt: skip
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
         self.safety = SafetyLayer(n, p.safety)
         self._no_bodies = Bodies.none()  # others, when there are none (not rebuilt per step)
@@ -109,7 +115,6 @@ class FleetController:
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
         out (never the safety layer)."""
         p = self.params
-        est = p.estimator
         k1, k2, k3, k, a = self.gains.T
         usable = ~meas.lost
         go = usable & ref.active
@@ -122,14 +127,15 @@ class FleetController:
         if self.matched is not None:
             model_v = self.matched[0].update(model_v, dt)
             model_w = self.matched[1].update(model_w, dt)
-        self.jv = update_jacobian(
-            self.jv, v_meas, model_v, est.alpha_v, est.eps_v, est.excite_v,
-            (est.jv_min, est.jv_max), learn,
+        # both estimates in one update: rows (v, omega), each with its own constants
+        n = self.n
+        j = update_jacobian(
+            np.concatenate((self.jv, self.jw)).reshape(2, n),
+            np.concatenate((v_meas, meas.omega)).reshape(2, n),
+            np.concatenate((model_v, model_w)).reshape(2, n),
+            *self._estimator_rows, learn,
         )  # fmt: skip
-        self.jw = update_jacobian(
-            self.jw, meas.omega, model_w, est.alpha_w, est.eps_w, est.excite_w,
-            (est.jw_min, est.jw_max), learn,
-        )  # fmt: skip
+        self.jv, self.jw = j[0], j[1]
 
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
@@ -239,6 +245,11 @@ class FleetController:
         cur_ok = ok[:, -1]
         target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
         return np.where(go & (speed > 1e-6), target, 0.0)
+
+
+def _column(v: float, w: float) -> np.ndarray:
+    """A (2, 1) column of a linear and an angular constant (broadcasts over rows v, omega)."""
+    return np.array([[v], [w]], float)
 
 
 def _gain_row(g: Gains) -> np.ndarray:

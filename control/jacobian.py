@@ -15,16 +15,18 @@ def update_jacobian(
     j: np.ndarray,
     measured: np.ndarray,
     model: np.ndarray,
-    alpha: float,
-    eps: float,
-    excite: float,
-    bounds: tuple[float, float],
+    alpha: float | np.ndarray,
+    eps: float | np.ndarray,
+    excite: float | np.ndarray,
+    bounds: tuple[float | np.ndarray, float | np.ndarray],
     mask: np.ndarray,
 ) -> np.ndarray:
     """One filter step for every robot; returns the new estimates (``j`` is not modified).
 
     ``measured``: image velocity (px/s or rad/s); ``model``: the observer's workplane
-    velocity in command units; ``mask``: robots whose measurement may be used.
+    velocity in command units; ``mask``: robots whose measurement may be used. The
+    constants may be columns that broadcast over rows of ``j`` (several estimates in one
+    call: the controller updates Ĵ_v and Ĵ_omega as the two rows of one array).
     """
     gate = mask & (np.abs(model) > excite) & np.isfinite(measured)
     step = alpha * model * (measured - model * j) / (eps + model * model)
