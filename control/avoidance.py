@@ -102,9 +102,10 @@ class ImpedanceAvoidance:
             cand.reshape(-1)[:: n + 1] = False  # not oneself
             if ignore is not None:
                 cand &= ~ignore[:, :n]
-            ii, jj = np.nonzero(cand)
+            flat = np.flatnonzero(cand)  # np.nonzero, faster: pairs in row order
+            ii, jj = np.divmod(flat, n)
             if len(ii):
-                ux, uy = dx[ii, jj], dy[ii, jj]
+                ux, uy = dx.take(flat), dy.take(flat)
                 dist = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-9)
                 f = force_law(dist, p.robot_d_min * scale[ii], p.robot_d_max * scale[ii],
                               p.force_a, p.n)  # fmt: skip

@@ -193,8 +193,8 @@ class SafetyLayer:
         if not present.all():  # a robot without a pose is neither judged nor in the way
             cand &= (b[:, _VALID] > 0.5)[None, :] & present[:, None]
         cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
-        ii, jj = np.nonzero(cand)
-        a, bj = b[ii], b[jj]
+        ii, jj = np.divmod(np.flatnonzero(cand), len(b))  # np.nonzero, faster: rows in order
+        a, bj = b.take(ii, axis=0), b.take(jj, axis=0)
         dx = a[:, _X] - bj[:, _X]
         dy = a[:, _Y] - bj[:, _Y]
         dist = np.sqrt(dx * dx + dy * dy)
@@ -244,7 +244,7 @@ class SafetyLayer:
         if self.image is not None:  # the picture's four edges, as walls nobody yields
             ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
         self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
-        # ii is sorted (nonzero walks rows in order): each robot's pairs are one segment
+        # ii is sorted (flatnonzero walks rows in order): each robot's pairs are one segment
         first = np.ones(len(ii), bool)
         np.not_equal(ii[1:], ii[:-1], out=first[1:])
         self._starts = np.flatnonzero(first)
@@ -273,7 +273,7 @@ class SafetyLayer:
         gaps = np.column_stack([pos[:, 0], w - pos[:, 0], pos[:, 1], hgt - pos[:, 1]]) - keep[:, None]
         normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # into the picture
         near = present[:, None] & (gaps < p.horizon * sz[:, None])
-        ri, ei = np.nonzero(near)
+        ri, ei = np.divmod(np.flatnonzero(near), 4)
         if not len(ri):
             return ii, nrm, h, rhs
         ne = normals[ei]
@@ -297,7 +297,7 @@ class SafetyLayer:
         reduction."""
         ii, nrm, rhs, n = self._ii, self._nrm, self._rhs, self._n
         rows, starts = self._rows, self._starts
-        d = direction[ii]
+        d = direction.take(ii, axis=0)
         many = d.ndim == 3
         nx, ny, r = (nrm[:, 0, None], nrm[:, 1, None], rhs[:, None]) if many else (
             nrm[:, 0], nrm[:, 1], rhs)  # fmt: skip
