@@ -54,6 +54,7 @@ class ImpedanceAvoidance:
         vel: np.ndarray | None = None,
         ignore: np.ndarray | None = None,
         heading: np.ndarray | None = None,
+        near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Returns the reference offset (N, 2) and its rate (N, 2) for this step.
 
@@ -64,6 +65,8 @@ class ImpedanceAvoidance:
         ``ignore`` (N, N + M): pairs left out of the impedance, the other robots' columns
         first, then the obstacles' (at a narrow gate, control.passage); the safety layer
         still keeps them apart. ``heading``: ``heading_vector(phi)`` where the caller has it.
+        ``near``: ``(dx, dy, d2)`` (N, N + K + M), robot minus body, to the fleet's robots
+        first and to ``obstacles`` last (``SafetyLayer.prepare`` works them out anyway).
         """
         p = self.p
         n = len(pos)
@@ -77,9 +80,13 @@ class ImpedanceAvoidance:
         total_r = np.zeros(n)
         self.clearance = np.full(n, np.inf)
         if p.enabled and len(obstacles):
-            rx = obstacles[None, :, 0] - pos[:, None, 0]  # (N, M) from robot to obstacle
-            ry = obstacles[None, :, 1] - pos[:, None, 1]
-            centre = np.sqrt(rx * rx + ry * ry)
+            m = len(obstacles)
+            if near is None:
+                rx = obstacles[None, :, 0] - pos[:, None, 0]  # (N, M) from robot to obstacle
+                ry = obstacles[None, :, 1] - pos[:, None, 1]
+                centre = np.sqrt(rx * rx + ry * ry)
+            else:  # the same numbers: -(p - o) is o - p, and (p - o)² is (o - p)²
+                rx, ry, centre = -near[0][:, -m:], -near[1][:, -m:], np.sqrt(near[2][:, -m:])
             dist = centre - obstacles[None, :, 2]
             self.clearance = dist.min(axis=1)
             if (dist < p.d_max).any():  # beyond d_max every force is 0: nothing to add
@@ -92,20 +99,23 @@ class ImpedanceAvoidance:
         static_t = total_t
         if p.enabled and n > 1:
             # pairs within the repulsive zone only: the cost follows the crowding
-            dx = pos[None, :, 0] - pos[:, None, 0]  # from robot i to robot j
-            dy = pos[None, :, 1] - pos[:, None, 1]
             scale = np.maximum(size, 1.0)
             reach = p.robot_d_max * scale[:, None]
-            cand = dx * dx + dy * dy < reach * reach
+            if near is None:
+                dx = pos[None, :, 0] - pos[:, None, 0]  # from robot i to robot j
+                dy = pos[None, :, 1] - pos[:, None, 1]
+                cand = dx * dx + dy * dy < reach * reach
+            else:
+                cand = near[2][:, :n] < reach * reach
             if not active.all():  # (all present is the common case: two passes saved)
                 cand &= active[:, None] & active[None, :]
             cand.reshape(-1)[:: n + 1] = False  # not oneself
             if ignore is not None:
                 cand &= ~ignore[:, :n]
-            flat = np.flatnonzero(cand)  # np.nonzero, faster: pairs in row order
-            ii, jj = np.divmod(flat, n)
+            ii, jj = np.divmod(np.flatnonzero(cand), n)  # np.nonzero, faster: rows in order
             if len(ii):
-                ux, uy = dx.take(flat), dy.take(flat)
+                px, py = pos[:, 0], pos[:, 1]
+                ux, uy = px.take(jj) - px.take(ii), py.take(jj) - py.take(ii)  # i to j
                 dist = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-9)
                 f = force_law(dist, p.robot_d_min * scale[ii], p.robot_d_max * scale[ii],
                               p.force_a, p.n)  # fmt: skip

@@ -137,10 +137,13 @@ class FleetController:
         )  # fmt: skip
         self.jv, self.jw = j[0], j[1]
 
+        # The barrier's constraints first: its distances serve the impedance too.
+        self.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
+                            others or self._no_bodies, obstacles, meas.shape)  # fmt: skip
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
             meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
-            heading,
+            heading, self.safety.near,
         )  # fmt: skip
         p_ref = ref.p + offset
         v_ref = ref.v + offset_rate
@@ -155,10 +158,7 @@ class FleetController:
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
         speed, probes = self._detour_probes(v_cr)
-        self.safety.bounds(
-            meas.pos, heading, meas.size, meas.vel, usable, go,
-            others or self._no_bodies, obstacles, meas.shape, probes,
-        )  # fmt: skip
+        self.safety.judge(heading, probes)
         self.detour = self._detour(speed, self.safety.probed, go, dt)
         # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
         c, s = np.cos(-self.detour), np.sin(-self.detour)

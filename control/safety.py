@@ -96,6 +96,8 @@ class SafetyLayer:
         self.binding = np.zeros(n, bool)
         self.min_gap = np.full(n, np.inf)  # px, smallest h of each robot this step
         self.probed: np.ndarray | None = None  # (N, K) highest speeds along the last probes
+        self.near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see prepare
+        self._off = True
 
     def bounds(
         self,
@@ -124,16 +126,31 @@ class SafetyLayer:
         :meth:`limit_along` would give for them (the controller's detour search asks for
         several at every step).
         """
+        self.prepare(pos, size, vel, present, moving, others, obstacles, shape)
+        return self.judge(heading, probes)
+
+    def prepare(
+        self,
+        pos: np.ndarray,
+        size: np.ndarray,
+        vel: np.ndarray,
+        present: np.ndarray,
+        moving: np.ndarray,
+        others: Bodies,
+        obstacles: np.ndarray,
+        shape: np.ndarray | None = None,
+    ) -> None:
+        """The first half of :meth:`bounds`: every constraint, before any direction is
+        judged (:meth:`judge`). Leaves ``near``: ``(dx, dy, d2)`` (N, N + K + M) from each
+        robot to every body (the fleet, then ``others``, then ``obstacles``), or None, for
+        the impedance to reuse instead of working the same distances out again."""
         p = self.p
         n = len(pos)
-        lo = np.full(n, -np.inf)
-        hi = np.full(n, np.inf)
-        self.min_gap = np.full(n, np.inf)
-        if not p.enabled or n == 0:
-            self.lo, self.hi = lo, hi
-            self.binding = np.zeros(n, bool)
-            self.probed = None if probes is None else np.full(probes.shape[:-1], np.inf)
-            return lo, hi
+        self._n = n
+        self.near = None
+        self._off = not p.enabled or n == 0
+        if self._off:
+            return
         own_shape = isotropic(size) if shape is None else shape
         sz = widest(own_shape)  # the widest way: what pairs may be near enough to matter
         # -- every body as one row of a table: the fleet itself, other robots, static
@@ -180,6 +197,7 @@ class SafetyLayer:
         dx = pos[:, None, 0] - b[None, :, _X]
         dy = pos[:, None, 1] - b[None, :, _Y]
         d2 = dx * dx + dy * dy
+        self.near = (dx, dy, d2)
         wide_j = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
         own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
         # The gap is judged ``lead_s`` ahead at the closing rate, which is at most the two
@@ -243,12 +261,23 @@ class SafetyLayer:
         nrm, h, rhs = pair[:, 0:2], pair[:, 2], pair[:, 3]
         if self.image is not None:  # the picture's four edges, as walls nobody yields
             ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
-        self._ii, self._nrm, self._rhs, self._n = ii, nrm, rhs, n
+        self._ii, self._nrm, self._rhs, self._h = ii, nrm, rhs, h
         # ii is sorted (flatnonzero walks rows in order): each robot's pairs are one segment
         first = np.ones(len(ii), bool)
         np.not_equal(ii[1:], ii[:-1], out=first[1:])
         self._starts = np.flatnonzero(first)
         self._rows = ii[self._starts]
+
+    def judge(self, heading: np.ndarray, probes: np.ndarray | None = None):
+        """The second half of :meth:`bounds` (its ``heading`` and ``probes``): ``(lo, hi)``
+        under the constraints :meth:`prepare` found."""
+        n = self._n
+        if self._off:
+            lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+            self.lo, self.hi, self.min_gap = lo, hi, np.full(n, np.inf)
+            self.binding = np.zeros(n, bool)
+            self.probed = None if probes is None else np.full(probes.shape[:-1], np.inf)
+            return lo, hi
         # the heading and every probe direction in one pass over the pairs
         dirs = heading if probes is None else np.concatenate([heading[:, None], probes], axis=1)
         hi, lo, side_on = self._bounds_along(dirs)
@@ -258,7 +287,7 @@ class SafetyLayer:
         lo = np.where(stuck, 0.0, lo)
         hi = np.where(stuck, 0.0, hi)
         self.min_gap = np.full(n, np.inf)
-        np.minimum.at(self.min_gap, ii, h)
+        np.minimum.at(self.min_gap, self._ii, self._h)
         self.lo, self.hi = lo, hi
         return lo, hi
 
@@ -322,7 +351,7 @@ class SafetyLayer:
         """The highest speed each robot could take along ``direction`` ((N, 2), or (K, N, 2)
         for K candidates at once) under the last step's constraints (what a heading would
         allow, before turning to it)."""
-        if not self.p.enabled or not hasattr(self, "_ii"):
+        if self._off:  # disabled, or no step with robots yet
             return np.full(direction.shape[:-1], np.inf)
         if direction.ndim == 3:
             return self._bounds_along(direction.transpose(1, 0, 2), lower=False)[0].T
