@@ -34,8 +34,8 @@ from control.params import Safety
 # robots, other controllers' robots, static obstacles), so that one gather per side of the
 # candidate pairs gives every property at once.
 _X, _Y, _VX, _VY, _S0, _S1, _S2, _WIDE, _RANK, _YIELDS, _GROUP = range(11)
-_STALE, _RADIUS, _ROBOT, _VALID, _GAP, _SPEED = range(11, 17)
-_COLS = 17
+_STALE, _RADIUS, _ROBOT, _VALID, _GAP, _SPEED, _REACH = range(11, 18)
+_COLS = 18
 # an obstacle's row from _VX up to _RADIUS: standing, unit shape, no width, the lowest
 # rank, does not yield, no group, not stale
 _OBSTACLE_ROW = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, -np.inf, 0.0, -1.0, 0.0])
@@ -198,16 +198,16 @@ class SafetyLayer:
         dy = pos[:, None, 1] - b[None, :, _Y]
         d2 = dx * dx + dy * dy
         self.near = (dx, dy, d2)
-        wide_j = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
+        wide_j = b[:, _REACH] = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
         own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
         # The gap is judged ``lead_s`` ahead at the closing rate, which is at most the two
-        # speeds together: a pair further apart than that can never pass the horizon test
-        # below (1 px spare for rounding), so it is not worked on. Never beyond a closing
-        # rate of 200 px/s, as ever.
-        ahead = np.minimum(p.lead_s * 200.0,
-                           p.lead_s * (b[None, :n, _SPEED].T + b[None, :, _SPEED]) + 1.0)  # fmt: skip
-        far = wide_j[None, :] + own_reach * sz[:, None] + ahead
-        cand = d2 < far * far
+        # speeds together: a pair further apart than its two reaches plus that can never
+        # pass the horizon test below (1 px spare for rounding), so it is not worked on.
+        # (The horizon at a closing rate of 200 px/s stays the outer limit: tested on the
+        # pairs left, below.)
+        tight = (own_reach * sz + p.lead_s * b[:n, _SPEED] + 1.0)[:, None] + (
+            wide_j + p.lead_s * b[:, _SPEED])[None, :]  # fmt: skip
+        cand = d2 < tight * tight
         if not present.all():  # a robot without a pose is neither judged nor in the way
             cand &= (b[:, _VALID] > 0.5)[None, :] & present[:, None]
         cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
@@ -218,9 +218,9 @@ class SafetyLayer:
         dist = np.sqrt(dx * dx + dy * dy)
         pair = np.empty((len(ii), 4))  # nrm (2), h, rhs: one boolean index keeps them all
         nrm = pair[:, 0:2]
-        far = np.maximum(dist, 1e-9)
-        np.divide(dx, far, out=pair[:, 0])
-        np.divide(dy, far, out=pair[:, 1])
+        length = np.maximum(dist, 1e-9)
+        np.divide(dx, length, out=pair[:, 0])
+        np.divide(dy, length, out=pair[:, 1])
         # Where the bodies would touch, plus the margin, along the line between them: each
         # robot's apparent size that way (foreshortening differs by direction).
         ext_i = extent(a[:, _S0:_S2 + 1], nrm)
@@ -239,6 +239,8 @@ class SafetyLayer:
         closing = nrm[:, 0] * dv[:, 0] + nrm[:, 1] * dv[:, 1]
         h = h + p.lead_s * np.minimum(closing, 0.0)
         keep = h < p.horizon * a[:, _WIDE]
+        far = bj[:, _REACH] + own_reach * a[:, _WIDE] + p.lead_s * 200.0  # the outer limit
+        keep &= dx * dx + dy * dy < far * far
         lead = p.priority_split
         mine = np.where(a[:, _RANK] < bj[:, _RANK], 0.5 - lead, 0.5 + lead)
         share_p = np.where(bj[:, _YIELDS] > 0.5, mine, 1.0)
