@@ -39,6 +39,7 @@ _COLS = 18
 # an obstacle's row from _VX up to _RADIUS: standing, unit shape, no width, the lowest
 # rank, does not yield, no group, not stale
 _OBSTACLE_ROW = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, -np.inf, 0.0, -1.0, 0.0])
+_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # edges, inwards
 
 
 @dataclass(slots=True)
@@ -260,9 +261,9 @@ class SafetyLayer:
         pair[:, 3] = -share_p * p.gamma * np.maximum(h, 0.0) + credit
         # every pair was worked on (fewer, larger calls); those beyond the horizon drop now
         ii, pair = ii[keep], pair[keep]
-        nrm, h, rhs = pair[:, 0:2], pair[:, 2], pair[:, 3]
         if self.image is not None:  # the picture's four edges, as walls nobody yields
-            ii, nrm, h, rhs = self._with_edges(pos, vel, sz, present, ii, nrm, h, rhs)
+            ii, pair = self._with_edges(pos, vel, sz, present, ii, pair)
+        nrm, h, rhs = pair[:, 0:2], pair[:, 2], pair[:, 3]
         self._ii, self._nrm, self._rhs, self._h = ii, nrm, rhs, h
         # ii is sorted (flatnonzero walks rows in order): each robot's pairs are one segment
         first = np.ones(len(ii), bool)
@@ -293,29 +294,37 @@ class SafetyLayer:
         self.lo, self.hi = lo, hi
         return lo, hi
 
-    def _with_edges(self, pos, vel, sz, present, ii, nrm, h, rhs):
+    def _with_edges(self, pos, vel, sz, present, ii, pair):
         """Pairs plus one row per robot and edge of the picture near it: a robot that leaves
         the picture is lost to the camera, so the edges hold it like a wall: its centre at
         least ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px``
-        inside. Rows stay sorted by robot."""
+        inside. ``pair`` (P, 4): nrm, h, rhs of each row; rows stay sorted by robot."""
         p = self.p
         w, hgt = self.image
         keep = p.edge_sizes * sz + p.obstacle_margin_px
-        gaps = np.column_stack([pos[:, 0], w - pos[:, 0], pos[:, 1], hgt - pos[:, 1]]) - keep[:, None]
-        normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # into the picture
-        near = present[:, None] & (gaps < p.horizon * sz[:, None])
-        ri, ei = np.divmod(np.flatnonzero(near), 4)
-        if not len(ri):
-            return ii, nrm, h, rhs
-        ne = normals[ei]
+        gaps = np.empty((len(pos), 4))  # to the left, right, top and bottom edge
+        gaps[:, 0] = pos[:, 0]
+        gaps[:, 1] = w - pos[:, 0]
+        gaps[:, 2] = pos[:, 1]
+        gaps[:, 3] = hgt - pos[:, 1]
+        gaps -= keep[:, None]
+        near = gaps < p.horizon * sz[:, None]
+        if not present.all():
+            near &= present[:, None]
+        flat = np.flatnonzero(near)
+        if not len(flat):
+            return ii, pair
+        ri, ei = np.divmod(flat, 4)
+        edge = np.empty((len(flat), 4))
+        ne = edge[:, 0:2]
+        ne[:] = _NORMALS.take(ei, axis=0)
         # judged ahead at the present rate towards the edge, as the pairs are
-        he = gaps[ri, ei] + p.lead_s * np.minimum((ne * vel[ri]).sum(axis=1), 0.0)
+        he = gaps.take(flat) + p.lead_s * np.minimum((ne * vel.take(ri, axis=0)).sum(axis=1), 0.0)
+        edge[:, 2] = he
+        edge[:, 3] = -p.gamma * np.maximum(he, 0.0)
         ii = np.concatenate([ii, ri])
         order = np.argsort(ii, kind="stable")
-        nrm = np.concatenate([nrm, ne])[order]
-        h = np.concatenate([h, he])[order]
-        rhs = np.concatenate([rhs, -p.gamma * np.maximum(he, 0.0)])[order]
-        return ii[order], nrm, h, rhs
+        return ii.take(order), np.concatenate([pair, edge]).take(order, axis=0)
 
     def _bounds_along(self, direction: np.ndarray, lower: bool = True):
         """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for
