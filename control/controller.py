@@ -66,7 +66,7 @@ class FleetController:
         self.gains = np.tile(_gain_row(p.gains), (n, 1))  # k1 k2 k3 k a
         self.adapt = np.full(n, p.gains.adapt)
         self.observer = VelocityObserver(n, p.model.T_v, p.model.T_w)
-        self.matched: tuple[MatchedRate, MatchedRate] | None = None
+        self.matched: MatchedRate | None = None  # rows: linear, angular
         self.jv = np.full(n, p.model.jv0)
         self.jw = np.full(n, p.model.jw0)
         est = p.estimator  # update_jacobian's constants as (2, 1) columns: rows v, omega
@@ -100,7 +100,8 @@ class FleetController:
         self, pos_gains: tuple[float, float], heading_gains: tuple[float, float]
     ) -> None:
         """Tells the estimator which alpha-beta gains filtered the measured rates."""
-        self.matched = (MatchedRate(self.n, *pos_gains), MatchedRate(self.n, *heading_gains))
+        (a_v, b_v), (a_w, b_w) = pos_gains, heading_gains
+        self.matched = MatchedRate((2, self.n), _column(a_v, a_w), _column(b_v, b_w))
 
     def step(
         self,
@@ -123,17 +124,15 @@ class FleetController:
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh
-        model_v, model_w = self.observer.v_w, self.observer.w_w
-        if self.matched is not None:
-            model_v = self.matched[0].update(model_v, dt)
-            model_w = self.matched[1].update(model_w, dt)
         # both estimates in one update: rows (v, omega), each with its own constants
         n = self.n
+        model = np.concatenate((self.observer.v_w, self.observer.w_w)).reshape(2, n)
+        if self.matched is not None:
+            model = self.matched.update(model, dt)
         j = update_jacobian(
             np.concatenate((self.jv, self.jw)).reshape(2, n),
             np.concatenate((v_meas, meas.omega)).reshape(2, n),
-            np.concatenate((model_v, model_w)).reshape(2, n),
-            *self._estimator_rows, learn,
+            model, *self._estimator_rows, learn,
         )  # fmt: skip
         self.jv, self.jw = j[0], j[1]
 

@@ -36,14 +36,19 @@ class MatchedRate:
     Jacobian low; feeding the integral of the model velocity through an identical filter
     gives a regressor with the same response, since the Jacobian maps one linearly onto
     the other.
+
+    ``shape`` is N robots, or (R, N) for R rates at once, with ``alpha`` and ``beta`` then
+    (R, 1) columns (the controller filters its linear and angular rates as two rows).
     """
 
-    def __init__(self, n: int, alpha: float, beta: float) -> None:
+    def __init__(
+        self, shape: int | tuple[int, ...], alpha: float | np.ndarray, beta: float | np.ndarray
+    ) -> None:
         self.alpha, self.beta = alpha, beta
-        self.integral = np.zeros(n)
-        self.level = np.zeros(n)
-        self.rate = np.zeros(n)
-        self._last = np.zeros(n)
+        self.integral = np.zeros(shape)
+        self.level = np.zeros(shape)
+        self.rate = np.zeros(shape)
+        self._last = np.zeros(shape)
 
     def update(self, model_velocity: np.ndarray, dt: float) -> np.ndarray:
         """Integrates the model velocity over ``dt`` (trapezoid) and filters it."""
@@ -57,4 +62,4 @@ class MatchedRate:
 
     def reset(self, mask: np.ndarray) -> None:
         for arr in (self.integral, self.level, self.rate, self._last):
-            arr[mask] = 0.0
+            arr[..., mask] = 0.0
