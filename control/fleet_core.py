@@ -237,22 +237,25 @@ class FleetCore:
         fresh = np.zeros(n, bool)
         lost = np.ones(n, bool)
         t_frame = np.full(n, np.nan)
+        seen, rows = [], []  # one row per usable pose, into the arrays at once
         for i, rid in enumerate(self.robots):
             rp = poses.get(rid)
             if not self._usable(rid, rp, now):
                 continue
             p = rp.pose
-            pos[i] = (p.x, p.y)
-            phi[i], omega[i] = p.phi, p.omega
             if p.vx is not None and p.vy is not None:
-                vel[i] = (p.vx, p.vy)
+                vx, vy = p.vx, p.vy
             else:  # a unicycle moves along its image heading
-                vel[i] = p.v * heading_vector(np.array([p.phi]))[0]
-            size[i] = max(p.size, 1.0)
-            shape[i] = _shape_of(p)
-            fresh[i] = p.seq == seq and p.quality >= FRESH_QUALITY
-            lost[i] = False
-            t_frame[i] = p.t
+                vx, vy = p.v * heading_vector(np.array([p.phi]))[0]
+            fresh_i = p.seq == seq and p.quality >= FRESH_QUALITY
+            seen.append(i)
+            rows.append((p.x, p.y, vx, vy, p.phi, p.omega, max(p.size, 1.0), *_shape_of(p),
+                         p.t, fresh_i))  # fmt: skip
+        if seen:
+            a = np.array(rows, float)
+            pos[seen], vel[seen], phi[seen], omega[seen] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
+            size[seen], shape[seen], t_frame[seen] = a[:, 6], a[:, 7:10], a[:, 10]
+            fresh[seen], lost[seen] = a[:, 11] > 0.5, False
         self._seen_pos[~lost], self._seen_shape[~lost], self._seen_t[~lost] = (
             pos[~lost],
             shape[~lost],
@@ -285,34 +288,38 @@ class FleetCore:
                 u,
             )
         )
-        for i in np.flatnonzero(~lost):
+        # per robot below: Python floats taken from the arrays once, not element by element
+        errs = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1]).tolist()
+        u_l, t_l, ref_l, pos_l = u.tolist(), t_frame.tolist(), ref_p.tolist(), pos.tolist()
+        act_l, fin_l, avo_l = active.tolist(), finished.tolist(), cmd.avoiding.tolist()
+        self._stopped[~lost] = False
+        for i in seen:
             rid = self.robots[i]
-            self._stopped[i] = False
             self._seq += 1
             out.commands.append(
                 WheelCommand(
                     rid=rid,
                     seq=self._seq,
                     t=now,
-                    t_frame=float(t_frame[i]),
-                    u_left=float(u[i, 0]),
-                    u_right=float(u[i, 1]),
+                    t_frame=t_l[i],
+                    u_left=u_l[i][0],
+                    u_right=u_l[i][1],
                     ttl_ms=s.ttl_ms,
                 )
             )
-            err = float(np.hypot(*(ref_p[i] - pos[i]))) if active[i] else None
-            done = bool(finished[i] and err is not None and err <= s.arrive_tol_px)
+            err = errs[i] if act_l[i] else None
+            done = bool(fin_l[i] and err is not None and err <= s.arrive_tol_px)
             out.states.append(
                 self._state(
                     i,
                     now,
-                    self._mode(i, active[i], finished[i], cmd.avoiding[i]),
+                    self._mode(i, act_l[i], fin_l[i], avo_l[i]),
                     err=err,
-                    ref=ref_p[i] if active[i] else None,
-                    pos=pos[i],
-                    u=u[i],
-                    pose_age_ms=(now - t_frame[i]) * 1e3,
-                    latency_ms=(now - t_frame[i]) * 1e3,
+                    ref=ref_l[i] if act_l[i] else None,
+                    pos=pos_l[i],
+                    u=u_l[i],
+                    pose_age_ms=(now - t_l[i]) * 1e3,
+                    latency_ms=(now - t_l[i]) * 1e3,
                     done=done,
                 )
             )
