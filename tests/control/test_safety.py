@@ -4,7 +4,8 @@ split, and the follow credit among robots that move together."""
 import numpy as np
 import pytest
 
-from control.params import Safety
+from control.avoidance import ImpedanceAvoidance
+from control.params import Avoidance, Safety
 from control.safety import Bodies, SafetyLayer, extent, isotropic, widest
 
 EAST, WEST = np.array([1.0, 0.0]), np.array([-1.0, 0.0])
@@ -145,3 +146,55 @@ def test_the_picture_edges_hold_a_robot_inside():
     layer.image = (1280.0, 720.0)
     _, hi = layer.bounds(np.array([[640.0, 360.0]]), EAST[None], *args)
     assert hi[0] == np.inf
+
+
+def crowd(n: int = 24, seed: int = 3):
+    """A crowded field: ``n`` robots moving every way, two other controllers' robots (one
+    stale), two obstacles, the picture's edges; robot 0 without a pose."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform([0.0, 0.0], [400.0, 300.0], (n, 2))
+    vel = rng.normal(0.0, 20.0, (n, 2))
+    present = np.ones(n, bool)
+    present[0] = False
+    others = Bodies(rng.uniform([0.0, 0.0], [400.0, 300.0], (2, 2)), rng.normal(0.0, 10.0, (2, 2)),
+                    np.full(2, 14.0), np.array([True, False]), np.array([100.0, 101.0]))  # fmt: skip
+    obstacles = np.array([[200.0, 150.0, 25.0], [90.0, 220.0, 20.0]])
+    return pos, vel, present, others, obstacles, rng
+
+
+def test_probed_directions_are_what_limit_along_gives_for_them():
+    """The detour's probes judged in the same pass as the heading (``probed``) are the
+    speeds limit_along allows along them afterwards, and the heading's bounds do not
+    depend on whether probes came along."""
+    pos, vel, present, others, obstacles, rng = crowd()
+    n = len(pos)
+    a = rng.uniform(-np.pi, np.pi, (n, 5))
+    probes = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (N, K, 2)
+    heading = probes[:, 0]
+    layer = SafetyLayer(n, Safety())
+    layer.image = (400.0, 300.0)
+    args = (pos, heading, np.full(n, 14.0), vel, present, present, others, obstacles)
+    lo, hi = layer.bounds(*args)
+    lo_p, hi_p = layer.bounds(*args, probes=probes)
+    assert np.array_equal(lo, lo_p) and np.array_equal(hi, hi_p)
+    assert layer.probed.shape == (n, 5)
+    assert np.array_equal(layer.probed, layer.limit_along(probes.transpose(1, 0, 2)).T)
+    assert np.array_equal(layer.probed[:, 0], layer.limit_along(heading))
+    assert np.isfinite(layer.probed).any() and np.isinf(layer.probed[0]).all()  # 0 has no pose
+
+
+def test_the_impedance_reuses_the_safety_layers_distances_to_the_same_result():
+    pos, vel, present, others, obstacles, rng = crowd()
+    n = len(pos)
+    layer = SafetyLayer(n, Safety())
+    layer.prepare(pos, np.full(n, 14.0), vel, present, present, others, obstacles)
+    v_d = rng.normal(0.0, 15.0, (n, 2))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    own, shared = ImpedanceAvoidance(n, Avoidance()), ImpedanceAvoidance(n, Avoidance())
+    for _ in range(5):
+        a = own.step(pos, phi, np.full(n, 14.0), v_d, present, obstacles, 0.05, vel)
+        b = shared.step(pos, phi, np.full(n, 14.0), v_d, present, obstacles, 0.05, vel,
+                        near=layer.near)  # fmt: skip
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert np.array_equal(own.force, shared.force) and np.array_equal(own.psi, shared.psi)
+    assert (own.force > 0).any()  # the crowd pushes: the comparison is not of zeros
