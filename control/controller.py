@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.angles import heading_vector, rotate_image, wrap
+from control.angles import heading_vector, wrap
 from control.avoidance import ImpedanceAvoidance
 from control.jacobian import update_jacobian
 from control.mixing import saturate, to_wheels
@@ -66,11 +66,18 @@ class FleetController:
         self.gains = np.tile(_gain_row(p.gains), (n, 1))  # k1 k2 k3 k a
         self.adapt = np.full(n, p.gains.adapt)
         self.observer = VelocityObserver(n, p.model.T_v, p.model.T_w)
-        self.matched: tuple[MatchedRate, MatchedRate] | None = None
+        self.matched: MatchedRate | None = None  # rows: linear, angular
         self.jv = np.full(n, p.model.jv0)
         self.jw = np.full(n, p.model.jw0)
+        est = p.estimator  # update_jacobian's constants as (2, 1) columns: rows v, omega
+        self._estimator_rows = (
+            _column(est.alpha_v, est.alpha_w), _column(est.eps_v, est.eps_w),
+            _column(est.excite_v, est.excite_w),
+            (_column(est.jv_min, est.jw_min), _column(est.jv_max, est.jw_max)),
+        )  # fmt: skip
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
         self.safety = SafetyLayer(n, p.safety)
+        self._no_bodies = Bodies.none()  # others, when there are none (not rebuilt per step)
         self.detour = np.zeros(n)  # rad, right turn added while the barrier holds a robot
         sp = self.params.safety  # the right turns tried, 30° apart up to detour_max
         self._turns = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
@@ -93,7 +100,8 @@ class FleetController:
         self, pos_gains: tuple[float, float], heading_gains: tuple[float, float]
     ) -> None:
         """Tells the estimator which alpha-beta gains filtered the measured rates."""
-        self.matched = (MatchedRate(self.n, *pos_gains), MatchedRate(self.n, *heading_gains))
+        (a_v, b_v), (a_w, b_w) = pos_gains, heading_gains
+        self.matched = MatchedRate((2, self.n), _column(a_v, a_w), _column(b_v, b_w))
 
     def step(
         self,
@@ -108,32 +116,34 @@ class FleetController:
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
         out (never the safety layer)."""
         p = self.params
-        est = p.estimator
         k1, k2, k3, k, a = self.gains.T
         usable = ~meas.lost
+        go = usable & ref.active
         heading = heading_vector(meas.phi)
         v_meas = np.einsum("ij,ij->i", meas.vel, heading)  # signed along the heading
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh
-        model_v, model_w = self.observer.v_w, self.observer.w_w
+        # both estimates in one update: rows (v, omega), each with its own constants
+        n = self.n
+        model = np.concatenate((self.observer.v_w, self.observer.w_w)).reshape(2, n)
         if self.matched is not None:
-            model_v = self.matched[0].update(model_v, dt)
-            model_w = self.matched[1].update(model_w, dt)
-        self.jv = update_jacobian(
-            self.jv, v_meas, model_v, est.alpha_v, est.eps_v, est.excite_v,
-            (est.jv_min, est.jv_max), learn,
+            model = self.matched.update(model, dt)
+        j = update_jacobian(
+            np.concatenate((self.jv, self.jw)).reshape(2, n),
+            np.concatenate((v_meas, meas.omega)).reshape(2, n),
+            model, *self._estimator_rows, learn,
         )  # fmt: skip
-        self.jw = update_jacobian(
-            self.jw, meas.omega, model_w, est.alpha_w, est.eps_w, est.excite_w,
-            (est.jw_min, est.jw_max), learn,
-        )  # fmt: skip
+        self.jv, self.jw = j[0], j[1]
 
+        # The barrier's constraints first: its distances serve the impedance too.
+        self.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
+                            others or self._no_bodies, obstacles, meas.shape)  # fmt: skip
         # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
         offset, offset_rate = self.avoid.step(
-            meas.pos, meas.phi, meas.size, ref.v, usable & ref.active, obstacles, dt, meas.vel,
-            avoid_ignore,
-        )
+            meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
+            heading, self.safety.near,
+        )  # fmt: skip
         p_ref = ref.p + offset
         v_ref = ref.v + offset_rate
 
@@ -146,22 +156,23 @@ class FleetController:
         # Where the barrier would hold a robot back along the way it wants to go, it takes
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
-        self.safety.bounds(
-            meas.pos, heading, meas.size, meas.vel, usable, usable & ref.active,
-            others or Bodies.none(), obstacles, meas.shape,
-        )  # fmt: skip
-        self.detour = self._detour(v_cr, usable & ref.active, dt)
-        v_cr = rotate_image(v_cr, -self.detour)
-        a_cr = rotate_image(a_cr, -self.detour)
-        v_r = np.hypot(v_cr[:, 0], v_cr[:, 1])
+        speed, probes = self._detour_probes(v_cr)
+        self.safety.judge(heading, probes)
+        self.detour = self._detour(speed, self.safety.probed, go, dt)
+        # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
+        c, s = np.cos(-self.detour), np.sin(-self.detour)
+        vx, vy, ax, ay = v_cr[:, 0], v_cr[:, 1], a_cr[:, 0], a_cr[:, 1]
+        vx, vy = c * vx + s * vy, -s * vx + c * vy
+        ax, ay = c * ax + s * ay, -s * ax + c * ay
+        v_r = np.hypot(vx, vy)
         moving = v_r > p.v_r_min
-        phi_new = np.arctan2(-v_cr[:, 1], v_cr[:, 0])
+        phi_new = np.arctan2(-vy, vx)
         phi_r = np.where(moving | np.isnan(self.phi_r), phi_new, self.phi_r)
         phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
         v2 = np.maximum(v_r * v_r, 1e-9)
-        phi_r_rate = np.where(moving, (v_cr[:, 1] * a_cr[:, 0] - v_cr[:, 0] * a_cr[:, 1]) / v2, 0.0)
-        phi_r_rate = np.clip(phi_r_rate, -p.phi_r_rate_max, p.phi_r_rate_max)
-        v_r_rate = np.where(moving, np.einsum("ij,ij->i", v_cr, a_cr) / np.maximum(v_r, 1e-9), 0.0)
+        phi_r_rate = np.where(moving, (vy * ax - vx * ay) / v2, 0.0)
+        phi_r_rate = np.minimum(np.maximum(phi_r_rate, -p.phi_r_rate_max), p.phi_r_rate_max)
+        v_r_rate = np.where(moving, (vx * ax + vy * ay) / np.maximum(v_r, 1e-9), 0.0)
         # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
         fresh_start = ~self._primed
         self.phi_r_rate_lp = np.where(fresh_start, phi_r_rate, self.phi_r_rate_lp)
@@ -178,7 +189,6 @@ class FleetController:
         v_err = v_r - v_meas
         u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / self.jv
 
-        go = usable & ref.active
         # The safety layer bounds the speed along the heading; turning stays free.
         u_plus = np.where(go, self.safety.apply(u_plus * self.jv) / self.jv, 0.0)
         u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), m.u_max)
@@ -188,36 +198,57 @@ class FleetController:
         self._primed = go.copy()  # a robot that stops restarts its filtered derivative
         u_left, u_right = to_wheels(u_plus, u_minus)
         err = np.hypot(*(ref.p - meas.pos).T)
-        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (np.linalg.norm(offset, axis=1) > 1.0)
+        off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
+        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
         return Command(u_left, u_right, err, avoiding & go)
 
 
-    def _detour(self, v_cr: np.ndarray, go: np.ndarray, dt: float) -> np.ndarray:
+    def _detour_probes(self, v_cr: np.ndarray):
+        """``(speed, probes)`` of the desired velocities: the directions the detour
+        asks the barrier about (N, K + 2, 2): straight on, each right turn of ``_turns``,
+        and the turn now taken; judged in the safety layer's own pass over its pairs."""
+        speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
+        unit = v_cr / np.maximum(speed, 1e-9)[:, None]
+        k = len(self._turns)
+        probes = np.empty((len(v_cr), k + 2, 2))
+        probes[:, 0] = unit
+        psi = np.empty((len(v_cr), k + 1))
+        psi[:, :k] = -self._turns
+        psi[:, k] = -self.detour
+        c, s = np.cos(psi), np.sin(psi)  # rotate_image's rotation, into the buffer
+        x, y = unit[:, 0, None], unit[:, 1, None]
+        probes[:, 1:, 0] = c * x + s * y
+        probes[:, 1:, 1] = -s * x + c * y
+        return speed, probes
+
+    def _detour(self, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
         """Right turn (rad) of each robot's desired velocity: the smallest of 0, 30°, 60°, …
         ``detour_max`` along which the barrier allows a useful speed (the widest when none
         does). A turn that still works is kept, relaxing towards the first open one at
-        ``detour_decay``, so the choice does not chatter from frame to frame."""
+        ``detour_decay``, so the choice does not chatter from frame to frame. ``allowed``
+        (N, K + 2): the barrier's highest speeds along the probes of ``_detour_probes``."""
         sp = self.params.safety
-        speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
         want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
-        unit = v_cr / np.maximum(speed, 1e-9)[:, None]
         cur = self.detour
-        first = np.zeros(len(v_cr))
-        open_ahead = self.safety.limit_along(unit) >= want
         steps = self._turns
-        if not open_ahead.all() and len(steps):  # only a crowd pays for the search
-            # every candidate turn at once: (K, N) speeds allowed along each
-            turned = rotate_image(unit[None, :, :], -steps[:, None])
-            ok = self.safety.limit_along(turned) >= want
-            ok[:, open_ahead] = False
-            any_ok = ok.any(axis=0)
-            first = np.where(open_ahead, 0.0, np.where(any_ok, steps[ok.argmax(axis=0)], steps[-1]))
+        ok = allowed >= want[:, None]
+        open_ahead = ok[:, 0]
+        first = np.zeros(len(speed))
+        if len(steps):  # the first open turn, for the robots held back straight on
+            turn_ok = ok[:, 1:-1]
+            turn_ok[open_ahead] = False
+            any_ok = turn_ok.any(axis=1)
+            first = np.where(open_ahead, 0.0,
+                             np.where(any_ok, steps[turn_ok.argmax(axis=1)], steps[-1]))  # fmt: skip
         turning = cur > 0.0
-        cur_ok = np.ones(len(v_cr), bool)
-        if turning.any():
-            cur_ok = self.safety.limit_along(rotate_image(unit, -cur)) >= want
+        cur_ok = ok[:, -1]
         target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
         return np.where(go & (speed > 1e-6), target, 0.0)
+
+
+def _column(v: float, w: float) -> np.ndarray:
+    """A (2, 1) column of a linear and an angular constant (broadcasts over rows v, omega)."""
+    return np.array([[v], [w]], float)
 
 
 def _gain_row(g: Gains) -> np.ndarray:
