@@ -38,7 +38,11 @@ PWM_MAX = 32767
 """Full-scale wheel PWM: u = +-1 maps to +-32767; -32768 is never sent and is rejected."""
 
 RADIO_PAYLOAD = 32
-"""A frame on the wire, delimiter included, must fit one 32-byte radio packet."""
+"""A frame on the wire, delimiter included, must fit one 32-byte radio packet (``fleet``
+frames excepted: they span up to three packets, see PROTOCOL.md section 3.1)."""
+
+EXTENSION = 1
+"""Protocol extension level: 1 adds the ``fleet`` frame (type 0x5) to version 1."""
 
 HEADER = struct.Struct("<BBB")  # control, address, seq
 CRC = struct.Struct("<H")  # CRC-16 little-endian, over header + payload
@@ -55,6 +59,7 @@ class FrameType(enum.IntEnum):
     WHEELS = 0x1
     STOP = 0x2
     STOP_ALL = 0x3
+    FLEET = 0x5  # extension 1: every robot's wheels in one broadcast frame
     ACK = 0x8
     TELEMETRY = 0x9
 
@@ -118,8 +123,29 @@ class Telemetry:
     status: int = 0
 
 
-Frame = Wheels | Stop | StopAll | Ack | Telemetry
-DownFrame = Wheels | Stop | StopAll
+@dataclass(frozen=True, slots=True)
+class Fleet:
+    """Wheels of several robots in one broadcast frame (extension 1): ``wheels`` is a tuple
+    of ``(addr, left, right)`` in strictly ascending address order, one slot per robot; each
+    robot drives for at most ``ttl_ms`` (1..65535) unless a newer frame for it arrives.
+
+    Why: 16 ``wheels`` frames of 11 B take 15 ms at 115200 baud, so the last robot hears
+    its command 15 ms after the first; one fleet frame of 16 slots is 75 B (6.5 ms)."""
+
+    seq: int
+    ttl_ms: int
+    wheels: tuple[tuple[int, int, int], ...]
+
+    def slot(self, addr: int) -> tuple[int, int] | None:
+        """(left, right) of robot ``addr``, or None if the frame has no slot for it."""
+        for a, left, right in self.wheels:
+            if a == addr:
+                return left, right
+        return None
+
+
+Frame = Wheels | Stop | StopAll | Fleet | Ack | Telemetry
+DownFrame = Wheels | Stop | StopAll | Fleet
 UpFrame = Ack | Telemetry
 
 
@@ -142,23 +168,39 @@ _PAYLOAD: dict[FrameType, struct.Struct] = {
 }
 
 
-def raw_size(kind: FrameType) -> int:
-    """Bytes of a frame before COBS: header + payload + CRC."""
+FLEET_HEAD = struct.Struct("<HH")  # ttl_ms, slot mask (bit a = robot a has a slot)
+FLEET_SLOT = struct.Struct("<hh")  # left, right of one robot, in ascending address order
+
+
+def raw_size(kind: FrameType, robots: int = MAX_ADDRESS + 1) -> int:
+    """Bytes of a frame before COBS: header + payload + CRC (``robots`` slots for FLEET)."""
+    if kind == FrameType.FLEET:
+        return HEADER.size + FLEET_HEAD.size + robots * FLEET_SLOT.size + CRC.size
     return HEADER.size + _PAYLOAD[kind].size + CRC.size
 
 
-def wire_size(kind: FrameType) -> int:
+def wire_size(kind: FrameType, robots: int = MAX_ADDRESS + 1) -> int:
     """Bytes of a frame on the wire: COBS adds one byte (frames < 254 bytes), plus delimiter."""
-    return raw_size(kind) + 1 + len(DELIMITER)
+    return raw_size(kind, robots) + 1 + len(DELIMITER)
 
 
-MAX_RAW = max(raw_size(k) for k in FrameType)
-MAX_WIRE = max(wire_size(k) for k in FrameType)
+_FIXED = [k for k in FrameType if k != FrameType.FLEET]
+MAX_RAW = max(raw_size(k) for k in _FIXED)
+MAX_WIRE = max(wire_size(k) for k in _FIXED)
 MAX_ENCODED = MAX_WIRE - len(DELIMITER)
-"""Longest COBS chunk a valid frame can have: the decoder drops anything longer, unread."""
+"""Longest COBS chunk of a fixed-size frame: a longer chunk is dropped unread unless its
+control byte (the chunk's second byte) says ``fleet``."""
+MAX_ENCODED_FLEET = wire_size(FrameType.FLEET) - len(DELIMITER)
+"""Longest COBS chunk of any frame (a fleet frame of 16 slots): the decoder's buffer bound."""
 
 if MAX_WIRE > RADIO_PAYLOAD:  # pragma: no cover - a layout change that breaks the radio
     raise RuntimeError(f"frames of {MAX_WIRE} B exceed the {RADIO_PAYLOAD} B radio payload")
+
+
+def _may_be_fleet(chunk: bytes | bytearray) -> bool:
+    """A chunk longer than MAX_ENCODED can only be a fleet frame: its control byte (the
+    first raw byte, never 0, so right after the COBS code byte) has type FLEET."""
+    return len(chunk) > 1 and chunk[1] & _TYPE_MASK == FrameType.FLEET
 
 
 def crc16(data: bytes) -> int:
@@ -194,7 +236,7 @@ def _check_pwm(name: str, value: int) -> None:
 
 def _parts(frame: Frame) -> tuple[int, int, int, bytes]:
     """(control byte, address byte, seq, payload) of a frame, checking every field."""
-    if not isinstance(frame, Wheels | Stop | StopAll | Ack | Telemetry):
+    if not isinstance(frame, Wheels | Stop | StopAll | Fleet | Ack | Telemetry):
         raise FrameError("frame", f"not a frame: {type(frame).__name__}")
     _check_byte("seq", frame.seq)
     if isinstance(frame, Wheels):
@@ -208,6 +250,8 @@ def _parts(frame: Frame) -> tuple[int, int, int, bytes]:
         return FrameType.STOP | (_REPLY if frame.reply else 0), frame.addr, frame.seq, b""
     if isinstance(frame, StopAll):
         return FrameType.STOP_ALL, BROADCAST, frame.seq, b""
+    if isinstance(frame, Fleet):
+        return FrameType.FLEET, BROADCAST, frame.seq, _fleet_payload(frame)
     if isinstance(frame, Ack):
         _check_byte("addr", frame.addr, MAX_ADDRESS)
         _check_byte("acked_seq", frame.acked_seq)
@@ -225,6 +269,49 @@ def _parts(frame: Frame) -> tuple[int, int, int, bytes]:
         )
         return _UP | FrameType.TELEMETRY, frame.addr, frame.seq, payload
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _fleet_payload(frame: Fleet) -> bytes:
+    _check_byte("ttl_ms", frame.ttl_ms, 0xFFFF)
+    if frame.ttl_ms == 0:
+        raise FrameError("ttl_ms", "must be 1..65535 ms, got 0")
+    if not isinstance(frame.wheels, tuple) or not frame.wheels:
+        raise FrameError("wheels", "must be a non-empty tuple of (addr, left, right)")
+    mask, slots, last = 0, [], -1
+    for item in frame.wheels:
+        if not isinstance(item, tuple) or len(item) != 3:
+            raise FrameError("wheels", f"slot {item!r} is not (addr, left, right)")
+        addr, left, right = item
+        _check_byte("addr", addr, MAX_ADDRESS)
+        if addr <= last:
+            raise FrameError("wheels", "addresses must be strictly ascending")
+        _check_pwm("left", left)
+        _check_pwm("right", right)
+        last, mask = addr, mask | (1 << addr)
+        slots.append(FLEET_SLOT.pack(left, right))
+    return FLEET_HEAD.pack(frame.ttl_ms, mask) + b"".join(slots)
+
+
+def _decode_fleet(addr: int, seq: int, payload: bytes) -> Fleet:
+    if addr != BROADCAST:
+        raise FrameError("addr", f"FLEET to 0x{addr:02X} (must be broadcast 0xFF)")
+    if len(payload) < FLEET_HEAD.size:
+        raise FrameError("length", f"FLEET payload of {len(payload)} bytes")
+    ttl_ms, mask = FLEET_HEAD.unpack_from(payload)
+    addrs = [a for a in range(MAX_ADDRESS + 1) if mask >> a & 1]
+    if len(payload) != FLEET_HEAD.size + len(addrs) * FLEET_SLOT.size:
+        raise FrameError("length", f"FLEET payload of {len(payload)} bytes for mask 0x{mask:04X}")
+    if not addrs:
+        raise FrameError("mask", "FLEET without any slot")
+    if ttl_ms == 0:
+        raise FrameError("ttl_ms", "FLEET with a ttl of 0 ms")
+    wheels = []
+    for i, a in enumerate(addrs):
+        left, right = FLEET_SLOT.unpack_from(payload, FLEET_HEAD.size + i * FLEET_SLOT.size)
+        if -PWM_MAX - 1 in (left, right):
+            raise FrameError("pwm", "-32768 is not a valid PWM")
+        wheels.append((a, left, right))
+    return Fleet(seq, ttl_ms, tuple(wheels))
 
 
 def _check_status(status: int) -> None:
@@ -266,6 +353,8 @@ def decode_raw(raw: bytes) -> Frame:
     if reply and kind not in (FrameType.WHEELS, FrameType.STOP):
         raise FrameError("reply", f"reply bit set on {kind.name}")
     payload = body[HEADER.size :]
+    if kind == FrameType.FLEET:
+        return _decode_fleet(addr, seq, payload)
     layout = _PAYLOAD[kind]
     if len(payload) != layout.size:
         raise FrameError("length", f"{kind.name} payload of {len(payload)} bytes")
@@ -304,7 +393,7 @@ def decode_chunk(chunk: bytes) -> Frame:
 
     Only canonical encodings are accepted: ``encode(frame)[:-1] == chunk`` for the result.
     """
-    if len(chunk) > MAX_ENCODED:
+    if len(chunk) > MAX_ENCODED_FLEET or (len(chunk) > MAX_ENCODED and not _may_be_fleet(chunk)):
         raise FrameError("length", f"{len(chunk)} stuffed bytes exceed {MAX_ENCODED}")
     try:
         raw = cobs.decode(chunk)
@@ -344,8 +433,9 @@ class DecoderStats:
 class FrameDecoder:
     """Incremental decoder: ``feed(bytes) -> [frames]``; survives any byte stream.
 
-    Bytes accumulate up to MAX_ENCODED; a longer run without a delimiter is garbage, counted
-    once and skipped until the next 0x00, so memory stays bounded whatever arrives. Empty
+    Bytes accumulate up to MAX_ENCODED (MAX_ENCODED_FLEET for a chunk whose control byte
+    says fleet); a longer run without a delimiter is garbage, counted once and skipped until
+    the next 0x00, so memory stays bounded whatever arrives. Empty
     chunks (repeated delimiters) are idle fill and count as nothing.
     """
 
@@ -381,7 +471,10 @@ class FrameDecoder:
     def _append(self, data: bytes) -> None:
         if self._overflow or not data:
             return
-        if len(self._buf) + len(data) > MAX_ENCODED:
+        n = len(self._buf) + len(data)
+        if n > MAX_ENCODED and (
+            n > MAX_ENCODED_FLEET or not _may_be_fleet(self._buf[:2] + data[:2])
+        ):
             self._buf.clear()
             self._overflow = True
             self.stats.overflows += 1
@@ -408,6 +501,7 @@ _TYPE_NAMES: dict[type, str] = {
     Wheels: "wheels",
     Stop: "stop",
     StopAll: "stop_all",
+    Fleet: "fleet",
     Ack: "ack",
     Telemetry: "telemetry",
 }
@@ -419,7 +513,8 @@ def frame_to_dict(frame: Frame) -> dict[str, int | bool | str]:
     radio/test_vectors.json)."""
     out: dict[str, int | bool | str] = {"type": _TYPE_NAMES[type(frame)]}
     for name in frame.__slots__:  # type: ignore[union-attr]
-        out[name] = getattr(frame, name)
+        value = getattr(frame, name)
+        out[name] = [list(w) for w in value] if name == "wheels" else value
     return out
 
 
@@ -433,6 +528,8 @@ def frame_from_dict(data: dict[str, object]) -> Frame:
     unknown = set(fields) - set(cls.__slots__)
     if unknown:
         raise FrameError(sorted(unknown)[0], f"not a field of {kind}")
+    if cls is Fleet and isinstance(fields.get("wheels"), list):
+        fields["wheels"] = tuple(tuple(w) if isinstance(w, list) else w for w in fields["wheels"])
     try:
         return cls(**fields)
     except TypeError as exc:

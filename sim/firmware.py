@@ -33,6 +33,7 @@ import numpy as np
 from radio.codec import (
     MAX_ADDRESS,
     Ack,
+    Fleet,
     Frame,
     FrameDecoder,
     Status,
@@ -57,7 +58,7 @@ OnWheels = Callable[[int, float, float, float], None]
 
 @dataclass(frozen=True, slots=True)
 class FirmwareEvent:
-    """One thing a robot did, for tests and logs: wheels | stop | stop_all | timeout."""
+    """One thing a robot did, for tests and logs: wheels | stop | stop_all | fleet | timeout."""
 
     t: float
     addr: int
@@ -69,7 +70,7 @@ class FirmwareCore:
     """The robots' decoding logic and PWM state, as arrays over the 16 addresses.
 
     ``handle(frame, now)`` applies one decoded frame and returns the reply to send (or None);
-    ``tick(now)`` applies the 500 ms timeout. Only ``addresses`` exist (robots present on the
+    ``tick(now)`` applies the 500 ms timeout (shorter after a ``fleet`` frame: its ttl). Only ``addresses`` exist (robots present on the
     radio); frames to other addresses are ignored, as no robot would hear them.
     """
 
@@ -95,6 +96,7 @@ class FirmwareCore:
         self.pwm = np.zeros((N_ADDR, 2), dtype=np.int32)
         self.wheels = np.zeros((N_ADDR, 2), dtype=np.float64)  # applied u, -1..1
         self.last_valid = np.full(N_ADDR, -np.inf)
+        self.deadline = np.full(N_ADDR, -np.inf)  # stop when no valid frame by then
         self.timed_out = self.present.copy()  # at power-up nothing was received: stopped
         self.frames = np.zeros(N_ADDR, dtype=np.int64)  # valid unicast frames per address
         self.wheels_frames = np.zeros(N_ADDR, dtype=np.int64)
@@ -102,6 +104,9 @@ class FirmwareCore:
         self.lost = np.zeros(N_ADDR, dtype=np.int64)  # gaps in the per-address seq
         self.timeouts = np.zeros(N_ADDR, dtype=np.int64)
         self.stop_alls = 0
+        self.fleet_frames = np.zeros(N_ADDR, dtype=np.int64)  # fleet frames with a slot here
+        self.broadcast_lost = 0  # gaps in the broadcast seq (stop-all and fleet frames)
+        self._last_bseq = -1
         self._unreported_timeout = np.zeros(N_ADDR, dtype=bool)  # TIMED_OUT for the next reply
         self._last_seq = np.full(N_ADDR, -1, dtype=np.int64)
         self._reply_seq = np.zeros(N_ADDR, dtype=np.int64)
@@ -109,15 +114,33 @@ class FirmwareCore:
         self.events: list[FirmwareEvent] = []
 
     def handle(self, frame: Frame, now: float) -> UpFrame | None:
+        if isinstance(frame, StopAll | Fleet):
+            if self._last_bseq >= 0:
+                self.broadcast_lost += (frame.seq - self._last_bseq - 1) & 0xFF
+            self._last_bseq = frame.seq
         if isinstance(frame, StopAll):
             self.stop_alls += 1
             hit = self.present
             self.pwm[hit] = 0
             self.wheels[hit] = 0.0
             self.last_valid[hit] = now
+            self.deadline[hit] = now + self.timeout_s
             self.timed_out[hit] = False
             self._log(now, -1, "stop_all", frame.seq)
             return None  # nobody answers a broadcast: the replies would collide
+        if isinstance(frame, Fleet):
+            hold = min(frame.ttl_ms / 1000.0, self.timeout_s)
+            for addr, left, right in frame.wheels:
+                if not self.present[addr]:
+                    continue
+                self.fleet_frames[addr] += 1
+                self.pwm[addr] = (left, right)
+                self.wheels[addr] = (u_from_pwm(left), u_from_pwm(right))
+                self.last_valid[addr] = now
+                self.deadline[addr] = now + hold
+                self.timed_out[addr] = False
+                self._log(now, addr, "fleet", frame.seq)
+            return None  # a broadcast: nobody answers
         if not isinstance(frame, Wheels | Stop) or not self.present[frame.addr]:
             return None
         addr = frame.addr
@@ -126,6 +149,7 @@ class FirmwareCore:
         self._last_seq[addr] = frame.seq
         self.frames[addr] += 1
         self.last_valid[addr] = now
+        self.deadline[addr] = now + self.timeout_s
         self.timed_out[addr] = False
         if isinstance(frame, Wheels):
             self.wheels_frames[addr] += 1
@@ -152,9 +176,9 @@ class FirmwareCore:
         return Telemetry(addr, seq, left, right, self.battery_mv, status)
 
     def tick(self, now: float) -> list[int]:
-        """Stops every present robot whose last valid frame is older than the timeout;
-        returns the addresses that timed out just now."""
-        expired = self.present & ~self.timed_out & (now - self.last_valid > self.timeout_s)
+        """Stops every present robot whose last valid frame is older than the timeout (or the
+        ttl of the fleet frame that drove it); returns the addresses that timed out just now."""
+        expired = self.present & ~self.timed_out & (now > self.deadline)
         addrs = [int(a) for a in np.flatnonzero(expired)]
         if addrs:
             self.pwm[expired] = 0
@@ -250,6 +274,8 @@ class SimFirmware:
             return
         if isinstance(frame, StopAll):
             targets = [int(a) for a in np.flatnonzero(self.core.present)]
+        elif isinstance(frame, Fleet):
+            targets = [a for a, _, _ in frame.wheels if self.core.present[a]]
         elif isinstance(frame, Wheels | Stop) and self.core.present[frame.addr]:
             targets = [frame.addr]
         else:
@@ -285,6 +311,8 @@ class SimFirmware:
                 "timed_out": core.timed_out.copy(),
                 "timeouts": core.timeouts.copy(),
                 "stop_alls": core.stop_alls,
+                "fleet_frames": core.fleet_frames.copy(),
+                "broadcast_lost": core.broadcast_lost,
                 "decoder": self.decoder.stats.as_dict(),
             }
 

@@ -13,9 +13,11 @@ import pytest
 
 from radio.codec import (
     MAX_ENCODED,
+    MAX_ENCODED_FLEET,
     MAX_WIRE,
     RADIO_PAYLOAD,
     Ack,
+    Fleet,
     FrameDecoder,
     FrameError,
     FrameType,
@@ -71,7 +73,8 @@ def test_vector_frames_encode_and_decode(case):
     wire = bytes.fromhex(case["wire"])
     assert FrameDecoder().feed(wire) == [frame]
     assert frame_to_dict(frame) == case["frame"]
-    assert len(wire) == wire_size(FrameType(cfproto.parse(wire[:-1])[0]))
+    slots = len(frame.wheels) if isinstance(frame, Fleet) else 16
+    assert len(wire) == wire_size(FrameType(cfproto.parse(wire[:-1])[0]), slots)
 
 
 @pytest.mark.parametrize("case", VECTORS["invalid"], ids=lambda c: c["name"][:40])
@@ -125,6 +128,13 @@ def _firmware_tuple_to_dict(t):
         return {"type": "stop", "addr": addr, "seq": seq, "reply": reply}
     if kind == cfproto.T_STOP_ALL:
         return {"type": "stop_all", "seq": seq}
+    if kind == cfproto.T_FLEET:
+        return {
+            "type": "fleet",
+            "seq": seq,
+            "ttl_ms": values[0],
+            "wheels": [list(w) for w in values[1]],
+        }
     if kind == cfproto.T_ACK:
         return {
             "type": "ack",
@@ -153,9 +163,10 @@ def test_firmware_decodes_vectors(case):
 @pytest.mark.parametrize("case", VECTORS["frames"], ids=lambda c: c["name"][:40])
 def test_firmware_encodes_vectors(case):
     d = case["frame"]
-    kind = {"wheels": 1, "stop": 2, "stop_all": 3, "ack": 8, "telemetry": 9}[d["type"]]
+    kind = {"wheels": 1, "stop": 2, "stop_all": 3, "fleet": 5, "ack": 8, "telemetry": 9}[d["type"]]
     values = {
         "wheels": lambda: (d["left"], d["right"]),
+        "fleet": lambda: (d["ttl_ms"], tuple(tuple(w) for w in d["wheels"])),
         "ack": lambda: (d["acked_seq"], d["status"]),
         "telemetry": lambda: (d["left"], d["right"], d["battery_mv"], d["status"]),
     }.get(d["type"], lambda: ())()
@@ -492,3 +503,51 @@ def test_fresh_command_goes_out_at_once_without_raising_the_load():
             frames += sched.due(t)
     per_robot = {a: sum(1 for f in frames if f.addr == a) for a in range(4)}
     assert per_robot == {0: 60, 1: 60, 2: 60, 3: 60}  # exactly one frame per command
+
+
+# -- the fleet frame (extension 1) ------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("wheels", "ttl_ms", "field"),
+    [
+        ((), 100, "wheels"),
+        (((3, 0, 0), (3, 1, 1)), 100, "wheels"),
+        (((5, 0, 0), (2, 0, 0)), 100, "wheels"),
+        (((16, 0, 0),), 100, "addr"),
+        (((1, -32768, 0),), 100, "left"),
+        (((1, 0, 40000),), 100, "right"),
+        (((1, 0),), 100, "wheels"),
+        (((1, 0, 0),), 0, "ttl_ms"),
+        (((1, 0, 0),), 65536, "ttl_ms"),
+    ],
+)
+def test_fleet_encode_refuses_bad_fields(wheels, ttl_ms, field):
+    with pytest.raises(FrameError) as info:
+        encode(Fleet(0, ttl_ms, wheels))
+    assert info.value.field == field
+
+
+def test_fleet_frame_sizes_and_slots():
+    full = Fleet(3, 200, tuple((a, 100 * a, -100 * a) for a in range(16)))
+    wire = encode(full)
+    assert len(wire) == wire_size(FrameType.FLEET) == 75 == MAX_ENCODED_FLEET + 1
+    assert wire_size(FrameType.FLEET, 2) == 19 < 2 * wire_size(FrameType.WHEELS)
+    (decoded,) = FrameDecoder().feed(wire)
+    ((kind, addr, seq, reply, values),) = cfproto.Decoder().feed(wire)
+    assert (kind, addr, seq, reply) == (cfproto.T_FLEET, 0xFF, 3, False)
+    for a in range(16):
+        assert decoded.slot(a) == cfproto.fleet_slot(values, a) == (100 * a, -100 * a)
+    sparse = Fleet(0, 50, ((1, 5, 6), (9, 7, 8)))
+    ((_, _, _, _, values),) = cfproto.Decoder().feed(encode(sparse))
+    assert sparse.slot(2) is None and cfproto.fleet_slot(values, 2) is None
+    assert sparse.slot(9) == cfproto.fleet_slot(values, 9) == (7, 8)
+
+
+def test_fleet_frame_needs_the_longer_buffer_only():
+    """A 74-byte chunk is kept because its control byte says fleet; the same length of
+    anything else overflows at 13 bytes, as before the extension."""
+    decoder = FrameDecoder()
+    full = encode(Fleet(1, 100, tuple((a, 1, 1) for a in range(16))))
+    assert decoder.feed(full[:40]) == [] and len(decoder._buf) == 40
+    assert len(decoder.feed(full[40:])) == 1
+    assert decoder.feed(b"\x0e\x41" + b"\x01" * 40 + b"\x00") == []
+    assert decoder.stats.overflows == 1 and len(decoder._buf) == 0

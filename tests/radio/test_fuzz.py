@@ -15,18 +15,22 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+from cobs import cobs
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from radio.codec import (
+    MAX_ENCODED_FLEET,
     PWM_MAX,
     Ack,
+    Fleet,
     Frame,
     FrameDecoder,
     Stop,
     StopAll,
     Telemetry,
     Wheels,
+    crc16,
     decode_chunk,
     encode,
 )
@@ -50,8 +54,17 @@ addr = st.integers(0, 15)
 seq = st.integers(0, 255)
 pwm = st.integers(-PWM_MAX, PWM_MAX)
 status = st.sampled_from([0, 1, 2, 3])
+fleet_st = st.builds(
+    Fleet,
+    seq,
+    st.integers(1, 0xFFFF),
+    st.dictionaries(addr, st.tuples(pwm, pwm), min_size=1).map(
+        lambda slots: tuple((a, *lr) for a, lr in sorted(slots.items()))
+    ),
+)
 frames_st = st.one_of(
     st.builds(Wheels, addr, seq, pwm, pwm, st.booleans()),
+    fleet_st,
     st.builds(Stop, addr, seq, st.booleans()),
     st.builds(StopAll, seq),
     st.builds(Ack, addr, seq, seq, status),
@@ -79,6 +92,8 @@ def firmware_frames(stream: bytes) -> list[Frame]:
             out.append(Stop(a, s, reply))
         elif kind == cfproto.T_STOP_ALL:
             out.append(StopAll(s))
+        elif kind == cfproto.T_FLEET:
+            out.append(Fleet(s, v[0], v[1]))
         elif kind == cfproto.T_ACK:
             out.append(Ack(a, s, v[0], v[1]))
         else:
@@ -131,7 +146,7 @@ def fuzz_garbage_with_embedded_frames(seed, zero_p, max_garbage, frames):
 
 
 @settings(FUZZ, max_examples=2000)
-@given(st.lists(st.binary(max_size=40), max_size=24))
+@given(st.lists(st.binary(max_size=90), max_size=24))
 def fuzz_hypothesis_binary_streams(chunks):
     """Hypothesis' own byte strings (edge values, repeats), joined with delimiters."""
     stream = b"\x00".join(chunks)
@@ -224,7 +239,11 @@ def test_roundtrip_every_frame(frame):
     wire = encode(frame)
     assert FrameDecoder().feed(wire) == [frame]
     assert firmware_frames(wire) == [frame]
-    assert len(wire) <= 32 and wire.count(0) == 1 and wire[-1] == 0
+    assert wire.count(0) == 1 and wire[-1] == 0
+    if isinstance(frame, Fleet):  # the one frame allowed to span radio packets
+        assert len(wire) == 11 + 4 * len(frame.wheels) <= 75
+    else:
+        assert len(wire) <= 32
 
 
 def _run(fuzz, kind: str, at_least: int) -> None:
@@ -250,3 +269,28 @@ def test_hypothesis_binary_streams():
 
 
 # 60 000 random + 50 000 mutated + 2 000 hypothesis streams: over 10^5 in total.
+
+
+@settings(FUZZ, max_examples=300)
+@given(
+    seq=seq,
+    body=st.binary(min_size=0, max_size=90),
+    ctl=st.sampled_from([0x45, 0x55, 0x65, 0x05, 0x85]),
+    addr_byte=st.sampled_from([0xFF, 0x00, 0x0F]),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_fleet_shaped_garbage(seq, body, ctl, addr_byte, seed):
+    """Chunks whose control byte says fleet (of any version/direction) and whose payload is
+    arbitrary, with a valid CRC half of the time: the decoder yields only frames it could
+    have encoded, never buffers more than a fleet frame, and the firmware agrees."""
+    rng = np.random.default_rng(seed)
+    raw = bytes((ctl, addr_byte, seq)) + body
+    crc = crc16(raw) if rng.random() < 0.5 else int(rng.integers(0, 0x10000))
+    stream = b"\x00" + cobs.encode(raw + crc.to_bytes(2, "little")) + b"\x00"
+    decoder = FrameDecoder()
+    got = feed_in_pieces(decoder, stream, rng)
+    assert len(decoder._buf) <= MAX_ENCODED_FLEET
+    assert_no_fabrication(stream, got)
+    assert firmware_frames(stream) == got
+    for frame in got:
+        assert isinstance(frame, Fleet) and decode_chunk(encode(frame)[:-1]) == frame

@@ -6,7 +6,9 @@ MicroPython has neither ``binascii.crc_hqx`` nor the ``cobs`` package. The host 
 libraries; both are checked against radio/test_vectors.json.
 
 Decoded frames are tuples ``(kind, addr, seq, reply, values)``: ``kind`` one of the T_*
-constants, ``addr`` 0..15 (0xFF for stop-all), ``values`` a tuple of the payload fields.
+constants, ``addr`` 0..15 (0xFF for stop-all and fleet), ``values`` a tuple of the payload
+fields; for a fleet frame ``(ttl_ms, ((addr, left, right), ...))`` (``fleet_slot`` finds a
+robot's own).
 """
 
 try:
@@ -19,6 +21,7 @@ BROADCAST = 0xFF
 T_WHEELS = 0x1
 T_STOP = 0x2
 T_STOP_ALL = 0x3
+T_FLEET = 0x5  # extension 1: one broadcast frame with a slot per robot
 T_ACK = 0x8
 T_TELEMETRY = 0x9
 UP = 0x20
@@ -36,7 +39,13 @@ PAYLOAD = {
     T_ACK: ("<BB", 2),
     T_TELEMETRY: ("<hhHB", 7),
 }
-MAX_ENCODED = 13  # longest stuffed frame (telemetry): 3 + 7 + 2 raw, +1 COBS
+MAX_ENCODED = 13  # longest stuffed fixed-size frame (telemetry): 3 + 7 + 2 raw, +1 COBS
+MAX_ENCODED_FLEET = 74  # longest stuffed fleet frame (16 slots): 3 + 4 + 64 + 2 raw, +1 COBS
+
+
+def may_be_fleet(ctl):
+    """A chunk longer than MAX_ENCODED is kept only if its control byte says fleet."""
+    return ctl & 0x0F == T_FLEET
 
 
 def crc16(data, crc=0xFFFF):
@@ -90,8 +99,16 @@ def encode(kind, addr, seq, values=(), reply=False):
         ctl |= UP
     elif reply:
         ctl |= REPLY
-    fmt, _ = PAYLOAD[kind]
-    body = bytes((ctl, addr, seq)) + (struct.pack(fmt, *values) if fmt else b"")
+    if kind == T_FLEET:  # values = (ttl_ms, ((addr, left, right), ...)): tests and tools
+        mask, slots = 0, b""
+        for a, left, right in values[1]:
+            mask |= 1 << a
+            slots += struct.pack("<hh", left, right)
+        payload = struct.pack("<HH", values[0], mask) + slots
+    else:
+        fmt, _ = PAYLOAD[kind]
+        payload = struct.pack(fmt, *values) if fmt else b""
+    body = bytes((ctl, addr, seq)) + payload
     crc = crc16(body)
     raw = body + bytes((crc & 0xFF, crc >> 8))
     return cobs_encode(raw) + b"\x00"
@@ -99,7 +116,7 @@ def encode(kind, addr, seq, values=(), reply=False):
 
 def parse(chunk):
     """One stuffed chunk -> frame tuple, or None. Same rules as radio/codec.decode_chunk."""
-    if len(chunk) > MAX_ENCODED:
+    if len(chunk) > MAX_ENCODED_FLEET or (len(chunk) > MAX_ENCODED and not may_be_fleet(chunk[1])):
         return None
     raw = cobs_decode(chunk)
     if raw is None or len(raw) < 5:
@@ -113,7 +130,7 @@ def parse(chunk):
     if ctl >> 6 != VERSION:
         return None
     kind = ctl & 0x0F
-    if kind not in PAYLOAD:
+    if kind not in PAYLOAD and kind != T_FLEET:
         return None
     up = bool(ctl & UP)
     if up != (kind >= T_ACK):
@@ -121,6 +138,8 @@ def parse(chunk):
     reply = bool(ctl & REPLY)
     if reply and kind not in (T_WHEELS, T_STOP):
         return None
+    if kind == T_FLEET:
+        return parse_fleet(addr, seq, body[3:])
     fmt, size = PAYLOAD[kind]
     if len(body) - 3 != size:
         return None
@@ -138,12 +157,44 @@ def parse(chunk):
     return (kind, addr, seq, reply, values)
 
 
+def parse_fleet(addr, seq, payload):
+    """Fleet payload: ttl_ms uint16, slot mask uint16, then (left, right) int16 per set bit."""
+    if addr != BROADCAST or len(payload) < 4:
+        return None
+    ttl_ms, mask = struct.unpack("<HH", payload[:4])
+    n = 0
+    for a in range(16):
+        if mask >> a & 1:
+            n += 1
+    if n == 0 or ttl_ms == 0 or len(payload) != 4 + 4 * n:
+        return None
+    slots = []
+    i = 4
+    for a in range(16):
+        if mask >> a & 1:
+            left, right = struct.unpack("<hh", payload[i : i + 4])
+            if left == -32768 or right == -32768:
+                return None
+            slots.append((a, left, right))
+            i += 4
+    return (T_FLEET, addr, seq, False, (ttl_ms, tuple(slots)))
+
+
+def fleet_slot(values, addr):
+    """(left, right) for robot ``addr`` in a fleet frame's values, or None if it has no slot."""
+    for a, left, right in values[1]:
+        if a == addr:
+            return (left, right)
+    return None
+
+
 class Decoder:
     """Incremental: ``feed(bytes)`` returns the list of valid frames; bounded buffer, resyncs
-    at every 0x00, drops runs longer than any frame."""
+    at every 0x00, drops runs longer than any frame (longer than a fixed-size frame unless
+    the control byte says fleet)."""
 
     def __init__(self):
-        self.buf = bytearray(MAX_ENCODED)
+        self.buf = bytearray(MAX_ENCODED_FLEET)
         self.n = 0
         self.overflow = False
         self.errors = 0
@@ -161,7 +212,9 @@ class Decoder:
                 self.n = 0
                 self.overflow = False
             elif not self.overflow:
-                if self.n == MAX_ENCODED:
+                if self.n == MAX_ENCODED_FLEET or (
+                    self.n >= MAX_ENCODED and not may_be_fleet(self.buf[1])
+                ):
                     self.overflow = True
                     self.errors += 1
                 else:

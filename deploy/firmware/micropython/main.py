@@ -1,8 +1,8 @@
 """cellfleet robot firmware (MicroPython, Raspberry Pi Pico / RP2040; see README.md).
 
 What the paper's CPU board does: receive the radio's serial bytes, decode the frames
-addressed to this robot's 4-bit address (read from DIP switches at boot), drive the two
-wheels by PWM, and stop by itself when no valid frame arrived for 500 ms. It answers only
+addressed to this robot's 4-bit address (read from DIP switches at boot) and its slot of
+the fleet frames (one broadcast carrying every robot's wheels), drive the two wheels by PWM, and stop by itself when no valid frame arrived for 500 ms. It answers only
 when a frame asks for it (reply bit) and never to a broadcast, so on a half-duplex radio
 replies fall in the slot the PC left for them.
 """
@@ -63,6 +63,7 @@ def main():
     decoder = p.Decoder()
     pwm = [0, 0]
     last_valid = time.ticks_ms()
+    hold_ms = TIMEOUT_MS  # how long the last frame may drive us: 500 ms, or a fleet frame's ttl
     timed_out = True
     unreported_timeout = False  # TIMED_OUT goes in the next reply, then clears
     reply_seq = 0
@@ -71,8 +72,15 @@ def main():
         now = time.ticks_ms()
         if data:
             for kind, dst, _seq, reply, values in decoder.feed(data):
+                hold = TIMEOUT_MS
                 if kind == p.T_STOP_ALL:
                     pwm = [0, 0]
+                elif kind == p.T_FLEET:  # one broadcast, a slot per robot: take ours, if any
+                    slot = p.fleet_slot(values, addr)
+                    if slot is None:
+                        continue
+                    pwm = [slot[0], slot[1]]
+                    hold = min(values[0], TIMEOUT_MS)
                 elif dst != addr or kind not in (p.T_WHEELS, p.T_STOP):
                     continue
                 elif kind == p.T_WHEELS:
@@ -81,9 +89,9 @@ def main():
                     pwm = [0, 0]
                 left.set(pwm[0])
                 right.set(pwm[1])
-                last_valid, timed_out = now, False
+                last_valid, hold_ms, timed_out = now, hold, False
                 led.value(pwm != [0, 0])
-                if reply and kind != p.T_STOP_ALL:
+                if reply and kind in (p.T_WHEELS, p.T_STOP):
                     mv = battery_mv(adc)
                     status = p.ST_LOW_BATTERY if mv < LOW_BATTERY_MV else 0
                     if unreported_timeout:
@@ -92,7 +100,7 @@ def main():
                     values = (pwm[0], pwm[1], mv, status)
                     uart.write(p.encode(p.T_TELEMETRY, addr, reply_seq, values))
                     reply_seq = (reply_seq + 1) & 0xFF
-        if not timed_out and time.ticks_diff(now, last_valid) > TIMEOUT_MS:
+        if not timed_out and time.ticks_diff(now, last_valid) > hold_ms:
             pwm = [0, 0]
             left.set(0)
             right.set(0)
