@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import math
 import threading
 import time
@@ -36,6 +37,7 @@ from radio.codec import (
 )
 from radio.scheduler import ConfigError, LinkBudget, Scheduler, check_capacity, validate_addresses
 from radio.serial_link import SerialLink
+from radio.uart import UartModel
 
 OnStats = Callable[[dict[str, Any]], None]
 
@@ -62,6 +64,8 @@ class RadioGateway:
         reply_every: int = 0,
         half_duplex: bool = False,
         max_ttl_ms: float = 1000.0,
+        fleet_frames: bool = False,
+        batch_ms: float = 2.0,
         stop_all_repeats: int = 3,
         shutdown_timeout_s: float = 1.0,
         tick_s: float = 0.002,
@@ -86,10 +90,20 @@ class RadioGateway:
             max_utilisation=max_utilisation,
             reply_every=reply_every,
             half_duplex=half_duplex,
+            fleet_frames=fleet_frames,
         )
+        if not isinstance(batch_ms, int | float) or not 0 <= batch_ms <= 50:
+            raise ConfigError("batch_ms", f"must be 0..50 ms, got {batch_ms!r}")
         self.scheduler = Scheduler(
-            self.addresses, rate_hz, max_ttl_ms=max_ttl_ms, reply_every=reply_every
+            self.addresses,
+            rate_hz,
+            max_ttl_ms=max_ttl_ms,
+            reply_every=reply_every,
+            batch_s=batch_ms / 1000.0 if fleet_frames else None,
         )
+        self.fleet_frames = fleet_frames
+        # When each frame's last byte leaves the wire (the gateway's own UART, modelled).
+        self.uart = UartModel(baud)
         self._stop_all_repeats = stop_all_repeats
         self._shutdown_timeout_s = shutdown_timeout_s
         self._tick_s = tick_s
@@ -116,6 +130,10 @@ class RadioGateway:
         # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
         self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
+        # capture -> last byte on the air, ms, of every command carried (the UART model)
+        self.air_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        # since the last stats(): (t_frame, capture -> on air ms, issued -> on air ms)
+        self._air_new: list[tuple[float, float, float]] = []
         self._started = self._clock()
         self.link = SerialLink(
             url,
@@ -133,10 +151,17 @@ class RadioGateway:
         out_of_order. Never raises; thread-safe."""
         with self._lock:
             result = self.scheduler.submit(cmd, self._clock())
-        if result == "accepted" and self._wake is not None:
+        wake = self._wake
+        if result == "accepted" and wake is not None:
             # Send it from this thread, now: no hop through the loop, whose turn may be
             # taken by the very controller step that produced the command.
             self._tick()
+            with self._lock:
+                pending = self.scheduler.pending()
+            if pending:  # a step still incomplete: the loop must wake at its batch bound
+                loop, event = wake
+                with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
+                    loop.call_soon_threadsafe(event.set)
         return result
 
     def on_session_lost(self) -> None:
@@ -156,6 +181,9 @@ class RadioGateway:
             return False
         self._stop_all_frames += len(frames)
         self._bytes_queued += len(data)
+        now = self._clock()
+        self.uart.unsend(sum(len(chunk) for chunk in dropped), now)
+        self.uart.send(len(data), now)
         for chunk in dropped:  # frames the stop-all overtook never reach the air: count them
             self._bytes_queued -= len(chunk)
             for frame in FrameDecoder().feed(chunk):
@@ -223,7 +251,8 @@ class RadioGateway:
                 return now
             frames: list[DownFrame] = self.scheduler.due(now)
             if frames:
-                data = b"".join(encode(f) for f in frames)
+                wires = [encode(f) for f in frames]
+                data = b"".join(wires)
                 if self.link.send(data):
                     self._frames_sent += len(frames)
                     self._bytes_queued += len(data)
@@ -232,11 +261,24 @@ class RadioGateway:
                     self.latency_ms.extend(lat)
                     self._latency_new.extend(lat)
                     del self._latency_new[:-10_000]  # bounded if nobody reads stats
+                    self._stamp_air(self.uart.send_frames(map(len, wires), now), now, wall)
                 else:
                     self._frames_dropped += len(frames)
                 self.scheduler.fresh_t_frames.clear()
+                self.scheduler.fresh_sent.clear()
         self._sample(now)
         return now
+
+    def _stamp_air(self, ends: list[float], now: float, wall: float) -> None:
+        """Caller holds _lock. Each command carried: capture -> its frame's last byte on the
+        air, and issued -> on the air (the radio's own part), from the UART model's ``ends``
+        (monotonic) moved onto the commands' wall clock."""
+        for index, _rid, command in self.scheduler.fresh_sent:
+            on_air = wall + (ends[index] - now)
+            air = (on_air - command.t_frame) * 1e3
+            self.air_ms.append(air)
+            self._air_new.append((command.t_frame, air, (on_air - command.t) * 1e3))
+        del self._air_new[:-10_000]  # bounded if nobody reads stats
 
     def _sample(self, now: float) -> None:
         """Keeps ~2 s of (time, bytes written) to report the measured link utilisation."""
@@ -257,6 +299,8 @@ class RadioGateway:
     def _on_open(self) -> None:
         with self._rx_lock:
             self._decoder.reset()
+        with self._lock:  # a fresh port: nothing of the old queue is on its wire
+            self.uart.restart(self._clock())
 
     def _on_bytes(self, data: bytes, now: float) -> None:
         with self._rx_lock:
@@ -303,6 +347,10 @@ class RadioGateway:
                 "robots": len(self.addresses),
                 "rate_hz_per_robot": self.budget.rate_hz,
                 "frame_bytes": self.budget.frame_bytes,
+                "fleet_frames": self.fleet_frames,
+                "step_bytes": self.budget.step_bytes,
+                "wire_floor_ms": round(self.budget.wire_floor_s * 1e3, 3),
+                "uart_queued_ms": round(self.uart.queued_s(now) * 1e3, 3),
                 "link_utilisation": self.budget.utilisation,
                 "measured_utilisation": self.measured_utilisation(),
                 "connected": link["connected"],
@@ -326,6 +374,16 @@ class RadioGateway:
                 "p50": _percentile(fresh, 50),
                 "p99": _percentile(fresh, 99),
                 "recent": [round(x, 3) for x in fresh],
+            }
+            # capture -> on the air (UART model) of the commands carried since the last call:
+            # recent = [t_frame, capture -> air ms, issued -> air ms] per command
+            air, self._air_new = self._air_new, []
+            air_ms = [a for _, a, _ in air]
+            out["air_ms"] = {
+                "n": len(air),
+                "p50": _percentile(air_ms, 50),
+                "p99": _percentile(air_ms, 99),
+                "recent": [[t, round(a, 3), round(i, 3)] for t, a, i in air],
             }
         with self._rx_lock:
             out["rx"] = self._decoder.stats.as_dict() | {"unexpected": self._rx_unexpected}

@@ -19,6 +19,7 @@ from common.errors import BadInput
 from radio.codec import (
     MAX_ADDRESS,
     DownFrame,
+    Fleet,
     FrameError,
     FrameType,
     Stop,
@@ -66,6 +67,16 @@ class LinkBudget:
     frame_bytes: int
     bits_per_s: float
     utilisation: float
+    step_bytes: int = 0  # bytes of one control step: one fleet frame, or one wheels per robot
+    wire_floor_s: float = 0.0  # the time those bytes need at this baud
+
+
+def step_bytes(robots: int, *, fleet_frames: bool) -> int:
+    """Bytes on the wire for one command to each of ``robots`` robots: one ``fleet`` frame
+    (a batch of one is a plain ``wheels``), or one ``wheels`` frame per robot."""
+    if fleet_frames and robots >= 2:
+        return wire_size(FrameType.FLEET, robots)
+    return robots * wire_size(FrameType.WHEELS)
 
 
 def link_budget(
@@ -75,14 +86,21 @@ def link_budget(
     *,
     reply_every: int = 0,
     half_duplex: bool = False,
+    fleet_frames: bool = False,
 ) -> LinkBudget:
     """Downlink load of ``robots`` wheel frames at ``rate_hz`` each (plus replies if the radio
-    is half duplex and robots are polled every ``reply_every`` frames)."""
+    is half duplex and robots are polled every ``reply_every`` frames).
+
+    The same bound holds with fleet frames: a robot's frame credit pays for its slot, so it
+    still gets at most ``rate_hz`` frames per second, and a fleet frame of k >= 2 slots
+    (11 + 4k B) is never longer than the k wheels frames it replaces (11k B)."""
     frame = wire_size(FrameType.WHEELS)
     bits = robots * rate_hz * frame * BITS_PER_BYTE
     if half_duplex and reply_every > 0:
         bits += robots * rate_hz / reply_every * wire_size(FrameType.TELEMETRY) * BITS_PER_BYTE
-    return LinkBudget(robots, rate_hz, baud, frame, bits, bits / baud)
+    step = step_bytes(robots, fleet_frames=fleet_frames)
+    floor = step * BITS_PER_BYTE / baud
+    return LinkBudget(robots, rate_hz, baud, frame, bits, bits / baud, step, floor)
 
 
 def check_capacity(
@@ -93,6 +111,7 @@ def check_capacity(
     max_utilisation: float = 0.9,
     reply_every: int = 0,
     half_duplex: bool = False,
+    fleet_frames: bool = False,
 ) -> LinkBudget:
     """The budget of a valid configuration; raises ConfigError / CapacityError naming the field.
 
@@ -109,7 +128,10 @@ def check_capacity(
         raise ConfigError("max_utilisation", f"must be in (0, 1], got {max_utilisation!r}")
     if not isinstance(reply_every, int) or reply_every < 0:
         raise ConfigError("reply_every", f"must be an integer >= 0, got {reply_every!r}")
-    budget = link_budget(robots, rate_hz, baud, reply_every=reply_every, half_duplex=half_duplex)
+    budget = link_budget(
+        robots, rate_hz, baud, reply_every=reply_every, half_duplex=half_duplex,
+        fleet_frames=fleet_frames,
+    )  # fmt: skip
     if budget.utilisation > max_utilisation:
         fit = max_utilisation * baud / (budget.bits_per_s / rate_hz)
         raise CapacityError(
@@ -251,6 +273,8 @@ class _Robot:
     credit: float = 1.0  # frames this robot may send now (token bucket)
     credit_t: float | None = None
     early_frames: int = 0  # frames sent on arrival, ahead of the robot's slot
+    fleet_frames: int = 0  # slots this robot had in fleet frames
+    fresh_at: float = -math.inf  # arrival of the command no frame has carried yet
 
 
 class Scheduler:
@@ -270,6 +294,13 @@ class Scheduler:
     second, the figure the capacity check uses. Each robot still gets about one frame
     per period (the load the capacity check assumed), but a command that answers a camera
     frame reaches the air with no scheduling delay.
+
+    With ``batch_s`` (fleet frames) the wheel commands of one control step — the same
+    ``t_frame`` — go out together as one ``fleet`` frame: as soon as every robot that is being
+    driven has its command for that frame, or ``batch_s`` after the first of them arrived,
+    whichever comes first (a batch of one goes as ``wheels``). Keying on ``t_frame`` works
+    whether a controller publishes the fleet's commands together or one by one. Stops,
+    keep-alives and stop-all stay per-robot frames.
     """
 
     burst = 2.0  # frames of credit a robot may save up (token bucket depth)
@@ -284,8 +315,12 @@ class Scheduler:
         *,
         max_ttl_ms: float = 1000.0,
         reply_every: int = 0,
+        batch_s: float | None = None,
     ) -> None:
         self.addresses = validate_addresses(addresses)
+        if batch_s is not None and (not _is_number(batch_s) or not 0 <= batch_s <= 0.05):
+            raise ConfigError("batch_ms", f"must be 0..50 ms, got {batch_s!r} s")
+        self.batch_s = batch_s
         if not _is_number(rate_hz) or not math.isfinite(rate_hz) or rate_hz <= 0:
             raise ConfigError("rate_hz", f"must be a positive finite number, got {rate_hz!r}")
         if not _is_number(max_ttl_ms) or not math.isfinite(max_ttl_ms) or max_ttl_ms <= 0:
@@ -314,6 +349,11 @@ class Scheduler:
         # Capture times (t_frame) of the commands that went out on arrival since the caller
         # last cleared this list: the gateway turns them into capture -> bytes latencies.
         self.fresh_t_frames: list[float] = []
+        # (index in the list due() returned, rid, command) of each command that went out,
+        # since the caller last cleared it: the gateway stamps each one's time on the air.
+        self.fresh_sent: list[tuple[int, int, Command]] = []
+        self.fleet_frames = 0
+        self.fleet_slots = 0
 
     # -- input --------------------------------------------------------------------------
     def submit(self, obj: Any, now: float) -> str:
@@ -348,6 +388,7 @@ class Scheduler:
         robot.command = command
         robot.received = now
         robot.fresh = True
+        robot.fresh_at = now
         self.accepted += 1
         return "accepted"
 
@@ -367,6 +408,7 @@ class Scheduler:
         robot.received = now
         robot.last_stop_reason = reason
         robot.fresh = reason != "stop-all"  # a stop goes out at once; stop-all already did
+        robot.fresh_at = now
 
     # -- output -------------------------------------------------------------------------
     def next_due(self) -> float:
@@ -382,7 +424,7 @@ class Scheduler:
                 break
             when += self.slot
             k = (k + 1) % len(self._order)
-        early = [self._credit_time(r) for r in self._order if r.fresh]
+        early = [self._fresh_time(r) for r in self._order if r.fresh]
         expiry = [r.received + self._ttl_s(r.command) for r in self._order if r.command]
         return min([when, *early, *expiry])
 
@@ -399,23 +441,103 @@ class Scheduler:
                 robot.ttl_stops += 1
                 self._stop(robot, now, "ttl")  # a stale command: stop goes out at once
             if robot.fresh and self._refill(robot, now) >= 1.0 - 1e-9:
+                if self._batched(robot):
+                    continue  # goes in a fleet frame, below
                 robot.early_frames += 1
                 if robot.command is not None:
                     self.fresh_t_frames.append(robot.command.t_frame)
+                    self.fresh_sent.append((len(frames), robot.rid, robot.command))
                 frames.append(self._frame_for(robot, now))
+        if self.batch_s is not None:
+            self._flush_batches(now, frames)
         budget = len(self._order)
         while self._next <= now and budget > 0:
             budget -= 1
             robot = self._order[self._cursor]
             self._cursor = (self._cursor + 1) % len(self._order)
             self._next += self.slot
-            if now - robot.last_sent < keep:
-                continue  # an early frame already served this period
+            if now - robot.last_sent < keep or (robot.fresh and self._batched(robot)):
+                continue  # an early frame already served this period, or a batch will
             frames.append(self._frame_for(robot, now))
         if self._next <= now:
             self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
             self._next = now + self.slot
         return frames
+
+    # -- fleet frames -------------------------------------------------------------------
+    def _batched(self, robot: _Robot) -> bool:
+        """A fresh wheel command that waits for the rest of its control step."""
+        return self.batch_s is not None and robot.command is not None
+
+    def pending(self) -> bool:
+        """Commands are waiting for the rest of their control step (the caller should wake
+        up at ``next_due()``)."""
+        return any(r.fresh and self._batched(r) for r in self._order)
+
+    def _flush_batches(self, now: float, frames: list[DownFrame]) -> None:
+        """Groups the fresh wheel commands by ``t_frame``; sends a group that is complete
+        (every robot being driven has its command for that frame, sent or waiting) or whose
+        first command has waited ``batch_s``. Built per call: nothing is kept between calls."""
+        groups: dict[float, list[tuple[_Robot, Command]]] = {}
+        for robot in self._order:
+            if robot.fresh and robot.command is not None:
+                groups.setdefault(robot.command.t_frame, []).append((robot, robot.command))
+        if not groups:
+            return
+        driving = 0
+        step: dict[float, int] = {}  # t_frame -> robots whose current command answers it
+        for robot in self._order:
+            if robot.command is not None:
+                driving += 1
+                step[robot.command.t_frame] = step.get(robot.command.t_frame, 0) + 1
+        window = self.batch_s or 0.0
+        for t_frame, members in groups.items():
+            complete = step[t_frame] == driving
+            waited = now - min(r.fresh_at for r, _ in members) >= window - 1e-9
+            if not (complete or waited):
+                continue
+            ready = [(r, c) for r, c in members if self._refill(r, now) >= 1.0 - 1e-9]
+            if len(ready) == 1:
+                robot, command = ready[0]
+                robot.early_frames += 1
+                self.fresh_t_frames.append(command.t_frame)
+                self.fresh_sent.append((len(frames), robot.rid, command))
+                frames.append(self._frame_for(robot, now))
+            elif ready:
+                frames.append(self._fleet_frame(ready, now, len(frames)))
+
+    def _fleet_frame(self, ready: list[tuple[_Robot, Command]], now: float, index: int) -> Fleet:
+        """One fleet frame for ``ready``; each robot's slot is paid with its frame credit.
+        Its ttl is the shortest time any of the commands has left."""
+        ttl_ms = math.inf
+        wheels = []
+        for robot, command in ready:
+            ttl_ms = min(ttl_ms, (self._ttl_s(command) - (now - robot.received)) * 1000.0)
+            wheels.append((robot.addr, pwm_from_u(command.u_left), pwm_from_u(command.u_right)))
+            robot.credit -= 1.0
+            robot.fresh = False
+            robot.last_sent = now
+            robot.driving = True
+            robot.frames += 1
+            robot.wheels_frames += 1
+            robot.fleet_frames += 1
+            robot.early_frames += 1
+            self.fresh_t_frames.append(command.t_frame)
+            self.fresh_sent.append((index, robot.rid, command))
+        seq = self._broadcast_seq
+        self._broadcast_seq = (seq + 1) & 0xFF
+        self.fleet_frames += 1
+        self.fleet_slots += len(wheels)
+        ttl = int(max(1.0, min(65535.0, math.floor(ttl_ms))))
+        return Fleet(seq, ttl, tuple(sorted(wheels)))
+
+    def _fresh_time(self, robot: _Robot) -> float:
+        """When a fresh command may go: credit permitting, and for a batched one when its
+        batch times out (a complete batch went out in ``due`` already)."""
+        when = self._credit_time(robot)
+        if self._batched(robot):
+            when = max(when, robot.fresh_at + self.batch_s)  # type: ignore[operator]
+        return when
 
     def _refill(self, robot: _Robot, now: float) -> float:
         if robot.credit_t is not None:
@@ -484,6 +606,7 @@ class Scheduler:
                 "frames": robot.frames,
                 "wheels_frames": robot.wheels_frames,
                 "stop_frames": robot.stop_frames,
+                "fleet_frames": robot.fleet_frames,
                 "ttl_stops": robot.ttl_stops,
                 "stop_reason": None if fresh else robot.last_stop_reason,
             }
@@ -498,5 +621,7 @@ class Scheduler:
             "out_of_order": self.out_of_order,
             "ttl_clamped": self.ttl_clamped,
             "slots_skipped": self.slots_skipped,
+            "fleet_frames": self.fleet_frames,
+            "fleet_slots": self.fleet_slots,
             "last_reject": self.last_reject,
         }

@@ -16,6 +16,7 @@ import pytest
 
 from radio.codec import (
     Ack,
+    Fleet,
     FrameDecoder,
     Status,
     Stop,
@@ -72,6 +73,38 @@ def test_stop_all_stops_everyone_and_counts_as_valid():
     assert not core.pwm.any() and core.stop_alls == 1
     assert core.tick(0.8) == []  # the stop-all reset the timers
     assert len(core.tick(0.91)) == 16
+
+
+def test_fleet_frame_each_robot_takes_its_slot():
+    core = FirmwareCore(addresses=[1, 2, 7])
+    frame = Fleet(0, 400, ((1, 16384, -16384), (2, 32767, 0), (9, 5, 5)))  # 9: not here
+    assert core.handle(frame, now=1.0) is None  # a broadcast: nobody answers
+    assert core.wheels[1] == pytest.approx([0.5, -0.5], abs=1e-4)
+    assert core.pwm[2].tolist() == [32767, 0] and core.pwm[9].tolist() == [0, 0]
+    assert core.fleet_frames[[1, 2, 7, 9]].tolist() == [1, 1, 0, 0]
+    assert core.timed_out[7]  # no slot for 7: the frame is not for it
+    assert core.frames[1] == 0  # unicast counters (and their seq) untouched
+
+
+def test_fleet_ttl_stops_a_robot_before_the_500ms_timeout():
+    core = FirmwareCore(addresses=[0, 1])
+    core.handle(Fleet(0, 100, ((0, 1000, 1000), (1, 2000, 2000))), now=5.0)
+    core.handle(Wheels(1, 0, 3000, 3000), now=5.05)  # a unicast frame: the 500 ms again
+    assert core.tick(5.099) == []
+    assert core.tick(5.101) == [0]  # the fleet frame's ttl, not 500 ms
+    assert core.pwm[1].tolist() == [3000, 3000]
+    assert core.tick(5.05 + FIRMWARE_TIMEOUT_S + 1e-6) == [1]
+    core.handle(Fleet(1, 60000, ((0, 7, 7),)), now=6.0)  # a long ttl: capped at 500 ms
+    assert core.tick(6.0 + FIRMWARE_TIMEOUT_S - 1e-6) == []
+    assert core.tick(6.0 + FIRMWARE_TIMEOUT_S + 1e-6) == [0]
+
+
+def test_broadcast_seq_gaps_are_counted():
+    core = FirmwareCore(addresses=[3])
+    for seq in [10, 11, 13]:
+        core.handle(Fleet(seq, 100, ((3, 1, 1),)), now=0.0)
+    core.handle(StopAll(14), now=0.0)
+    assert core.broadcast_lost == 1
 
 
 def test_seq_gaps_count_lost_frames_with_wraparound():
