@@ -81,6 +81,10 @@ class RadioConfig(_Cfg):
     rate_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = (
         40.0  # frames/s per robot, above the camera fps
     )
+    # one broadcast frame per control step for every robot of this radio (protocol
+    # extension 1); false for robots on firmware without it (radio/PROTOCOL.md 3.1)
+    fleet_frames: bool = True
+    batch_ms: Annotated[float, msgspec.Meta(ge=0.0, le=50.0)] = 2.0  # wait for a step's rest
 
 
 class ZenohConfig(_Cfg):

@@ -1,7 +1,7 @@
 """The radio-gateway component: ``P/robot/<rid>/cmd`` of the robots on one radio -> bytes.
 
 A thin zenoh shell around :class:`radio.gateway.RadioGateway` (scheduler, ttl watchdog,
-serial link). Commands are handed over straight from zenoh's callback thread (the gateway is
+serial link; one fleet frame per control step unless ``fleet_frames`` is off). Commands are handed over straight from zenoh's callback thread (the gateway is
 thread-safe), link statistics go to ``P/radio/<name>/state`` (latched), and losing the zenoh
 session — the session closing, or a client that no longer reaches any router — puts
 ``stop-all`` on the wire at once. Shutdown writes ``stop-all`` before it returns.
@@ -36,6 +36,8 @@ class RadioService:
         *,
         baud: int = 115200,
         rate_hz: float = 30.0,
+        fleet_frames: bool = True,
+        batch_ms: float = 2.0,
         watch_router: bool = False,
     ) -> None:
         self.bus = bus
@@ -43,8 +45,9 @@ class RadioService:
         self.radio = name
         self.watch_router = watch_router
         self.gateway = RadioGateway(
-            name, url, dict(addresses), baud=baud, rate_hz=rate_hz, on_stats=self._post_stats
-        )
+            name, url, dict(addresses), baud=baud, rate_hz=rate_hz, fleet_frames=fleet_frames,
+            batch_ms=batch_ms, on_stats=self._post_stats,
+        )  # fmt: skip
         self.rids = set(addresses)
         self.bad_commands = 0
         self._stop = asyncio.Event()

@@ -92,6 +92,41 @@ class Fleet:
             close()
 
 
+class FirmwareRadios:
+    """Simulated robot firmware on more radios than the world's own: each ``(url, {address:
+    rid})`` gets a ``SimFirmware`` whose wheels drive the world's robots.
+
+    Why: ``WorldService`` reads one radio; a fleet of more than 16 robots needs one radio per
+    16 (4-bit addresses), each with its own gateway, pty and baud rate.
+    """
+
+    name = "radios"
+
+    def __init__(self, bus: Bus, world: SimWorld, radios: list[tuple[str, dict[int, int]]]):
+        self.bus, self.world, self.radios = bus, world, radios
+        self.firmware: list = []
+
+    async def startup(self) -> None:
+        from sim.firmware import SimFirmware
+
+        for url, rids in self.radios:
+
+            def on_wheels(addr, left, right, now, rids=rids):  # firmware threads
+                rid = rids.get(addr)
+                if rid is not None:
+                    self.bus.post(self.world.command, rid, left, right)
+
+            fw = SimFirmware(url, addresses=list(rids), on_wheels=on_wheels, log_events=False)
+            self.firmware.append(fw.start())
+
+    async def run(self) -> None:
+        await asyncio.Event().wait()
+
+    async def shutdown(self) -> None:
+        for fw in self.firmware:
+            await asyncio.to_thread(fw.close)
+
+
 def build_fleet(
     bus: Bus,
     scn: Scenario,

@@ -265,6 +265,8 @@ def _radios(bus, cfg, client: bool) -> list:
                     addresses,
                     baud=radio.baud,
                     rate_hz=radio.rate_hz,
+                    fleet_frames=radio.fleet_frames,
+                    batch_ms=radio.batch_ms,
                     watch_router=client,
                 )
             )

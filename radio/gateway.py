@@ -132,7 +132,7 @@ class RadioGateway:
         self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
         # capture -> last byte on the air, ms, of every command carried (the UART model)
         self.air_ms: collections.deque[float] = collections.deque(maxlen=100_000)
-        # since the last stats(): (t_frame, capture -> on air ms, issued -> on air ms)
+        # since the last stats(): (t_frame, capture -> air ms, arrival here -> air ms)
         self._air_new: list[tuple[float, float, float]] = []
         self._started = self._clock()
         self.link = SerialLink(
@@ -271,13 +271,12 @@ class RadioGateway:
 
     def _stamp_air(self, ends: list[float], now: float, wall: float) -> None:
         """Caller holds _lock. Each command carried: capture -> its frame's last byte on the
-        air, and issued -> on the air (the radio's own part), from the UART model's ``ends``
-        (monotonic) moved onto the commands' wall clock."""
-        for index, _rid, command in self.scheduler.fresh_sent:
-            on_air = wall + (ends[index] - now)
-            air = (on_air - command.t_frame) * 1e3
+        air (the UART model's ``ends``, monotonic, moved onto the commands' wall clock), and
+        arrival here -> on the air (the gateway's own part, on its own clock)."""
+        for index, _rid, command, received in self.scheduler.fresh_sent:
+            air = (wall + (ends[index] - now) - command.t_frame) * 1e3
             self.air_ms.append(air)
-            self._air_new.append((command.t_frame, air, (on_air - command.t) * 1e3))
+            self._air_new.append((command.t_frame, air, (ends[index] - received) * 1e3))
         del self._air_new[:-10_000]  # bounded if nobody reads stats
 
     def _sample(self, now: float) -> None:
@@ -376,7 +375,7 @@ class RadioGateway:
                 "recent": [round(x, 3) for x in fresh],
             }
             # capture -> on the air (UART model) of the commands carried since the last call:
-            # recent = [t_frame, capture -> air ms, issued -> air ms] per command
+            # recent = [t_frame, capture -> air ms, arrival at the gateway -> air ms] each
             air, self._air_new = self._air_new, []
             air_ms = [a for _, a, _ in air]
             out["air_ms"] = {

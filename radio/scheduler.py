@@ -349,9 +349,9 @@ class Scheduler:
         # Capture times (t_frame) of the commands that went out on arrival since the caller
         # last cleared this list: the gateway turns them into capture -> bytes latencies.
         self.fresh_t_frames: list[float] = []
-        # (index in the list due() returned, rid, command) of each command that went out,
-        # since the caller last cleared it: the gateway stamps each one's time on the air.
-        self.fresh_sent: list[tuple[int, int, Command]] = []
+        # (index in the list due() returned, rid, command, its arrival) of each command that
+        # went out, since the caller last cleared it: the gateway stamps its time on the air.
+        self.fresh_sent: list[tuple[int, int, Command, float]] = []
         self.fleet_frames = 0
         self.fleet_slots = 0
 
@@ -446,11 +446,12 @@ class Scheduler:
                 robot.early_frames += 1
                 if robot.command is not None:
                     self.fresh_t_frames.append(robot.command.t_frame)
-                    self.fresh_sent.append((len(frames), robot.rid, robot.command))
+                    self.fresh_sent.append((len(frames), robot.rid, robot.command, robot.received))
                 frames.append(self._frame_for(robot, now))
         if self.batch_s is not None:
             self._flush_batches(now, frames)
         budget = len(self._order)
+        keepalive: list[tuple[_Robot, Command]] = []  # driven robots, with fleet frames
         while self._next <= now and budget > 0:
             budget -= 1
             robot = self._order[self._cursor]
@@ -458,7 +459,16 @@ class Scheduler:
             self._next += self.slot
             if now - robot.last_sent < keep or (robot.fresh and self._batched(robot)):
                 continue  # an early frame already served this period, or a batch will
+            command = robot.command
+            live = command is not None and not self._stale(robot, command, now)
+            if self.batch_s is not None and live:
+                keepalive.append((robot, command))  # type: ignore[arg-type]
+                continue
             frames.append(self._frame_for(robot, now))
+        if len(keepalive) == 1:
+            frames.append(self._frame_for(keepalive[0][0], now))
+        elif keepalive:  # after a stall: one frame, not a burst of wheels ahead of the next step
+            frames.append(self._fleet_frame(keepalive, now, len(frames), fresh=False))
         if self._next <= now:
             self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
             self._next = now + self.slot
@@ -501,19 +511,23 @@ class Scheduler:
                 robot, command = ready[0]
                 robot.early_frames += 1
                 self.fresh_t_frames.append(command.t_frame)
-                self.fresh_sent.append((len(frames), robot.rid, command))
+                self.fresh_sent.append((len(frames), robot.rid, command, robot.received))
                 frames.append(self._frame_for(robot, now))
             elif ready:
                 frames.append(self._fleet_frame(ready, now, len(frames)))
 
-    def _fleet_frame(self, ready: list[tuple[_Robot, Command]], now: float, index: int) -> Fleet:
-        """One fleet frame for ``ready``; each robot's slot is paid with its frame credit.
-        Its ttl is the shortest time any of the commands has left."""
+    def _fleet_frame(
+        self, ready: list[tuple[_Robot, Command]], now: float, index: int, *, fresh: bool = True
+    ) -> Fleet:
+        """One fleet frame for ``ready``; each robot's slot is paid with its frame credit
+        (a keep-alive, ``fresh=False``, may borrow). Its ttl is the shortest time any of the
+        commands has left."""
         ttl_ms = math.inf
         wheels = []
         for robot, command in ready:
             ttl_ms = min(ttl_ms, (self._ttl_s(command) - (now - robot.received)) * 1000.0)
             wheels.append((robot.addr, pwm_from_u(command.u_left), pwm_from_u(command.u_right)))
+            self._refill(robot, now)
             robot.credit -= 1.0
             robot.fresh = False
             robot.last_sent = now
@@ -521,9 +535,10 @@ class Scheduler:
             robot.frames += 1
             robot.wheels_frames += 1
             robot.fleet_frames += 1
-            robot.early_frames += 1
-            self.fresh_t_frames.append(command.t_frame)
-            self.fresh_sent.append((index, robot.rid, command))
+            if fresh:
+                robot.early_frames += 1
+                self.fresh_t_frames.append(command.t_frame)
+                self.fresh_sent.append((index, robot.rid, command, robot.received))
         seq = self._broadcast_seq
         self._broadcast_seq = (seq + 1) & 0xFF
         self.fleet_frames += 1

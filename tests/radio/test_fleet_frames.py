@@ -45,7 +45,7 @@ def test_a_complete_step_is_one_fleet_frame():
     (frame,) = sched.due(0.0)
     assert isinstance(frame, Fleet) and len(frame.wheels) == 16
     assert frame.wheels == tuple((a, pwm_from_u(a / 20), pwm_from_u(-a / 20)) for a in range(16))
-    assert [i for i, _, _ in sched.fresh_sent] == [0] * 16
+    assert [i for i, _, _, _ in sched.fresh_sent] == [0] * 16
     assert len(encode(frame)) == wire_size(FrameType.FLEET) == 75
     assert not sched.pending() and sched.counters()["fleet_frames"] == 1
 
@@ -113,6 +113,22 @@ def test_a_keepalive_never_takes_a_command_out_of_its_batch():
     assert [f.addr for f in sched.due(0.0401)] == [1]  # robot 1's keep-alive; 0 still waits
     (frame,) = sched.due(0.0399 + BATCH)
     assert isinstance(frame, Wheels) and frame.addr == 0
+
+
+def test_keepalives_after_a_stall_are_one_fleet_frame():
+    """A loop that stalled a whole period owes every robot its keep-alive: one fleet frame,
+    not 16 wheels frames (15 ms of wire) queued ahead of the next control step."""
+    sched = fleet_scheduler(16)
+    for rid in range(16):
+        sched.submit(cmd(rid, 1, 1.0, ttl_ms=500.0), now=0.0)
+    sched.due(0.0)
+    sched.fresh_sent.clear()  # as the gateway does after each due()
+    frames = sched.due(0.2)  # nothing for 200 ms: every slot is due at once
+    fleet = [f for f in frames if isinstance(f, Fleet)]
+    assert len(frames) == 1 and len(fleet[0].wheels) == 16
+    assert fleet[0].ttl_ms == 300  # what the commands have left
+    assert sched.fresh_sent == []  # a keep-alive carries no new command
+    assert isinstance(sched.due(0.6)[0], Stop)  # stale commands: stops, one by one
 
 
 def test_fleet_ttl_is_the_shortest_remaining():
@@ -192,8 +208,9 @@ def test_property_no_command_waits_longer_than_the_bound(n, steps):
                 if isinstance(frame, Fleet):
                     addrs = [a for a, _, _ in frame.wheels]
                     assert len(addrs) >= 2 and len(set(addrs)) == len(addrs)
-            for _, rid, command in sched.fresh_sent:
+            for _, rid, command, received in sched.fresh_sent:
                 t_arr, steady = carried.pop((rid, command.t_frame))
+                assert received == t_arr
                 assert now - t_arr <= (BATCH if steady else BATCH + 1 / rate) + 1e-9
             sched.fresh_sent.clear()
             sched.fresh_t_frames.clear()
@@ -274,9 +291,9 @@ async def test_gateway_sends_one_fleet_frame_per_step_to_the_firmware(tmp_path):
     air = stats["air_ms"]
     assert air["n"] == 30 * 16
     steps: dict[float, list[tuple[float, float]]] = {}
-    for t_frame, capture_to_air, issued_to_air in air["recent"]:
-        assert capture_to_air >= issued_to_air > 0
-        steps.setdefault(t_frame, []).append((capture_to_air, issued_to_air))
+    for t_frame, capture_to_air, arrival_to_air in air["recent"]:
+        assert capture_to_air >= arrival_to_air > 0
+        steps.setdefault(t_frame, []).append((capture_to_air, arrival_to_air))
     # The first step goes per robot (nobody was driven yet), and the robot whose slot came
     # first spent its credit on an idle stop: it catches up within a few steps.
     fleet_steps = list(steps.values())[5:]
