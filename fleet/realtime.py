@@ -86,6 +86,7 @@ class Fleet:
     recorder: Recorder
     radio: object | None = None  # RadioService when commands go through the radio bytes
     closers: list = field(default_factory=list)  # things to close after the run (ptys)
+    radios: list = field(default_factory=list)  # every RadioService, one per 16 robots
 
     def close(self) -> None:
         for close in self.closers:
@@ -139,30 +140,33 @@ def build_fleet(
     """Components for ``scn`` on ``bus`` (world -> missions -> controller -> vision).
 
     ``radio``: commands go controller -> radio gateway -> bytes on a pty pair -> simulated
-    robot firmware -> world, as with real robots; otherwise the world takes the commands
-    from zenoh directly. ``controller_log``: the controller's replay log goes there."""
+    robot firmware -> world, as with real robots (one radio, pty and gateway per 16 robots);
+    otherwise the world takes the commands from zenoh directly. ``controller_log``: the
+    controller's replay log goes there."""
     geom = scn.camera.geometry()
     world = SimWorld.from_scenario(scn)
     ids = world.ids
     markers = dict(zip(ids, world.marker_ids, strict=True))
     recorder = Recorder(ids)
     closers = []
-    radio_svc = None
-    radio_kw = {}
+    radio_svcs: list = []
+    firmware: list[tuple[str, dict[int, int]]] = []  # robot ends: (url, address -> rid)
     if radio:
         from fleet.radio_service import RadioService
         from radio.scheduler import assign_addresses
         from sim.firmware import PtyRadio
 
-        if len(ids) > 16:
-            raise ValueError("robots: one simulated radio carries at most 16 robots")
-        addresses = assign_addresses(ids)[0]  # rid -> 4-bit address
-        pty = PtyRadio()
-        closers.append(pty.close)
-        # The radio's rate sits above the camera's, so each command goes out on arrival.
-        radio_svc = RadioService(bus, "radio0", pty.host_port, addresses, rate_hz=1.25 * fps)
-        radio_kw = {"radio_url": pty.robot_port,
-                    "radio_addresses": {a: r for r, a in addresses.items()}}  # fmt: skip
+        for k, addresses in enumerate(assign_addresses(ids)):  # rid -> 4-bit address
+            pty = PtyRadio(name=f"radio{k}")
+            closers.append(pty.close)
+            # The radio's rate sits above the camera's, so each command goes out on arrival.
+            radio_svcs.append(
+                RadioService(bus, f"radio{k}", pty.host_port, addresses, rate_hz=1.25 * fps)
+            )
+            firmware.append((pty.robot_port, {a: r for r, a in addresses.items()}))
+    radio_kw = {}
+    if firmware:
+        radio_kw = {"radio_url": firmware[0][0], "radio_addresses": firmware[0][1]}
     world_svc = WorldService(bus, world, cam=cam, fps=fps, on_truth=recorder.on_truth, **radio_kw)
     vision = VisionService(
         bus, markers, cam=cam, detector=scn.detector, fps=fps, width=geom.width,
@@ -176,10 +180,13 @@ def build_fleet(
     )  # fmt: skip
     manager = MissionManager(ids, scn.cameras)
     missions = MissionService(bus, manager)
-    comps = [world_svc, missions, controller, vision]
-    if radio_svc is not None:
-        comps.insert(1, radio_svc)
-    return Fleet(comps, world_svc, vision, controller, missions, recorder, radio_svc, closers)
+    comps = [world_svc, *radio_svcs, missions, controller, vision]
+    if len(firmware) > 1:  # the world reads the first radio, these the others
+        comps.insert(1, FirmwareRadios(bus, world, firmware[1:]))
+    first = radio_svcs[0] if radio_svcs else None
+    return Fleet(
+        comps, world_svc, vision, controller, missions, recorder, first, closers, radio_svcs
+    )
 
 
 async def submit_missions(

@@ -126,3 +126,29 @@ def test_demo_stopped_by_ctrl_c_reports_the_time_it_ran(tmp_path):
     assert 5 <= int(ran[0]) <= 15 and abs(report["elapsed_s"] - int(ran[0])) <= 0.5
     assert "in real time" in text and "900 s in real time" not in text
     assert "after the first 20 s (settle)" in text  # the rms columns are – : not settled yet
+
+
+def test_build_fleet_gives_more_than_16_robots_one_radio_per_16():
+    """20 robots through the radio bytes: two radios (16 + 4), each its own pty and gateway
+    with fleet frames on; the world reads the first radio's firmware, FirmwareRadios the
+    second's. Built only: nothing is started."""
+    asyncio.run(_build_20())
+
+
+async def _build_20():
+    from fleet.realtime import FirmwareRadios
+    from sim.fleet_scenarios import circles_scenario
+
+    settings = ZenohSettings(mode="peer", listen=(free_tcp_endpoint(),), site="rt20")
+    with session(settings) as s:
+        fleet = build_fleet(Bus(s, settings.site), circles_scenario(20), fps=20.0, radio=True)
+        try:
+            assert [r.radio for r in fleet.radios] == ["radio0", "radio1"]
+            assert [len(r.rids) for r in fleet.radios] == [16, 4]
+            assert fleet.radio is fleet.radios[0]
+            assert all(r.gateway.fleet_frames for r in fleet.radios)
+            extra = [c for c in fleet.components if isinstance(c, FirmwareRadios)]
+            assert len(extra) == 1 and sorted(extra[0].radios[0][1].values()) == [17, 18, 19, 20]
+            assert sorted(fleet.world.radio_addresses.values()) == list(range(1, 17))
+        finally:
+            fleet.close()
