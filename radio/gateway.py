@@ -128,10 +128,10 @@ class RadioGateway:
         self._samples: collections.deque[tuple[float, int]] = collections.deque()
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
         # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
-        self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
         self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
         # capture -> last byte on the air, ms, of every command carried (the UART model)
-        self.air_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        self.air_ms: collections.deque[float] = collections.deque(maxlen=4096)
         # since the last stats(): (t_frame, capture -> air ms, arrival here -> air ms)
         self._air_new: list[tuple[float, float, float]] = []
         self._started = self._clock()

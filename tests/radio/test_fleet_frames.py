@@ -302,3 +302,46 @@ async def test_gateway_sends_one_fleet_frame_per_step_to_the_firmware(tmp_path):
         assert max(a for a, _ in lat) - min(a for a, _ in lat) < 1e-2
         assert min(i for _, i in lat) >= stats["wire_floor_ms"] - 1e-3
     assert len(gw._air_new) == 0 and len(gw.air_ms) == 30 * 16
+
+
+async def test_gateway_memory_stays_flat_per_step(tmp_path):
+    """Nothing the gateway keeps grows with the number of control steps: after its bounded
+    windows are full, 400 more steps of 16 robots allocate (net) almost nothing in radio/."""
+    import tracemalloc
+
+    addresses = {rid: rid - 1 for rid in range(1, 17)}
+    with PtyRadio(921600, link_dir=tmp_path, name="radio0") as radio:  # 200 steps/s fit
+        gw = RadioGateway(
+            "radio0", radio.host_port, addresses, baud=921600, rate_hz=250.0, fleet_frames=True
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(gw.run(stop))
+
+        async def steps(k0: int, n: int) -> None:
+            for step in range(k0, k0 + n):
+                t_frame = time.time()
+                for rid in addresses:
+                    gw.submit(cmd(rid, step, t_frame, u=0.1, t=t_frame))
+                if step % 30 == 0:
+                    gw.stats()  # as the 1 Hz publisher does: drains the per-stats lists
+                await asyncio.sleep(0.005)
+
+        try:
+            assert await gw.wait_connected(3.0)
+            tracemalloc.start()  # traced from the start: a value replaced in a full window
+            await steps(0, 300)  # nets out; 4096 samples fill in 256 steps of 16 robots
+            before = tracemalloc.take_snapshot()
+            await steps(300, 400)
+            after = tracemalloc.take_snapshot()
+            tracemalloc.stop()
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 3.0)
+    ours = [tracemalloc.Filter(True, "*/radio/*.py")]
+    grown = sum(
+        s.size_diff
+        for s in after.filter_traces(ours).compare_to(before.filter_traces(ours), "filename")
+    )
+    assert gw.stats()["commands"]["fleet_frames"] >= 600
+    print(f"\nradio/ net allocation over 400 steps: {grown} B")
+    assert grown < 64 * 1024, grown
