@@ -299,8 +299,10 @@ class Scheduler:
     ``t_frame`` — go out together as one ``fleet`` frame: as soon as every robot that is being
     driven has its command for that frame, or ``batch_s`` after the first of them arrived,
     whichever comes first (a batch of one goes as ``wheels``). Keying on ``t_frame`` works
-    whether a controller publishes the fleet's commands together or one by one. Stops,
-    keep-alives and stop-all stay per-robot frames.
+    whether a controller publishes the fleet's commands together or one by one. Stops and
+    stop-all stay per-robot frames, and so does a keep-alive, unless several fall due in one
+    call (after a stall): those go as one fleet frame rather than a burst of wheels frames
+    queued ahead of the next step.
     """
 
     burst = 2.0  # frames of credit a robot may save up (token bucket depth)
