@@ -181,6 +181,11 @@ async def _bench(
         raise RuntimeError("no command reached the radio: nothing to measure")
     air = air_figures([x for st in states for x in _recent(st, "air_ms")], n)
     floors = [st.stats["wire_floor_ms"] for st in states if "wire_floor_ms" in st.stats]
+    last_state = {st.radio: st.stats for st in states}  # each radio's counters at the end
+    counters = {
+        k: sum((st.get("commands") or {}).get(k, 0) for st in last_state.values())
+        for k in ("steps_complete", "steps_timed_out", "keepalive_fleet_frames", "slots_skipped")
+    }
     air.update(_air_keys(air.pop("last"), air.pop("median"), air.pop("radio"), max(floors)))
     return {
         "robots": n,
@@ -199,6 +204,7 @@ async def _bench(
         "radios": len(radios),
         "baud": baud,
         "fleet_frames": fleet_frames,
+        **counters,
         "layout": "camera host (world, vision, firmware) + controller host (controller, radio)",
     }
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import math
 import threading
 import time
@@ -127,6 +126,8 @@ class RadioGateway:
         self._last_stats_error: str | None = None
         self._samples: collections.deque[tuple[float, int]] = collections.deque()
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+        self._flush_wake = threading.Event()  # a command arrived: look at the batch bound
+        self._flush_stop = threading.Event()
         # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
         self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
@@ -156,12 +157,8 @@ class RadioGateway:
             # Send it from this thread, now: no hop through the loop, whose turn may be
             # taken by the very controller step that produced the command.
             self._tick()
-            with self._lock:
-                pending = self.scheduler.pending()
-            if pending:  # a step still incomplete: the loop must wake at its batch bound
-                loop, event = wake
-                with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
-                    loop.call_soon_threadsafe(event.set)
+            if self.fleet_frames:  # a step still incomplete goes at its bound: see _flush_loop
+                self._flush_wake.set()
         return result
 
     def on_session_lost(self) -> None:
@@ -201,6 +198,11 @@ class RadioGateway:
         stop-all and closes the port. Returns only after the stop-all was handed to the OS
         (or the port was down, which ``stats()['shutdown_stop_all_written']`` reports)."""
         self.link.start()
+        flusher = threading.Thread(target=self._flush_loop, name=f"radio-{self.name}-batch")
+        flusher.daemon = True
+        self._flush_stop.clear()
+        if self.fleet_frames:
+            flusher.start()
         stop_wait = asyncio.ensure_future(stop_event.wait())
         woke = asyncio.Event()
         self._wake = (asyncio.get_running_loop(), woke)
@@ -224,7 +226,32 @@ class RadioGateway:
         finally:
             self._wake = None
             stop_wait.cancel()
+            self._flush_stop.set()
+            self._flush_wake.set()
+            if flusher.is_alive():
+                flusher.join(1.0)
             self.shutdown()
+
+    def _flush_loop(self) -> None:
+        """Sends a control step whose batch timed out (a robot's command late or missing)
+        at its bound, from this thread: the asyncio loop may be busy with the very
+        controller step that is publishing the rest."""
+        while not self._flush_stop.is_set():
+            with self._lock:
+                deadline = self.scheduler.batch_deadline()
+            if deadline is None:
+                self._flush_wake.wait()
+            elif (delay := deadline - self._clock()) > 0:
+                self._flush_wake.wait(delay)
+            else:
+                self._tick()
+                with self._lock:
+                    again = self.scheduler.batch_deadline()
+                if again is None or again > self._clock():
+                    continue
+                # it could not go (the port is down): look again later, never spin
+                self._flush_stop.wait(self._tick_s if self.link.connected else 0.02)
+            self._flush_wake.clear()
 
     def shutdown(self) -> bool:
         """Stop-all, wait for it to be written (bounded), close the port. Idempotent; blocks

@@ -275,6 +275,7 @@ class _Robot:
     early_frames: int = 0  # frames sent on arrival, ahead of the robot's slot
     fleet_frames: int = 0  # slots this robot had in fleet frames
     fresh_at: float = -math.inf  # arrival of the command no frame has carried yet
+    left_out: bool = False  # its step went without it (no credit): it goes alone, at credit
 
 
 class Scheduler:
@@ -356,6 +357,9 @@ class Scheduler:
         self.fresh_sent: list[tuple[int, int, Command, float]] = []
         self.fleet_frames = 0
         self.fleet_slots = 0
+        self.steps_complete = 0  # batches sent because every driven robot's command was in
+        self.steps_timed_out = 0  # batches sent after waiting batch_s
+        self.keepalive_fleet_frames = 0  # keep-alives due together, sent as one fleet frame
 
     # -- input --------------------------------------------------------------------------
     def submit(self, obj: Any, now: float) -> str:
@@ -391,6 +395,7 @@ class Scheduler:
         robot.received = now
         robot.fresh = True
         robot.fresh_at = now
+        robot.left_out = False
         self.accepted += 1
         return "accepted"
 
@@ -470,6 +475,7 @@ class Scheduler:
         if len(keepalive) == 1:
             frames.append(self._frame_for(keepalive[0][0], now))
         elif keepalive:  # after a stall: one frame, not a burst of wheels ahead of the next step
+            self.keepalive_fleet_frames += 1
             frames.append(self._fleet_frame(keepalive, now, len(frames), fresh=False))
         if self._next <= now:
             self.slots_skipped += math.floor((now - self._next) / self.slot) + 1
@@ -479,12 +485,18 @@ class Scheduler:
     # -- fleet frames -------------------------------------------------------------------
     def _batched(self, robot: _Robot) -> bool:
         """A fresh wheel command that waits for the rest of its control step."""
-        return self.batch_s is not None and robot.command is not None
+        return self.batch_s is not None and robot.command is not None and not robot.left_out
 
     def pending(self) -> bool:
         """Commands are waiting for the rest of their control step (the caller should wake
         up at ``next_due()``)."""
         return any(r.fresh and self._batched(r) for r in self._order)
+
+    def batch_deadline(self) -> float | None:
+        """When the earliest waiting command must go (its batch bound, or its credit if
+        later); None when no command waits for its step."""
+        times = [self._fresh_time(r) for r in self._order if r.fresh and self._batched(r)]
+        return min(times) if times else None
 
     def _flush_batches(self, now: float, frames: list[DownFrame]) -> None:
         """Groups the fresh wheel commands by ``t_frame``; sends a group that is complete
@@ -492,7 +504,7 @@ class Scheduler:
         first command has waited ``batch_s``. Built per call: nothing is kept between calls."""
         groups: dict[float, list[tuple[_Robot, Command]]] = {}
         for robot in self._order:
-            if robot.fresh and robot.command is not None:
+            if robot.fresh and robot.command is not None and not robot.left_out:
                 groups.setdefault(robot.command.t_frame, []).append((robot, robot.command))
         if not groups:
             return
@@ -509,6 +521,14 @@ class Scheduler:
             if not (complete or waited):
                 continue
             ready = [(r, c) for r, c in members if self._refill(r, now) >= 1.0 - 1e-9]
+            for robot, _ in members:
+                robot.left_out = True  # those without credit: alone, when it comes
+            if not ready:
+                continue
+            if complete:
+                self.steps_complete += 1
+            else:
+                self.steps_timed_out += 1
             if len(ready) == 1:
                 robot, command = ready[0]
                 robot.early_frames += 1
@@ -640,5 +660,8 @@ class Scheduler:
             "slots_skipped": self.slots_skipped,
             "fleet_frames": self.fleet_frames,
             "fleet_slots": self.fleet_slots,
+            "steps_complete": self.steps_complete,
+            "steps_timed_out": self.steps_timed_out,
+            "keepalive_fleet_frames": self.keepalive_fleet_frames,
             "last_reject": self.last_reject,
         }

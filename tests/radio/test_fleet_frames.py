@@ -131,6 +131,18 @@ def test_keepalives_after_a_stall_are_one_fleet_frame():
     assert isinstance(sched.due(0.6)[0], Stop)  # stale commands: stops, one by one
 
 
+def test_a_step_without_credit_goes_at_the_credit_not_the_bound():
+    sched = Scheduler({0: 0, 1: 1}, 37.5, batch_s=0.05)
+    for rid in range(2):
+        sched.submit(cmd(rid, 1, 1.0), now=0.0)
+    assert isinstance(sched.due(0.0)[0], Fleet)  # both credits spent
+    for rid in range(2):  # the next step 10 ms later: complete, but no credit yet
+        sched.submit(cmd(rid, 2, 1.01), now=0.01)
+    assert sched.due(0.01) == []
+    assert sched.next_due() == pytest.approx(1 / 37.5)  # not 0.01 + 50 ms
+    assert [type(f) for f in sched.due(1 / 37.5)] == [Wheels, Wheels]
+
+
 def test_fleet_ttl_is_the_shortest_remaining():
     sched = fleet_scheduler(2)
     sched.submit(cmd(0, 1, 1.0, ttl_ms=300.0), now=0.0)
@@ -260,7 +272,11 @@ async def test_gateway_sends_one_fleet_frame_per_step_to_the_firmware(tmp_path):
     earlier than the wire floor after its hand-over."""
     addresses = {rid: rid - 1 for rid in range(1, 17)}
     with PtyRadio(115200, link_dir=tmp_path, name="radio0") as radio:
-        gw = RadioGateway("radio0", radio.host_port, addresses, rate_hz=37.5, fleet_frames=True)
+        # a bound far above the time 16 submits take, even on a loaded machine: each step is
+        # complete when it goes (the bound itself: test_a_late_robot_...)
+        gw = RadioGateway(
+            "radio0", radio.host_port, addresses, rate_hz=37.5, fleet_frames=True, batch_ms=50
+        )
         with SimFirmware(radio.robot_port, log_events=False) as fw:
             stop = asyncio.Event()
             task = asyncio.create_task(gw.run(stop))
@@ -302,6 +318,43 @@ async def test_gateway_sends_one_fleet_frame_per_step_to_the_firmware(tmp_path):
         assert max(a for a, _ in lat) - min(a for a, _ in lat) < 1e-2
         assert min(i for _, i in lat) >= stats["wire_floor_ms"] - 1e-3
     assert len(gw._air_new) == 0 and len(gw.air_ms) == 30 * 16
+
+
+async def test_a_late_robot_does_not_hold_the_others_past_the_bound(tmp_path):
+    """One robot's controller stops publishing: the other 15 still get their step as one
+    fleet frame, sent by the gateway's own timer at the batch bound (the asyncio loop is not
+    needed: this test blocks it while waiting)."""
+    addresses = {rid: rid - 1 for rid in range(1, 17)}
+    with PtyRadio(460800, link_dir=tmp_path, name="radio0") as radio:
+        # credit for every robot at every step (150 Hz), so the one fleet frame is certain
+        gw = RadioGateway(
+            "radio0", radio.host_port, addresses, baud=460800, rate_hz=150.0, fleet_frames=True
+        )
+        with SimFirmware(radio.robot_port, baud=460800, log_events=False) as fw:
+            stop = asyncio.Event()
+            task = asyncio.create_task(gw.run(stop))
+            try:
+                assert await gw.wait_connected(3.0)
+                t_frame = time.time()
+                for rid in addresses:  # step 1: everyone (goes per robot: nobody was driven)
+                    gw.submit(cmd(rid, 0, t_frame, u=0.1, t=t_frame))
+                await asyncio.sleep(0.05)
+                t_frame = time.time()
+                for rid in list(addresses)[:15]:  # step 2: robot 16 is silent
+                    gw.submit(cmd(rid, 1, t_frame, u=0.3, t=t_frame))
+
+                def fifteen_moved(core):
+                    return all(core.pwm[a][0] == pwm_from_u(0.3) for a in range(15))
+
+                assert fw.wait_until(fifteen_moved, 2.0)  # blocks the loop: the timer sent it
+                stats = gw.stats()
+            finally:
+                stop.set()
+                await asyncio.wait_for(task, 3.0)
+            snap = fw.snapshot()
+    assert stats["commands"]["steps_timed_out"] == 1  # step 2, sent without robot 16
+    assert stats["per_robot"]["16"]["u_left"] == pytest.approx(0.1)  # its last command
+    assert snap["pwm"][15][0] == 0  # and stop-all at shutdown
 
 
 async def test_gateway_memory_stays_flat_per_step(tmp_path):
