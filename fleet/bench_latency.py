@@ -249,9 +249,13 @@ def air_figures(recent: list, robots: int) -> dict:
     last = np.array([max(a for a, _ in v) for v in full])
     # last on air - last arrival, in ms after t_frame: max(a) - max(a - i)
     radio = np.array([max(a for a, _ in v) - max(a - i for a, i in v) for v in full])
+    # first -> last command of a step at the gateways: how long publishing the step takes
+    spread = [max(a - i for a, i in v) - min(a - i for a, i in v) for v in full]
     return {
         "air_steps": len(full),
         "air_partial_steps": len(steps) - len(full),
+        "arrival_spread_p50_ms": round(float(np.percentile(spread, 50)), 3) if spread else None,
+        "arrival_spread_p99_ms": round(float(np.percentile(spread, 99)), 3) if spread else None,
         "median": median,
         "last": last,
         "radio": radio,

@@ -31,6 +31,7 @@ def test_air_figures_per_step_median_and_last_robot():
     assert fig["last"].tolist() == [20.0, 8.0]
     # gateway share: last on air - last arrival: step 1: 20 - max(3, 5, 13) = 7
     assert fig["radio"].tolist() == [7.0, 6.5]
+    assert fig["arrival_spread_p50_ms"] == pytest.approx(5.5)  # (10 + 1) / 2
     keys = _air_keys(fig["last"], fig["median"], fig["radio"], floor=6.5)
     assert keys["air_last_max_ms"] == 20.0 and keys["wire_floor_ms"] == 6.5
     assert keys["overhead_p50_ms"] == pytest.approx(np.percentile([13.5, 1.5], 50))
