@@ -92,7 +92,7 @@ def link_budget(
     is half duplex and robots are polled every ``reply_every`` frames).
 
     The same bound holds with fleet frames: a robot's frame credit pays for its slot, so it
-    still gets at most ``rate_hz`` frames per second, and a fleet frame of k >= 2 slots
+    still gets at most ``rate_hz`` frames per second on average, and a fleet frame of k >= 2 slots
     (11 + 4k B) is never longer than the k wheels frames it replaces (11k B)."""
     frame = wire_size(FrameType.WHEELS)
     bits = robots * rate_hz * frame * BITS_PER_BYTE
@@ -324,6 +324,10 @@ class Scheduler:
         if batch_s is not None and (not _is_number(batch_s) or not 0 <= batch_s <= 0.05):
             raise ConfigError("batch_ms", f"must be 0..50 ms, got {batch_s!r} s")
         self.batch_s = batch_s
+        # Credit a fresh command needs. With fleet frames it may borrow one frame, as a
+        # keep-alive may: a keep-alive sent during a stall must not hold the step that ends
+        # the stall for a credit period. The average stays rate_hz frames per robot.
+        self._need = 1.0 if batch_s is None else 0.0
         if not _is_number(rate_hz) or not math.isfinite(rate_hz) or rate_hz <= 0:
             raise ConfigError("rate_hz", f"must be a positive finite number, got {rate_hz!r}")
         if not _is_number(max_ttl_ms) or not math.isfinite(max_ttl_ms) or max_ttl_ms <= 0:
@@ -447,7 +451,7 @@ class Scheduler:
             if robot.command is not None and self._stale(robot, robot.command, now):
                 robot.ttl_stops += 1
                 self._stop(robot, now, "ttl")  # a stale command: stop goes out at once
-            if robot.fresh and self._refill(robot, now) >= 1.0 - 1e-9:
+            if robot.fresh and self._refill(robot, now) >= self._need - 1e-9:
                 if self._batched(robot):
                     continue  # goes in a fleet frame, below
                 robot.early_frames += 1
@@ -520,7 +524,7 @@ class Scheduler:
             waited = now - min(r.fresh_at for r, _ in members) >= window - 1e-9
             if not (complete or waited):
                 continue
-            ready = [(r, c) for r, c in members if self._refill(r, now) >= 1.0 - 1e-9]
+            ready = [(r, c) for r, c in members if self._refill(r, now) >= self._need - 1e-9]
             for robot, _ in members:
                 robot.left_out = True  # those without credit: alone, when it comes
             if not ready:
@@ -584,9 +588,9 @@ class Scheduler:
 
     def _credit_time(self, robot: _Robot) -> float:
         """When the robot will have credit for one frame."""
-        if robot.credit >= 1.0 - 1e-9 or robot.credit_t is None:
+        if robot.credit >= self._need - 1e-9 or robot.credit_t is None:
             return -math.inf
-        return robot.credit_t + (1.0 - robot.credit) / self.rate_hz
+        return robot.credit_t + (self._need - robot.credit) / self.rate_hz
 
     def _frame_for(self, robot: _Robot, now: float) -> DownFrame:
         self._refill(robot, now)

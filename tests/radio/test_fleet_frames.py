@@ -136,11 +136,26 @@ def test_a_step_without_credit_goes_at_the_credit_not_the_bound():
     for rid in range(2):
         sched.submit(cmd(rid, 1, 1.0), now=0.0)
     assert isinstance(sched.due(0.0)[0], Fleet)  # both credits spent
-    for rid in range(2):  # the next step 10 ms later: complete, but no credit yet
+    for rid in range(2):  # 10 ms later: a step may borrow one frame of credit
         sched.submit(cmd(rid, 2, 1.01), now=0.01)
-    assert sched.due(0.01) == []
-    assert sched.next_due() == pytest.approx(1 / 37.5)  # not 0.01 + 50 ms
-    assert [type(f) for f in sched.due(1 / 37.5)] == [Wheels, Wheels]
+    assert isinstance(sched.due(0.01)[0], Fleet)  # credit 0.375 - 1 = -0.625
+    for rid in range(2):  # 10 ms later again: complete, but nothing left to borrow
+        sched.submit(cmd(rid, 3, 1.02), now=0.02)
+    assert sched.due(0.02) == []
+    assert sched.next_due() == pytest.approx(0.01 + 0.625 / 37.5)  # not 0.02 + 50 ms
+    assert [type(f) for f in sched.due(0.01 + 0.625 / 37.5)] == [Wheels, Wheels]
+
+
+def test_fleet_frames_keep_the_average_at_rate_hz():
+    """Commands far faster than rate_hz: borrowing never lifts the long-run average."""
+    sched = Scheduler({0: 0, 1: 1}, 40.0, batch_s=BATCH)
+    sent = 0
+    for k in range(2000):  # 1 kHz for 2 s
+        for rid in range(2):
+            sched.submit(cmd(rid, k + 1, 1.0 + k / 1000), now=k / 1000)
+        for frame in sched.due(k / 1000):
+            sent += len(frame.wheels) if isinstance(frame, Fleet) else 1
+    assert sent <= 2 * (40.0 * 2.0 + 3)  # rate x time + burst (2) + one borrowed
 
 
 def test_fleet_ttl_is_the_shortest_remaining():
