@@ -36,6 +36,7 @@ from radio.codec import (
 )
 from radio.scheduler import ConfigError, LinkBudget, Scheduler, check_capacity, validate_addresses
 from radio.serial_link import SerialLink
+from radio.uart import UartModel
 
 OnStats = Callable[[dict[str, Any]], None]
 
@@ -62,6 +63,8 @@ class RadioGateway:
         reply_every: int = 0,
         half_duplex: bool = False,
         max_ttl_ms: float = 1000.0,
+        fleet_frames: bool = False,
+        batch_ms: float = 2.0,
         stop_all_repeats: int = 3,
         shutdown_timeout_s: float = 1.0,
         tick_s: float = 0.002,
@@ -86,10 +89,20 @@ class RadioGateway:
             max_utilisation=max_utilisation,
             reply_every=reply_every,
             half_duplex=half_duplex,
+            fleet_frames=fleet_frames,
         )
+        if not isinstance(batch_ms, int | float) or not 0 <= batch_ms <= 50:
+            raise ConfigError("batch_ms", f"must be 0..50 ms, got {batch_ms!r}")
         self.scheduler = Scheduler(
-            self.addresses, rate_hz, max_ttl_ms=max_ttl_ms, reply_every=reply_every
+            self.addresses,
+            rate_hz,
+            max_ttl_ms=max_ttl_ms,
+            reply_every=reply_every,
+            batch_s=batch_ms / 1000.0 if fleet_frames else None,
         )
+        self.fleet_frames = fleet_frames
+        # When each frame's last byte leaves the wire (the gateway's own UART, modelled).
+        self.uart = UartModel(baud)
         self._stop_all_repeats = stop_all_repeats
         self._shutdown_timeout_s = shutdown_timeout_s
         self._tick_s = tick_s
@@ -114,9 +127,15 @@ class RadioGateway:
         self._last_stats_error: str | None = None
         self._samples: collections.deque[tuple[float, int]] = collections.deque()
         self._wake: tuple[asyncio.AbstractEventLoop, asyncio.Event] | None = None
+        self._flush_wake = threading.Event()  # a command arrived: look at the batch bound
+        self._flush_stop = threading.Event()
         # capture -> bytes handed to the port, ms, of commands sent on arrival (bench latency)
-        self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=4096)
         self._latency_new: list[float] = []  # since the last stats(), for P/radio/<name>/state
+        # capture -> last byte on the air, ms, of every command carried (the UART model)
+        self.air_ms: collections.deque[float] = collections.deque(maxlen=4096)
+        # since the last stats(): (t_frame, capture -> air ms, arrival here -> air ms)
+        self._air_new: list[tuple[float, float, float]] = []
         self._started = self._clock()
         self.link = SerialLink(
             url,
@@ -134,10 +153,13 @@ class RadioGateway:
         out_of_order. Never raises; thread-safe."""
         with self._lock:
             result = self.scheduler.submit(cmd, self._clock())
-        if result == "accepted" and self._wake is not None:
+        wake = self._wake
+        if result == "accepted" and wake is not None:
             # Send it from this thread, now: no hop through the loop, whose turn may be
             # taken by the very controller step that produced the command.
             self._tick()
+            if self.fleet_frames:  # a step still incomplete goes at its bound: see _flush_loop
+                self._flush_wake.set()
         return result
 
     def on_session_lost(self) -> None:
@@ -164,6 +186,9 @@ class RadioGateway:
             return False
         self._stop_all_frames += len(frames)
         self._bytes_queued += len(data)
+        now = self._clock()
+        self.uart.unsend(sum(len(chunk) for chunk in dropped), now)
+        self.uart.send(len(data), now)
         for chunk in dropped:  # frames the stop-all overtook never reach the air: count them
             self._bytes_queued -= len(chunk)
             for frame in FrameDecoder().feed(chunk):
@@ -181,6 +206,11 @@ class RadioGateway:
         stop-all and closes the port. Returns only after the stop-all was handed to the OS
         (or the port was down, which ``stats()['shutdown_stop_all_written']`` reports)."""
         self.link.start()
+        flusher = threading.Thread(target=self._flush_loop, name=f"radio-{self.name}-batch")
+        flusher.daemon = True
+        self._flush_stop.clear()
+        if self.fleet_frames:
+            flusher.start()
         stop_wait = asyncio.ensure_future(stop_event.wait())
         woke = asyncio.Event()
         self._wake = (asyncio.get_running_loop(), woke)
@@ -204,7 +234,32 @@ class RadioGateway:
         finally:
             self._wake = None
             stop_wait.cancel()
+            self._flush_stop.set()
+            self._flush_wake.set()
+            if flusher.is_alive():
+                flusher.join(1.0)
             self.shutdown()
+
+    def _flush_loop(self) -> None:
+        """Sends a control step whose batch timed out (a robot's command late or missing)
+        at its bound, from this thread: the asyncio loop may be busy with the very
+        controller step that is publishing the rest."""
+        while not self._flush_stop.is_set():
+            with self._lock:
+                deadline = self.scheduler.batch_deadline()
+            if deadline is None:
+                self._flush_wake.wait()
+            elif (delay := deadline - self._clock()) > 0:
+                self._flush_wake.wait(delay)
+            else:
+                self._tick()
+                with self._lock:
+                    again = self.scheduler.batch_deadline()
+                if again is None or again > self._clock():
+                    continue
+                # it could not go (the port is down): look again later, never spin
+                self._flush_stop.wait(self._tick_s if self.link.connected else 0.02)
+            self._flush_wake.clear()
 
     def shutdown(self) -> bool:
         """Stop-all, wait for it to be written (bounded), close the port. Idempotent; blocks
@@ -231,7 +286,8 @@ class RadioGateway:
                 return now
             frames: list[DownFrame] = self.scheduler.due(now)
             if frames:
-                data = b"".join(encode(f) for f in frames)
+                wires = [encode(f) for f in frames]
+                data = b"".join(wires)
                 if self.link.send(data):
                     self._frames_sent += len(frames)
                     self._bytes_queued += len(data)
@@ -240,11 +296,23 @@ class RadioGateway:
                     self.latency_ms.extend(lat)
                     self._latency_new.extend(lat)
                     del self._latency_new[:-10_000]  # bounded if nobody reads stats
+                    self._stamp_air(self.uart.send_frames(map(len, wires), now), now, wall)
                 else:
                     self._frames_dropped += len(frames)
                 self.scheduler.fresh_t_frames.clear()
+                self.scheduler.fresh_sent.clear()
         self._sample(now)
         return now
+
+    def _stamp_air(self, ends: list[float], now: float, wall: float) -> None:
+        """Caller holds _lock. Each command carried: capture -> its frame's last byte on the
+        air (the UART model's ``ends``, monotonic, moved onto the commands' wall clock), and
+        arrival here -> on the air (the gateway's own part, on its own clock)."""
+        for index, _rid, command, received in self.scheduler.fresh_sent:
+            air = (wall + (ends[index] - now) - command.t_frame) * 1e3
+            self.air_ms.append(air)
+            self._air_new.append((command.t_frame, air, (ends[index] - received) * 1e3))
+        del self._air_new[:-10_000]  # bounded if nobody reads stats
 
     def _sample(self, now: float) -> None:
         """Keeps ~2 s of (time, bytes written) to report the measured link utilisation."""
@@ -265,6 +333,8 @@ class RadioGateway:
     def _on_open(self) -> None:
         with self._rx_lock:
             self._decoder.reset()
+        with self._lock:  # a fresh port: nothing of the old queue is on its wire
+            self.uart.restart(self._clock())
 
     def _on_bytes(self, data: bytes, now: float) -> None:
         with self._rx_lock:
@@ -311,6 +381,10 @@ class RadioGateway:
                 "robots": len(self.addresses),
                 "rate_hz_per_robot": self.budget.rate_hz,
                 "frame_bytes": self.budget.frame_bytes,
+                "fleet_frames": self.fleet_frames,
+                "step_bytes": self.budget.step_bytes,
+                "wire_floor_ms": round(self.budget.wire_floor_s * 1e3, 3),
+                "uart_queued_ms": round(self.uart.queued_s(now) * 1e3, 3),
                 "link_utilisation": self.budget.utilisation,
                 "measured_utilisation": self.measured_utilisation(),
                 "connected": link["connected"],
@@ -335,6 +409,16 @@ class RadioGateway:
                 "p50": _percentile(fresh, 50),
                 "p99": _percentile(fresh, 99),
                 "recent": [round(x, 3) for x in fresh],
+            }
+            # capture -> on the air (UART model) of the commands carried since the last call:
+            # recent = [t_frame, capture -> air ms, arrival at the gateway -> air ms] each
+            air, self._air_new = self._air_new, []
+            air_ms = [a for _, a, _ in air]
+            out["air_ms"] = {
+                "n": len(air),
+                "p50": _percentile(air_ms, 50),
+                "p99": _percentile(air_ms, 99),
+                "recent": [[t, round(a, 3), round(i, 3)] for t, a, i in air],
             }
         with self._rx_lock:
             out["rx"] = self._decoder.stats.as_dict() | {"unexpected": self._rx_unexpected}
