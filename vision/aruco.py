@@ -20,6 +20,7 @@ Pure: arrays in, lists out, no I/O and no clock.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -117,6 +118,19 @@ def _sample_gray(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(shape)
 
 
+@functools.lru_cache(maxsize=16)
+def _profile_grid(samples: int, steps: int, t_margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions along an edge (S, 1) and across it (K,) of the profile samples, and the
+    midpoints of the steps across (K - 1,) as float32: constants of a refinement, made once
+    (numpy's per-call cost, not arithmetic, is what a few dozen quads cost)."""
+    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]
+    u = np.linspace(-1.0, 1.0, steps + 1)
+    um = (0.5 * (u[:-1] + u[1:])).astype(np.float32)
+    for a in (t, u, um):
+        a.flags.writeable = False
+    return t, u, um
+
+
 def refine_corners(
     image: np.ndarray,
     corners: np.ndarray,
@@ -135,35 +149,38 @@ def refine_corners(
     gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
     Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
     refinement moves a corner by more than ``max_move`` px keeps its input corners (a bad
-    fit is worse than none). (x and y are kept in separate arrays: numpy's per-call overhead,
-    not arithmetic, is what this costs for a few dozen quads.)
+    fit is worse than none). (x and y are kept in separate arrays, temporaries reused and
+    the sampling grid cached: numpy's per-call overhead, not arithmetic, is what this costs
+    for a few dozen quads — the tracker's hot path.)
     """
     c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
     if len(c0) == 0:
         return c0.copy(), np.zeros(0)
-    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]  # (S, 1)
-    u = np.linspace(-1.0, 1.0, steps + 1)  # (K,)
-    um = 0.5 * (u[:-1] + u[1:])
+    if len(widths_cells) == 0:  # no pass: nothing measured
+        return c0.copy(), np.zeros(len(c0))
+    t, u, um = _profile_grid(int(samples), int(steps), float(t_margin))
     cx, cy = c0[..., 0].copy(), c0[..., 1].copy()  # (M, 4)
     side = np.sqrt(np.abs(_shoelace(c0)))
-    prof = np.zeros((len(c0), 4, samples, steps + 1), np.float32)
     # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
     # fine: wide enough for the initial corner error, then narrow enough to stay clear of
     # the next edges (the black border is one cell wide, the quiet zone often less).
     for width in widths_cells:
-        half = np.clip(width * side / cells, 0.9, 2.0)[:, None, None, None]  # (M, 1, 1, 1)
-        ax, ay, bx, by = cx, cy, cx[:, _NEXT], cy[:, _NEXT]
-        dx, dy = bx - ax, by - ay
+        half = np.minimum(np.maximum(width * side / cells, 0.9), 2.0)[:, None, None]  # (M,1,1)
+        bx, by = cx[:, _NEXT], cy[:, _NEXT]
+        dx, dy = bx - cx, by - cy
         inv = 1.0 / np.maximum(np.hypot(dx, dy), 1e-9)
         nx, ny = dy * inv, -dx * inv  # edge normals (M, 4) ...
-        side_of_centre = (0.5 * (ax + bx) - cx.mean(1, keepdims=True)) * nx + (
-            0.5 * (ay + by) - cy.mean(1, keepdims=True)
-        ) * ny
-        flip = np.where(side_of_centre < 0.0, -1.0, 1.0)
-        nx, ny = nx * flip, ny * flip  # ... pointing outwards
-        bxs = ax[..., None, None] + dx[..., None, None] * t  # (M, 4, S, 1)
-        bys = ay[..., None, None] + dy[..., None, None] * t
-        offs = half * u  # (M, 1, 1, K)
+        bx += cx
+        bx *= 0.5
+        bx -= cx.mean(1, keepdims=True)
+        by += cy
+        by *= 0.5
+        by -= cy.mean(1, keepdims=True)
+        inwards = bx * nx + by * ny < 0.0  # the edge's midpoint is not on the normal's side
+        nx, ny = np.where(inwards, -nx, nx), np.where(inwards, -ny, ny)  # ... outwards
+        bxs = cx[..., None, None] + dx[..., None, None] * t  # (M, 4, S, 1)
+        bys = cy[..., None, None] + dy[..., None, None] * t
+        offs = (half * u)[:, None]  # (M, 1, 1, K)
         mapx = (bxs + offs * nx[..., None, None]).astype(np.float32)
         mapy = (bys + offs * ny[..., None, None]).astype(np.float32)
         k = mapx.shape[-1]
@@ -175,14 +192,16 @@ def refine_corners(
             borderMode=cv2.BORDER_REPLICATE,
         )
         prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(mapx.shape)
-        grad = np.maximum(np.diff(prof, axis=-1), 0.0)
+        grad = prof[..., 1:] - prof[..., :-1]
+        np.maximum(grad, 0.0, out=grad)
         wsum = grad.sum(-1)  # (M, 4, S)
-        off = (grad @ um.astype(np.float32)) / np.maximum(wsum, 1e-9) * half[..., 0]
+        off = (grad @ um) / np.maximum(wsum, 1e-9) * half
         ex = bxs[..., 0] + off * nx[..., None]  # edge points (M, 4, S)
         ey = bys[..., 0] + off * ny[..., None]
         mx, my = ex.mean(-1), ey.mean(-1)  # (M, 4)
-        qx, qy = ex - mx[..., None], ey - my[..., None]
-        ang = 0.5 * np.arctan2(2.0 * (qx * qy).sum(-1), (qx * qx).sum(-1) - (qy * qy).sum(-1))
+        ex -= mx[..., None]
+        ey -= my[..., None]
+        ang = 0.5 * np.arctan2(2.0 * (ex * ey).sum(-1), (ex * ex).sum(-1) - (ey * ey).sum(-1))
         lx, ly = -np.sin(ang), np.cos(ang)  # line normals (principal direction + 90 deg)
         lc = -(lx * mx + ly * my)
         # corner k = intersection of edge k-1 and edge k
@@ -190,13 +209,14 @@ def refine_corners(
         with np.errstate(divide="ignore", invalid="ignore"):
             den = 1.0 / (px * ly - py * lx)
             nxc, nyc = (py * lc - pc * ly) * den, (pc * lx - px * lc) * den
-        ok = np.isfinite(nxc).all(1) & np.isfinite(nyc).all(1) & (wsum.min(axis=(1, 2)) > 0)
+        ok = np.isfinite(nxc + nyc).all(1) & (wsum.min(axis=(1, 2)) > 0)
         cx = np.where(ok[:, None], nxc, cx)
         cy = np.where(ok[:, None], nyc, cy)
     contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
-    c = np.stack([cx, cy], axis=-1)
     moved = np.hypot(cx - c0[..., 0], cy - c0[..., 1]).max(axis=-1)
-    c = np.where((moved <= max_move)[:, None, None], c, c0)
+    c = np.stack([cx, cy], axis=-1)
+    bad = ~(moved <= max_move)
+    c[bad] = c0[bad]
     return c, contrast.astype(np.float64)
 
 
