@@ -40,6 +40,9 @@ from vision.detection import (
 
 _GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299], np.float32)  # BGR, as cv2.COLOR_BGR2GRAY
 _NEXT = np.array([1, 2, 3, 0])
+# Centres of a marker's 6 x 6 cells on the unit square, row-major (``verify``).
+_CELL_U = (np.arange(36) % 6 + 0.5) / 6.0
+_CELL_V = (np.arange(36) // 6 + 0.5) / 6.0
 _PREV = np.array([3, 0, 1, 2])
 
 
@@ -285,6 +288,8 @@ class ArucoMarkerDetector:
         self._full_scans = 0
         self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
         self._bit_cache: dict[int, np.ndarray] = {}
+        self._ids_key: tuple[int, ...] = ()
+        self._ids_bits = np.zeros((0, 36), bool)
 
     # --- OpenCV --------------------------------------------------------------------------
     def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
@@ -425,12 +430,16 @@ class ArucoMarkerDetector:
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
         )
-        shape = [tuple(map(float, sh)) if np.isfinite(sh).all() else None for sh in shapes]
+        # Python scalars in bulk (``tolist``): per-element float() of numpy scalars cost more
+        # than the geometry for a frame of 16 markers.
+        known = np.isfinite(shapes).all(axis=1).tolist()
+        rows = zip(
+            ids.tolist(), xs.tolist(), ys.tolist(), phis.tolist(), sizes.tolist(),
+            quality.tolist(), mirrored.tolist(), corners, shapes.tolist(), known, strict=True,
+        )  # fmt: skip
         return [
-            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m), c, sh)
-            for i, x, y, p, s, q, m, c, sh in zip(
-                ids, xs, ys, phis, sizes, quality, mirrored, corners, shape, strict=True
-            )
+            Detection(i, x, y, p, s, q, m, c, tuple(sh) if k else None)
+            for i, x, y, p, s, q, m, c, sh, k in rows
             if math.isfinite(x) and math.isfinite(y) and math.isfinite(p)
         ]
 
@@ -476,6 +485,16 @@ class ArucoMarkerDetector:
             b = self._bit_cache[marker_id] = img.reshape(-1) > 127
         return b
 
+    def _bits_of(self, ids: np.ndarray) -> np.ndarray:
+        """(M, 36) cell patterns of markers ``ids``; the stack of a frame's ids is kept (the
+        tracker checks the same markers frame after frame)."""
+        key = tuple(ids.tolist())
+        if key != self._ids_key:
+            self._ids_key = key
+            bits = [self._bits(i) for i in key]
+            self._ids_bits = np.stack(bits) if bits else np.zeros((0, 36), bool)
+        return self._ids_bits
+
     def verify(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """Whether each quad shows its marker: the grey level at every cell centre, mapped
         through the quad's homography, is on the right side of the midpoint between the
@@ -484,8 +503,7 @@ class ArucoMarkerDetector:
         if len(c) == 0:
             return np.zeros(0, bool)
         a, b, d, e, g, h, x0, y0 = _square_to_quad(c, np.nan)  # degenerate: not a marker
-        uu = (np.arange(36) % 6 + 0.5) / 6.0  # cell centres on the unit square
-        vv = (np.arange(36) // 6 + 0.5) / 6.0
+        uu, vv = _CELL_U, _CELL_V
         w = g[:, None] * uu + h[:, None] * vv + 1.0
         px = (a[:, None] * uu + b[:, None] * vv + x0[:, None]) / w
         py = (d[:, None] * uu + e[:, None] * vv + y0[:, None]) / w
@@ -493,7 +511,7 @@ class ArucoMarkerDetector:
         if not np.all(np.isfinite(pts)):
             return np.isfinite(pts).all(axis=(1, 2)) & False
         vals = _sample_gray(image, pts)  # (M, 36)
-        bits = np.stack([self._bits(int(i)) for i in ids])
+        bits = self._bits_of(ids)
         n_white = bits.sum(axis=1)
         white = np.sum(vals * bits, axis=1) / np.maximum(n_white, 1)
         dark = np.sum(vals * ~bits, axis=1) / np.maximum(36 - n_white, 1)

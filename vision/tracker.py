@@ -202,21 +202,28 @@ class Tracker:
         follow = getattr(self.detector, "track", None)
         if follow is None:
             return []
-        priors = []
+        rids, last, rot, move = [], [], [], []
         for rid, p in preds.items():
             tr = self.tracks[rid]
             if tr.state != "tracking" or tr.last is None or tr.last.corners is None:
                 continue
             # Last corners turned by the expected heading change (CCW as seen: y is down)
-            # and moved to the predicted centre.
+            # and moved to the predicted centre: all robots in one array operation.
             a = tr.omega * (t - tr.t)
-            c, s = math.cos(a), math.sin(a)
-            rel = tr.last.corners - (tr.x, tr.y)
-            turned = rel @ np.array([[c, -s], [s, c]])
-            priors.append((rid, turned + np.array([p.x, p.y])))
-        if not priors:
+            rids.append(rid)
+            last.append(tr.last.corners)
+            rot.append((math.cos(a), math.sin(a)))
+            move.append((tr.x, tr.y, p.x, p.y))
+        if not rids:
             return []
-        found = [d for d in follow(image, priors) if d is not None]
+        cs, mv = np.array(rot), np.array(move)
+        rel = np.stack(last) - mv[:, None, :2]  # (M, 4, 2)
+        rx, ry = rel[..., 0], rel[..., 1]
+        c, s = cs[:, :1], cs[:, 1:]
+        turned = np.empty_like(rel)  # rel @ [[c, -s], [s, c]], + the predicted centre
+        turned[..., 0] = rx * c + ry * s + mv[:, 2:3]
+        turned[..., 1] = rx * -s + ry * c + mv[:, 3:4]
+        found = [d for d in follow(image, list(zip(rids, turned, strict=True))) if d is not None]
         self.stats.followed += len(found)
         return found
 
