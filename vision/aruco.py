@@ -162,65 +162,63 @@ def refine_corners(
     if len(widths_cells) == 0:  # no pass: nothing measured
         return c0.copy(), np.zeros(len(c0))
     t, u, um = _profile_grid(int(samples), int(steps), float(t_margin))
-    cx, cy = c0[..., 0].copy(), c0[..., 1].copy()  # (M, 4)
+    # x and y stacked on a leading axis (2, M, 4): one numpy call does both coordinates.
+    c = c0.transpose(2, 0, 1).copy()
     side = np.sqrt(np.abs(_shoelace(c0)))
+    m = len(c0)
     # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
     # fine: wide enough for the initial corner error, then narrow enough to stay clear of
     # the next edges (the black border is one cell wide, the quiet zone often less).
     for width in widths_cells:
         half = np.minimum(np.maximum(width * side / cells, 0.9), 2.0)[:, None, None]  # (M,1,1)
-        bx, by = cx[:, _NEXT], cy[:, _NEXT]
-        dx, dy = bx - cx, by - cy
-        inv = 1.0 / np.maximum(np.hypot(dx, dy), 1e-9)
-        nx, ny = dy * inv, -dx * inv  # edge normals (M, 4) ...
-        bx += cx
-        bx *= 0.5
-        bx -= cx.mean(1, keepdims=True)
-        by += cy
-        by *= 0.5
-        by -= cy.mean(1, keepdims=True)
-        inwards = bx * nx + by * ny < 0.0  # the edge's midpoint is not on the normal's side
-        nx, ny = np.where(inwards, -nx, nx), np.where(inwards, -ny, ny)  # ... outwards
-        bxs = cx[..., None, None] + dx[..., None, None] * t  # (M, 4, S, 1)
-        bys = cy[..., None, None] + dy[..., None, None] * t
+        b = c[:, :, _NEXT]  # each edge runs from corner k to corner k + 1
+        d = b - c
+        inv = 1.0 / np.maximum(np.hypot(d[0], d[1]), 1e-9)
+        n = d[::-1] * inv  # edge normals (dy, -dx) / |d| ...
+        n[1] *= -1.0
+        b += c
+        b *= 0.5
+        b -= c.sum(2, keepdims=True) / 4  # edge midpoints from the quad's centre
+        inwards = b[0] * n[0] + b[1] * n[1] < 0.0
+        n = np.where(inwards, -n, n)  # ... pointing outwards
+        base = c[..., None, None] + d[..., None, None] * t  # (2, M, 4, S, 1)
         offs = (half * u)[:, None]  # (M, 1, 1, K)
-        mapx = (bxs + offs * nx[..., None, None]).astype(np.float32)
-        mapy = (bys + offs * ny[..., None, None]).astype(np.float32)
-        k = mapx.shape[-1]
+        maps = (base + offs * n[..., None, None]).astype(np.float32)  # (2, M, 4, S, K)
+        # One row per quad: remap's cost grows with the number of map rows.
         s = cv2.remap(
             image,
-            mapx.reshape(-1, k),
-            mapy.reshape(-1, k),
+            maps[0].reshape(m, -1),
+            maps[1].reshape(m, -1),
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
         )
-        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(mapx.shape)
+        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(maps.shape[1:])
         grad = prof[..., 1:] - prof[..., :-1]
         np.maximum(grad, 0.0, out=grad)
         wsum = grad.sum(-1)  # (M, 4, S)
         off = (grad @ um) / np.maximum(wsum, 1e-9) * half
-        ex = bxs[..., 0] + off * nx[..., None]  # edge points (M, 4, S)
-        ey = bys[..., 0] + off * ny[..., None]
-        mx, my = ex.mean(-1), ey.mean(-1)  # (M, 4)
-        ex -= mx[..., None]
-        ey -= my[..., None]
-        ang = 0.5 * np.arctan2(2.0 * (ex * ey).sum(-1), (ex * ex).sum(-1) - (ey * ey).sum(-1))
+        e = base[..., 0] + off * n[..., None]  # edge points (2, M, 4, S)
+        mean = e.sum(-1) / e.shape[-1]  # (2, M, 4)
+        e -= mean[..., None]
+        ee = (e * e).sum(-1)
+        ang = 0.5 * np.arctan2(2.0 * (e[0] * e[1]).sum(-1), ee[0] - ee[1])
         lx, ly = -np.sin(ang), np.cos(ang)  # line normals (principal direction + 90 deg)
-        lc = -(lx * mx + ly * my)
+        lc = -(lx * mean[0] + ly * mean[1])
         # corner k = intersection of edge k-1 and edge k
         px, py, pc = lx[:, _PREV], ly[:, _PREV], lc[:, _PREV]
         with np.errstate(divide="ignore", invalid="ignore"):
             den = 1.0 / (px * ly - py * lx)
-            nxc, nyc = (py * lc - pc * ly) * den, (pc * lx - px * lc) * den
-        ok = np.isfinite(nxc + nyc).all(1) & (wsum.min(axis=(1, 2)) > 0)
-        cx = np.where(ok[:, None], nxc, cx)
-        cy = np.where(ok[:, None], nyc, cy)
-    contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
-    moved = np.hypot(cx - c0[..., 0], cy - c0[..., 1]).max(axis=-1)
-    c = np.stack([cx, cy], axis=-1)
+            new = np.stack([(py * lc - pc * ly) * den, (pc * lx - px * lc) * den])
+        ok = np.isfinite(new[0] + new[1]).all(1) & (wsum.min(axis=(1, 2)) > 0)
+        c = np.where(ok[:, None], new, c)
+    rise = prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)  # (M, 4, S)
+    contrast = rise.sum(axis=(1, 2)) / (rise.shape[1] * rise.shape[2]) * 0.5
+    moved = c - c0.transpose(2, 0, 1)
+    moved = np.hypot(moved[0], moved[1]).max(axis=-1)
+    out = np.ascontiguousarray(c.transpose(1, 2, 0))
     bad = ~(moved <= max_move)
-    c[bad] = c0[bad]
-    return c, contrast.astype(np.float64)
+    out[bad] = c0[bad]
+    return out, contrast.astype(np.float64)
 
 
 _DICTS = {
