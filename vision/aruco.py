@@ -46,21 +46,24 @@ _CELL_V = (np.arange(36) // 6 + 0.5) / 6.0
 _PREV = np.array([3, 0, 1, 2])
 
 
-def _square_to_quad(c: np.ndarray, degenerate: float) -> tuple[np.ndarray, ...]:
+def _square_to_quad(c: np.ndarray) -> tuple[np.ndarray, ...]:
     """Coefficients of the unit square -> quad homography of quads (M, 4, 2), Heckbert's
     closed form: x = (a u + b v + x0) / (g u + h v + 1), y = (d u + e v + y0) / (same).
-    A degenerate quad gets ``g = h = degenerate``. Returns ``a, b, d, e, g, h, x0, y0``."""
+    A degenerate quad (zero determinant) gets ``g = h = 0`` and is flagged. Returns ``a, b,
+    d, e, g, h, x0, y0, degenerate``: one computation serves both ``quad_poses`` and
+    ``verify`` of a frame's quads."""
     x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
     y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
     dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
     dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
     det = dx1 * dy2 - dx2 * dy1
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(det != 0, (dx3 * dy2 - dx2 * dy3) / det, degenerate)
-        h = np.where(det != 0, (dx1 * dy3 - dx3 * dy1) / det, degenerate)
+        degenerate = det == 0
+        g = np.where(degenerate, 0.0, (dx3 * dy2 - dx2 * dy3) / det)
+        h = np.where(degenerate, 0.0, (dx1 * dy3 - dx3 * dy1) / det)
     a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
     d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
-    return a, b, d, e, g, h, x0, y0
+    return a, b, d, e, g, h, x0, y0, degenerate
 
 
 def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -78,7 +81,12 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     away.
     """
     c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-    a, b, d, e, g, h, x0, y0 = _square_to_quad(c, 0.0)
+    return _poses(c, _square_to_quad(c))
+
+
+def _poses(c: np.ndarray, coef: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """``quad_poses`` of quads ``c`` (M, 4, 2) with their ``_square_to_quad`` coefficients."""
+    a, b, d, e, g, h, x0, y0, _ = coef
     w = 0.5 * (g + h) + 1.0  # at the centre u = v = 1/2
     nx, ny = 0.5 * (a + b) + x0, 0.5 * (d + e) + y0
     x, y = nx / w, ny / w
@@ -422,9 +430,17 @@ class ArucoMarkerDetector:
         return dedupe(self._detections(corners[ok], ids[ok], contrast[ok]))
 
     def _detections(
-        self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
+        self,
+        corners: np.ndarray,
+        ids: np.ndarray,
+        contrast: np.ndarray,
+        coef: tuple[np.ndarray, ...] | None = None,
     ) -> list[Detection]:
-        xs, ys, phis, sizes, mirrored, shapes = quad_poses(corners)
+        """Detections of quads ``corners`` (M, 4, 2); ``coef``: their homographies, if known."""
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        xs, ys, phis, sizes, mirrored, shapes = _poses(
+            c, _square_to_quad(c) if coef is None else coef
+        )
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
         )
@@ -470,10 +486,14 @@ class ArucoMarkerDetector:
                 break
         area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
-        ok &= self.verify(image, corners, ids)
-        dets = self._detections(corners, ids, contrast)
+        coef = _square_to_quad(corners)
+        ok &= self._verify(image, coef, ids)
+        dets = self._detections(corners, ids, contrast, coef)
         by_id = {d.marker_id: d for d in dets}
-        return [by_id.get(int(i)) if good else None for i, good in zip(ids, ok, strict=True)]
+        return [
+            by_id.get(i) if good else None
+            for i, good in zip(ids.tolist(), ok.tolist(), strict=True)
+        ]
 
     def _bits(self, marker_id: int) -> np.ndarray:
         """(36,) True where the 6 x 6 cells of marker ``marker_id`` are white (row-major)."""
@@ -500,14 +520,20 @@ class ArucoMarkerDetector:
         c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
         if len(c) == 0:
             return np.zeros(0, bool)
-        a, b, d, e, g, h, x0, y0 = _square_to_quad(c, np.nan)  # degenerate: not a marker
+        return self._verify(image, _square_to_quad(c), ids)
+
+    def _verify(
+        self, image: np.ndarray, coef: tuple[np.ndarray, ...], ids: np.ndarray
+    ) -> np.ndarray:
+        """``verify`` with the quads' ``_square_to_quad`` coefficients."""
+        a, b, d, e, g, h, x0, y0, degenerate = coef
         uu, vv = _CELL_U, _CELL_V
         w = g[:, None] * uu + h[:, None] * vv + 1.0
         px = (a[:, None] * uu + b[:, None] * vv + x0[:, None]) / w
         py = (d[:, None] * uu + e[:, None] * vv + y0[:, None]) / w
         pts = np.stack([px, py], axis=-1)
-        if not np.all(np.isfinite(pts)):
-            return np.isfinite(pts).all(axis=(1, 2)) & False
+        if degenerate.any() or not np.all(np.isfinite(pts)):  # as before: none verified
+            return np.zeros(len(pts), bool)
         vals = _sample_gray(image, pts)  # (M, 36)
         bits = self._bits_of(ids)
         n_white = bits.sum(axis=1)
