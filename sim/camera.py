@@ -113,6 +113,21 @@ class PinholeCamera:
         """Floor poses -> image ``u, v, phi`` and the true Jacobians ``jv`` (px/m), ``jw``."""
         xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1)
         uv, m = self.local_jacobian(xy)
+        return self._pose_at(uv, m, theta)
+
+    def project_pose_and_shape(
+        self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, side_m: float
+    ) -> tuple[np.ndarray, ...]:
+        """``project_pose`` and ``marker_shape`` of the same floor poses (N,), sharing the
+        projection's derivative: the ideal camera's whole measurement of one frame."""
+        xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1).reshape(-1, 2)
+        uv, m = self.local_jacobian(xy)
+        return (*self._pose_at(uv, m, theta), _shape_at(m, theta, side_m))
+
+    @staticmethod
+    def _pose_at(
+        uv: np.ndarray, m: np.ndarray, theta: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c, s = np.cos(theta), np.sin(theta)
         d = m @ np.stack([c, s], axis=-1)[..., None]  # image direction of the heading
         dp = m @ np.stack([-s, c], axis=-1)[..., None]  # its derivative w.r.t. theta
@@ -133,12 +148,7 @@ class PinholeCamera:
         heading (the projection's derivative at the centre, as vision measures it)."""
         xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1).reshape(-1, 2)
         _, m = self.local_jacobian(xy)
-        th = np.asarray(theta, float).reshape(-1)
-        c, s = np.cos(th) * side_m, np.sin(th) * side_m
-        sides = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
-        j = m @ sides  # (N, 2, 2): columns along and across the heading, px per side
-        jj = j @ np.swapaxes(j, -1, -2)
-        return np.stack([jj[:, 0, 0], jj[:, 0, 1], jj[:, 1, 1]], axis=-1)
+        return _shape_at(m, theta, side_m)
 
     def floor_pose(self, u: float, v: float, phi: float) -> tuple[float, float, float]:
         """Back-projects an image pose onto the floor (for ``image_pose`` in scenarios)."""
@@ -167,3 +177,13 @@ class PinholeCamera:
             & (uv[..., 1] >= margin)
             & (uv[..., 1] <= g.height - margin)
         )
+
+
+def _shape_at(m: np.ndarray, theta: np.ndarray, side_m: float) -> np.ndarray:
+    """``marker_shape`` from the projection's derivatives ``m`` (N, 2, 2) at the markers."""
+    th = np.asarray(theta, float).reshape(-1)
+    c, s = np.cos(th) * side_m, np.sin(th) * side_m
+    sides = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    j = m @ sides  # (N, 2, 2): columns along and across the heading, px per side
+    jj = j @ np.swapaxes(j, -1, -2)
+    return np.stack([jj[:, 0, 0], jj[:, 0, 1], jj[:, 1, 1]], axis=-1)

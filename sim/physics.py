@@ -65,23 +65,28 @@ class RobotPhysics:
         h = dt / substeps
         gv = 1.0 - np.exp(-h / d.T_v)
         gw = 1.0 - np.exp(-h / d.T_w)
+        # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
+        w_lim = d.wheel_max / d.half_track
+        # The same arithmetic as the textbook form, with in-place updates and minimum/maximum
+        # for clip: a lockstep run takes thousands of steps of a few dozen robots, where
+        # numpy's per-call cost, not the arithmetic, is what the physics costs.
+        v, w, x, y, theta = self.v, self.w, self.x, self.y, self.theta
         for _ in range(substeps):
-            self.v += gv * (v_target - self.v)
-            self.w += gw * (w_target - self.w)
-            # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
-            w_lim = d.wheel_max / d.half_track
-            self.w = np.clip(self.w, -w_lim, w_lim)
-            v_lim = d.wheel_max - np.abs(self.w) * d.half_track
-            self.v = np.clip(self.v, -v_lim, v_lim)
+            v += gv * (v_target - v)
+            w += gw * (w_target - w)
+            np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
+            v_lim = d.wheel_max - np.abs(w) * d.half_track
+            np.minimum(np.maximum(v, -v_lim, out=v), v_lim, out=v)
             # Exact arc over the substep.
-            dth = self.w * h
+            dth = w * h
+            half = dth * 0.5
             small = np.abs(dth) < 1e-9
-            safe = np.where(small, 1.0, dth)
-            sinc = np.where(small, 1.0, np.sin(dth * 0.5) / (safe * 0.5))
-            mid = self.theta + 0.5 * dth
-            self.x += self.v * h * sinc * np.cos(mid)
-            self.y += self.v * h * sinc * np.sin(mid)
-            self.theta += dth
+            sinc = np.where(small, 1.0, np.sin(half) / np.where(small, 0.5, half))
+            step = v * h * sinc
+            mid = theta + half
+            x += step * np.cos(mid)
+            y += step * np.sin(mid)
+            theta += dth
 
     def poses(self) -> np.ndarray:
         return np.column_stack([self.x, self.y, self.theta])

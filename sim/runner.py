@@ -47,12 +47,16 @@ class History:
     u: list[np.ndarray] = field(default_factory=list)
     # The robot states the core reported (the report's blocked robots and times to goal); a
     # robot without a state this step keeps its last mode.
-    mode: list[np.ndarray] = field(default_factory=list)  # str
+    mode: list[np.ndarray] = field(default_factory=list)  # str (object rows while running)
     mission_id: list[np.ndarray] = field(default_factory=list)  # str, "" without a mission
     mission_done: list[np.ndarray] = field(default_factory=list)  # bool
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in self.__dict__.items()}
+        out = {k: np.asarray(v) for k, v in self.__dict__.items()}
+        for k in ("mode", "mission_id"):  # recorded as object rows (cheap), reported as str
+            if out[k].dtype == object:
+                out[k] = out[k].astype(str)
+        return out
 
 
 @dataclass
@@ -106,7 +110,7 @@ def run_scenario(
     mission_id = np.full(n, "", dtype=object)
     for k in range(steps + 1):
         t = k * scn.dt
-        truth = world.truth(t)
+        truth = world.truth(t, None if pixels else marker_side)
         true_pos = np.column_stack([truth.u, truth.v])
         # --- camera + vision: the driver's one difference is where sightings come from ----
         if pixels:
@@ -115,9 +119,7 @@ def run_scenario(
             seen = (rng.random(n) >= scn.camera.drop_rate) & world.camera.in_view(true_pos)
             pos = np.where(seen[:, None], true_pos + rng.normal(0.0, noise_px, (n, 2)), np.nan)
             phi = truth.phi + rng.normal(0.0, noise_h, n)
-            floor = truth.floor
-            shape = world.camera.marker_shape(floor[:, 0], floor[:, 1], floor[:, 2], marker_side)
-            shape = np.where(seen[:, None], shape, np.nan)
+            shape = np.where(seen[:, None], truth.shape, np.nan)
             sightings = Sightings(seen, pos, phi, truth.jv / k_v * marker_side, shape=shape)
         for pose in vision.observe(t, sightings, k) if sightings is not None else ():
             latest[pose.rid] = ReceivedPose(pose, t)
@@ -125,14 +127,15 @@ def run_scenario(
         _apply(manager.tick(t), core, missions)
         out = core.update(latest, k, t)
         guard = core.watchdog(latest, t)
-        done = np.zeros(n, bool)
+        done = [False] * n
         for state in (*out.states, *guard.states):
             manager.on_robot_state(state, t)
             j = slot[state.rid]
             mode[j], mission_id[j] = state.mode, state.mission_id or ""
-            done[j] |= state.mission_done
-        for cmd in (*out.commands, *guard.commands):
-            world.command(cmd.rid, cmd.u_left, cmd.u_right)
+            done[j] = done[j] or bool(state.mission_done)
+        cmds = (*out.commands, *guard.commands)
+        world.command_many([c.rid for c in cmds], [c.u_left for c in cmds],
+                           [c.u_right for c in cmds])  # fmt: skip
         # --- record --------------------------------------------------------------------
         rec = out.record
         hist.t.append(t)
@@ -150,9 +153,9 @@ def run_scenario(
         hist.active.append(np.isfinite(rec.ref_p[:, 0]))
         hist.floor_xy.append(truth.floor[:, :2].copy())
         hist.u.append(world.u.copy())
-        hist.mode.append(mode.astype(str))
-        hist.mission_id.append(mission_id.astype(str))
-        hist.mission_done.append(done)
+        hist.mode.append(mode.copy())
+        hist.mission_id.append(mission_id.copy())
+        hist.mission_done.append(np.array(done))
         if progress is not None and k % 20 == 0:
             progress(t, scn.duration)
         if k < steps:

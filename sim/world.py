@@ -29,6 +29,8 @@ class Truth:
     w_img: np.ndarray  # rad/s
     jv: np.ndarray  # true Jacobians times the robots' gains (what Ĵ estimates)
     jw: np.ndarray
+    # (N, 3) true apparent marker shapes (``PinholeCamera.marker_shape``), when asked for
+    shape: np.ndarray | None = None
 
 
 def floor_pose_of(robot, marker_cam: PinholeCamera) -> tuple[float, float, float]:
@@ -98,6 +100,18 @@ class SimWorld:
         pair = np.array([u_left, u_right], float)
         self.u[i] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
 
+    def command_many(
+        self, rids: Sequence[int], u_left: Sequence[float], u_right: Sequence[float]
+    ) -> None:
+        """``command`` for several robots at once (a robot listed twice: the last wins), one
+        array operation for the fleet's commands of a frame."""
+        if not rids:
+            return
+        last = {self.slot[rid]: k for k, rid in enumerate(rids)}
+        idx, pick = list(last), list(last.values())
+        pair = np.column_stack([np.asarray(u_left, float), np.asarray(u_right, float)])[pick]
+        self.u[idx] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
+
     def stop(self, rid: int | None = None) -> None:
         if rid is None:
             self.u[:] = 0.0
@@ -108,11 +122,19 @@ class SimWorld:
         if dt > 0.0:
             self.physics.step(self.u[:, 0], self.u[:, 1], dt, substeps)
 
-    def truth(self, t: float) -> Truth:
+    def truth(self, t: float, marker_side_m: float | None = None) -> Truth:
+        """Ground truth now; with ``marker_side_m``, the markers' apparent shapes too (one
+        projection for both: the ideal camera's measurement)."""
         p = self.physics
-        u, v, phi, jv, jw = self.camera.project_pose(p.x, p.y, p.theta)
+        shape = None
+        if marker_side_m is None:
+            u, v, phi, jv, jw = self.camera.project_pose(p.x, p.y, p.theta)
+        else:
+            u, v, phi, jv, jw, shape = self.camera.project_pose_and_shape(
+                p.x, p.y, p.theta, marker_side_m
+            )
         d = p.dyn
-        return Truth(t, u, v, phi, p.poses(), p.v * jv, p.w * jw, jv * d.K_v, jw * d.K_w)
+        return Truth(t, u, v, phi, p.poses(), p.v * jv, p.w * jw, jv * d.K_v, jw * d.K_w, shape)
 
     def frame(self, t: float) -> np.ndarray:
         """What the camera sees now (BGR uint8)."""

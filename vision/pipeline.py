@@ -8,6 +8,7 @@ argument, the image is an argument.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -135,29 +136,34 @@ class VisionStep:
         quality = np.where(est.fresh, FOUND_QUALITY,
                            np.where(self.found, RESTART_QUALITY, PREDICTED_QUALITY))  # fmt: skip
         shapes = _published_shapes(est.shape)
-        poses = []
-        for i, rid in enumerate(self.rids):
-            if lost[i]:
-                continue
-            poses.append(
-                Pose(
-                    rid=rid,
-                    cam=self.cam,
-                    seq=seq,
-                    t=t,
-                    x=float(est.pos[i, 0]),
-                    y=float(est.pos[i, 1]),
-                    phi=float(phi[i]),
-                    v=float(v[i]),
-                    omega=float(est.omega[i]),
-                    size=float(max(est.size[i], 0.0)),
-                    quality=float(quality[i]),
-                    vx=float(est.vel[i, 0]),
-                    vy=float(est.vel[i, 1]),
-                    shape=shapes[i],
-                )
+        # Python scalars in bulk (``tolist``): per-element float() of numpy scalars cost more
+        # than the filters for a fleet (the lockstep runner does this every simulated frame).
+        rows = zip(
+            self.rids, lost.tolist(), est.pos.tolist(), phi.tolist(), v.tolist(),
+            est.omega.tolist(), np.maximum(est.size, 0.0).tolist(), quality.tolist(),
+            est.vel.tolist(), shapes, strict=True,
+        )  # fmt: skip
+        cam = self.cam
+        return [
+            Pose(
+                rid=rid,
+                cam=cam,
+                seq=seq,
+                t=t,
+                x=p[0],
+                y=p[1],
+                phi=ph,
+                v=vv,
+                omega=om,
+                size=sz,
+                quality=q,
+                vx=vel[0],
+                vy=vel[1],
+                shape=sh,
             )
-        return poses
+            for rid, gone, p, ph, vv, om, sz, q, vel, sh in rows
+            if not gone
+        ]
 
 
 def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | None]:
@@ -165,12 +171,13 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
     rounded matrix stays positive semi-definite; None where unknown."""
     out: list[tuple[float, float, float] | None] = []
-    for row in shape:
-        if not np.isfinite(row).all():
+    for known, (sxx, sxy, syy) in zip(
+        np.isfinite(shape).all(axis=1).tolist(), shape.tolist(), strict=True
+    ):
+        if not known:
             out.append(None)
             continue
-        sxx, syy = round(max(float(row[0]), 0.0), 2), round(max(float(row[2]), 0.0), 2)
-        bound = float(np.sqrt(sxx * syy))
-        sxy = min(max(round(float(row[1]), 2), -bound), bound)
-        out.append((sxx, sxy, syy))
+        sxx, syy = round(max(sxx, 0.0), 2), round(max(syy, 0.0), 2)
+        bound = math.sqrt(sxx * syy)
+        out.append((sxx, min(max(round(sxy, 2), -bound), bound), syy))
     return out
