@@ -94,6 +94,7 @@ class PoseEstimator:
         self.t = np.full(n, np.nan)  # time of the state
         self.initialised = np.zeros(n, bool)
         self.fresh = np.zeros(n, bool)
+        self.measured = np.zeros(n, bool)  # last update: the robots it took a measurement of
 
     @property
     def lost(self) -> np.ndarray:
@@ -106,8 +107,15 @@ class PoseEstimator:
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Predicted positions and headings at ``t`` (without changing the state)."""
-        dt = np.where(self.initialised, t - np.nan_to_num(self.t, nan=t), 0.0)
+        dt = self._elapsed(t)
         return self.pos + self.vel * dt[:, None], self.phi + self.omega * dt
+
+    def _elapsed(self, t: float) -> np.ndarray:
+        """Time from the state to ``t`` per robot, 0 where never initialised or the state has
+        no time (as ``t - nan_to_num(self.t, nan=t)``, without nan_to_num's cost: this runs
+        every frame)."""
+        known = self.initialised & (self.t == self.t)
+        return np.where(known, t - self.t, 0.0)
 
     def update(
         self,
@@ -122,12 +130,13 @@ class PoseEstimator:
         ``size`` (N,) and ``shape`` (N, 3) are smoothed like each other (0.8 old, 0.2 new): a
         marker's apparent size changes slowly, its measurement jitters."""
         detected = detected & np.isfinite(pos).all(axis=1) & np.isfinite(phi)
-        dt = np.where(self.initialised, t - np.nan_to_num(self.t, nan=t), 0.0)
-        dt = np.maximum(dt, 1e-6)
+        self.measured = detected
+        dt = np.maximum(self._elapsed(t), 1e-6)
         pred_pos = self.pos + self.vel * dt[:, None]
         pred_phi = self.phi + self.omega * dt
         # Measurement heading unwrapped next to the prediction.
-        z_phi = pred_phi + np.angle(np.exp(1j * (phi - pred_phi)))
+        turn = np.exp(1j * (phi - pred_phi))
+        z_phi = pred_phi + np.arctan2(turn.imag, turn.real)  # np.angle, without its wrapper
         r_pos = pos - pred_pos
         r_phi = z_phi - pred_phi
         upd = detected & self.initialised
@@ -138,10 +147,11 @@ class PoseEstimator:
         self.omega = np.where(upd, self.omega + self.b_h / dt * r_phi, self.omega)
         # A first detection (or a reacquired lost track) restarts the filter at the measurement.
         restart = new | (detected & self.lost)
-        self.pos = np.where(restart[:, None], pos, self.pos)
-        self.vel = np.where(restart[:, None], 0.0, self.vel)
-        self.phi = np.where(restart, phi, self.phi)
-        self.omega = np.where(restart, 0.0, self.omega)
+        if restart.any():  # rare: skip four array passes on the usual frame
+            self.pos = np.where(restart[:, None], pos, self.pos)
+            self.vel = np.where(restart[:, None], 0.0, self.vel)
+            self.phi = np.where(restart, phi, self.phi)
+            self.omega = np.where(restart, 0.0, self.omega)
         if size is not None:
             ok = detected & np.isfinite(size)
             self.size = np.where(

@@ -127,8 +127,7 @@ class VisionStep:
         """One filter step with this frame's sightings; the poses of every robot not lost."""
         est = self.est
         est.update(t, s.found, s.pos, s.phi, s.size, s.shape)
-        # what the filter took as a measurement (it ignores non-finite sightings)
-        self.found = s.found & np.isfinite(s.pos).all(axis=1) & np.isfinite(s.phi)
+        self.found = est.measured  # what the filter took (it ignores non-finite sightings)
         lost = est.lost
         phi = est.phi_wrapped
         heading_x, heading_y = np.cos(phi), -np.sin(phi)
