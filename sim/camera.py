@@ -180,10 +180,12 @@ class PinholeCamera:
 
 
 def _shape_at(m: np.ndarray, theta: np.ndarray, side_m: float) -> np.ndarray:
-    """``marker_shape`` from the projection's derivatives ``m`` (N, 2, 2) at the markers."""
-    th = np.asarray(theta, float).reshape(-1)
-    c, s = np.cos(th) * side_m, np.sin(th) * side_m
-    sides = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
-    j = m @ sides  # (N, 2, 2): columns along and across the heading, px per side
-    jj = j @ np.swapaxes(j, -1, -2)
-    return np.stack([jj[:, 0, 0], jj[:, 0, 1], jj[:, 1, 1]], axis=-1)
+    """``marker_shape`` from the projection's derivatives ``m`` (N, 2, 2) at the markers.
+    J = side · m R(theta) (R the heading's rotation, orthonormal), so S = J Jᵀ = side² m mᵀ:
+    a square's apparent shape does not depend on its heading, and no trigonometry is needed
+    (``theta`` only fixes how many markers there are)."""
+    m = m.reshape(-1, 2, 2)
+    if len(m) != np.size(theta):
+        raise ValueError("theta: one heading per marker")
+    a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
+    return np.stack([a * a + b * b, a * c + b * d, c * c + d * d], axis=-1) * (side_m * side_m)

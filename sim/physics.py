@@ -45,8 +45,10 @@ class RobotPhysics:
         self.x = poses[:, 0].copy()
         self.y = poses[:, 1].copy()
         self.theta = poses[:, 2].copy()
-        self.v = np.zeros(len(poses))
-        self.w = np.zeros(len(poses))
+        # Speed and turn rate in one (2, N) array (``v``, ``w`` are its rows): one numpy call
+        # updates both lags.
+        self.vw = np.zeros((2, len(poses)))
+        self.v, self.w = self.vw
 
     @property
     def n(self) -> int:
@@ -60,20 +62,17 @@ class RobotPhysics:
         if d.actuator_noise > 0.0:
             ul = ul + self.rng.normal(0.0, d.actuator_noise, ul.shape)
             ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
-        v_target = d.K_v * (ur + ul)
-        w_target = d.K_w * (ur - ul)
+        target = np.stack([d.K_v * (ur + ul), d.K_w * (ur - ul)])  # (2, N): v, w
         h = dt / substeps
-        gv = 1.0 - np.exp(-h / d.T_v)
-        gw = 1.0 - np.exp(-h / d.T_w)
+        gain = np.array([[1.0 - np.exp(-h / d.T_v)], [1.0 - np.exp(-h / d.T_w)]])
         # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
         w_lim = d.wheel_max / d.half_track
         # The same arithmetic as the textbook form, with in-place updates and minimum/maximum
         # for clip: a lockstep run takes thousands of steps of a few dozen robots, where
         # numpy's per-call cost, not the arithmetic, is what the physics costs.
-        v, w, x, y, theta = self.v, self.w, self.x, self.y, self.theta
+        vw, v, w, x, y, theta = self.vw, self.v, self.w, self.x, self.y, self.theta
         for _ in range(substeps):
-            v += gv * (v_target - v)
-            w += gw * (w_target - w)
+            vw += gain * (target - vw)
             np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
             v_lim = d.wheel_max - np.abs(w) * d.half_track
             np.minimum(np.maximum(v, -v_lim, out=v), v_lim, out=v)
