@@ -111,8 +111,7 @@ class PinholeCamera:
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Floor poses -> image ``u, v, phi`` and the true Jacobians ``jv`` (px/m), ``jw``."""
-        xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1)
-        uv, m = self.local_jacobian(xy)
+        uv, m = self.local_jacobian(_pairs(x, y))
         return self._pose_at(uv, m, theta)
 
     def project_pose_and_shape(
@@ -120,8 +119,7 @@ class PinholeCamera:
     ) -> tuple[np.ndarray, ...]:
         """``project_pose`` and ``marker_shape`` of the same floor poses (N,), sharing the
         projection's derivative: the ideal camera's whole measurement of one frame."""
-        xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1).reshape(-1, 2)
-        uv, m = self.local_jacobian(xy)
+        uv, m = self.local_jacobian(_pairs(x, y).reshape(-1, 2))
         return (*self._pose_at(uv, m, theta), _shape_at(m, theta, side_m))
 
     @staticmethod
@@ -129,8 +127,8 @@ class PinholeCamera:
         uv: np.ndarray, m: np.ndarray, theta: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c, s = np.cos(theta), np.sin(theta)
-        d = m @ np.stack([c, s], axis=-1)[..., None]  # image direction of the heading
-        dp = m @ np.stack([-s, c], axis=-1)[..., None]  # its derivative w.r.t. theta
+        d = m @ _pairs(c, s)[..., None]  # image direction of the heading
+        dp = m @ _pairs(-s, c)[..., None]  # its derivative w.r.t. theta
         du, dv = d[..., 0, 0], d[..., 1, 0]
         dup, dvp = dp[..., 0, 0], dp[..., 1, 0]
         n2 = du * du + dv * dv
@@ -146,8 +144,7 @@ class PinholeCamera:
         markers ``side_m`` a side at floor poses (x, y, theta) on this camera's plane:
         S = J Jᵀ, J's columns the images of the marker's side vectors along and across the
         heading (the projection's derivative at the centre, as vision measures it)."""
-        xy = np.stack([np.asarray(x, float), np.asarray(y, float)], axis=-1).reshape(-1, 2)
-        _, m = self.local_jacobian(xy)
+        _, m = self.local_jacobian(_pairs(x, y).reshape(-1, 2))
         return _shape_at(m, theta, side_m)
 
     def floor_pose(self, u: float, v: float, phi: float) -> tuple[float, float, float]:
@@ -188,4 +185,18 @@ def _shape_at(m: np.ndarray, theta: np.ndarray, side_m: float) -> np.ndarray:
     if len(m) != np.size(theta):
         raise ValueError("theta: one heading per marker")
     a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
-    return np.stack([a * a + b * b, a * c + b * d, c * c + d * d], axis=-1) * (side_m * side_m)
+    s2 = side_m * side_m
+    out = np.empty((len(m), 3))  # filled column by column: np.stack costs more than the sums
+    out[:, 0], out[:, 1], out[:, 2] = a * a + b * b, a * c + b * d, c * c + d * d
+    out *= s2
+    return out
+
+
+def _pairs(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Points (..., 2) from coordinates ``x``, ``y`` (as ``np.stack([x, y], -1)``, cheaper)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.shape != y.shape:
+        raise ValueError(f"x, y: shapes differ ({x.shape} vs {y.shape})")
+    xy = np.empty((*x.shape, 2))
+    xy[..., 0], xy[..., 1] = x, y
+    return xy

@@ -57,8 +57,10 @@ class RobotPhysics:
     def step(self, u_left: np.ndarray, u_right: np.ndarray, dt: float, substeps: int = 4) -> None:
         """Advances by ``dt`` with the wheel commands held (zero-order hold)."""
         d = self.dyn
-        ul = np.clip(np.nan_to_num(u_left), -1.0, 1.0)
-        ur = np.clip(np.nan_to_num(u_right), -1.0, 1.0)
+        # NaN -> 0, then within ±1 (±inf to ±1): clip(nan_to_num(u)) without nan_to_num's cost
+        u = np.array((u_left, u_right), float)
+        u = np.minimum(np.maximum(np.where(np.isnan(u), 0.0, u), -1.0), 1.0)
+        ul, ur = u[0], u[1]
         if d.actuator_noise > 0.0:
             ul = ul + self.rng.normal(0.0, d.actuator_noise, ul.shape)
             ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
@@ -88,4 +90,7 @@ class RobotPhysics:
             theta += dth
 
     def poses(self) -> np.ndarray:
-        return np.column_stack([self.x, self.y, self.theta])
+        """(N, 3) x, y, theta (a copy)."""
+        out = np.empty((self.n, 3))
+        out[:, 0], out[:, 1], out[:, 2] = self.x, self.y, self.theta
+        return out

@@ -133,9 +133,7 @@ def run_scenario(
             j = slot[state.rid]
             mode[j], mission_id[j] = state.mode, state.mission_id or ""
             done[j] = done[j] or bool(state.mission_done)
-        cmds = (*out.commands, *guard.commands)
-        world.command_many([c.rid for c in cmds], [c.u_left for c in cmds],
-                           [c.u_right for c in cmds])  # fmt: skip
+        world.command_many((c.rid, c.u_left, c.u_right) for c in (*out.commands, *guard.commands))
         # --- record --------------------------------------------------------------------
         rec = out.record
         hist.t.append(t)

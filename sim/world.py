@@ -6,7 +6,7 @@ Shared by the realtime simulated-world service and by anything that needs ground
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,17 +100,16 @@ class SimWorld:
         pair = np.array([u_left, u_right], float)
         self.u[i] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
 
-    def command_many(
-        self, rids: Sequence[int], u_left: Sequence[float], u_right: Sequence[float]
-    ) -> None:
-        """``command`` for several robots at once (a robot listed twice: the last wins), one
-        array operation for the fleet's commands of a frame."""
-        if not rids:
+    def command_many(self, commands: Iterable[tuple[int, float, float]]) -> None:
+        """``command`` for several ``(rid, u_left, u_right)`` at once (a robot listed twice:
+        the last wins): one array operation for the fleet's commands of a frame."""
+        last = {self.slot[rid]: (ul, ur) for rid, ul, ur in commands}
+        if not last:
             return
-        last = {self.slot[rid]: k for k, rid in enumerate(rids)}
-        idx, pick = list(last), list(last.values())
-        pair = np.column_stack([np.asarray(u_left, float), np.asarray(u_right, float)])[pick]
-        self.u[idx] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
+        pair = np.array(list(last.values()), float)
+        self.u[list(last)] = np.where(
+            np.isfinite(pair), np.minimum(np.maximum(pair, -1.0), 1.0), 0.0
+        )
 
     def stop(self, rid: int | None = None) -> None:
         if rid is None:
