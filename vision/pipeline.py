@@ -169,14 +169,18 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
     measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
     rounded matrix stays positive semi-definite; None where unknown."""
+    known = np.isfinite(shape).all(axis=1).tolist()
+    # max(s, 0) of the diagonal in one numpy call (np.maximum keeps max()'s result, -0.0
+    # included); Python's round stays: it rounds to the nearest decimal exactly.
+    diag = np.maximum(shape[:, ::2], 0.0).tolist()
+    sxys = shape[:, 1].tolist()
+    sqrt = math.sqrt
     out: list[tuple[float, float, float] | None] = []
-    for known, (sxx, sxy, syy) in zip(
-        np.isfinite(shape).all(axis=1).tolist(), shape.tolist(), strict=True
-    ):
-        if not known:
+    for ok, (sxx, syy), sxy in zip(known, diag, sxys, strict=True):
+        if not ok:
             out.append(None)
             continue
-        sxx, syy = round(max(sxx, 0.0), 2), round(max(syy, 0.0), 2)
-        bound = math.sqrt(sxx * syy)
+        sxx, syy = round(sxx, 2), round(syy, 2)
+        bound = sqrt(sxx * syy)
         out.append((sxx, min(max(round(sxy, 2), -bound), bound), syy))
     return out
