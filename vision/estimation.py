@@ -141,10 +141,15 @@ class PoseEstimator:
         r_phi = z_phi - pred_phi
         upd = detected & self.initialised
         new = detected & ~self.initialised
-        self.pos = np.where(upd[:, None], pred_pos + self.a_p * r_pos, pred_pos)
-        self.vel = np.where(upd[:, None], self.vel + (self.b_p / dt)[:, None] * r_pos, self.vel)
-        self.phi = np.where(upd, pred_phi + self.a_h * r_phi, pred_phi)
-        self.omega = np.where(upd, self.omega + self.b_h / dt * r_phi, self.omega)
+        pos_c, vel_c = pred_pos + self.a_p * r_pos, self.vel + (self.b_p / dt)[:, None] * r_pos
+        phi_c, omega_c = pred_phi + self.a_h * r_phi, self.omega + self.b_h / dt * r_phi
+        if upd.all():  # the usual frame: every robot corrected, no selection needed
+            self.pos, self.vel, self.phi, self.omega = pos_c, vel_c, phi_c, omega_c
+        else:
+            self.pos = np.where(upd[:, None], pos_c, pred_pos)
+            self.vel = np.where(upd[:, None], vel_c, self.vel)
+            self.phi = np.where(upd, phi_c, pred_phi)
+            self.omega = np.where(upd, omega_c, self.omega)
         # A first detection (or a reacquired lost track) restarts the filter at the measurement.
         restart = new | (detected & self.lost)
         if restart.any():  # rare: skip four array passes on the usual frame
@@ -165,5 +170,5 @@ class PoseEstimator:
             self.shape = np.where(ok, smoothed, self.shape)
         self.initialised |= detected
         self.t_seen = np.where(detected, t, self.t_seen)
-        self.t = np.full_like(self.t, t)
+        self.t = np.full(len(self.t), t, dtype=float)
         self.fresh = detected & ~restart
