@@ -52,18 +52,18 @@ def _square_to_quad(c: np.ndarray) -> tuple[np.ndarray, ...]:
     A degenerate quad (zero determinant) gets ``g = h = 0`` and is flagged. Returns ``a, b,
     d, e, g, h, x0, y0, degenerate``: one computation serves both ``quad_poses`` and
     ``verify`` of a frame's quads."""
-    x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
-    y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    p0, p1, p2, p3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]  # (M, 2) each: x and y together
+    d1, d2, d3 = p1 - p2, p3 - p2, p0 - p1 + p2 - p3
+    dx1, dx2, dx3 = d1[:, 0], d2[:, 0], d3[:, 0]
+    dy1, dy2, dy3 = d1[:, 1], d2[:, 1], d3[:, 1]
     det = dx1 * dy2 - dx2 * dy1
     with np.errstate(divide="ignore", invalid="ignore"):
         degenerate = det == 0
         g = np.where(degenerate, 0.0, (dx3 * dy2 - dx2 * dy3) / det)
         h = np.where(degenerate, 0.0, (dx1 * dy3 - dx3 * dy1) / det)
-    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
-    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
-    return a, b, d, e, g, h, x0, y0, degenerate
+    ad = p1 - p0 + g[:, None] * p1  # (a, d)
+    be = p3 - p0 + h[:, None] * p3  # (b, e)
+    return ad[:, 0], be[:, 0], ad[:, 1], be[:, 1], g, h, p0[:, 0], p0[:, 1], degenerate
 
 
 def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -469,21 +469,23 @@ class ArucoMarkerDetector:
         if not priors:
             return []
         ids = np.array([int(i) for i, _ in priors])
-        c0 = np.stack([np.asarray(c, np.float64).reshape(4, 2) for _, c in priors])
+        try:
+            c0 = np.array([c for _, c in priors], np.float64).reshape(len(ids), 4, 2)
+        except ValueError:
+            raise ValueError("priors: corners must be (4, 2) each") from None
         if not np.all(np.isfinite(c0)):
             raise ValueError("priors: corners must be finite")
         # One narrow pass is enough from a good prediction; quads that still moved go on
         # from where the pass left them, until they settle (at most three passes).
-        corners, contrast = c0.copy(), np.zeros(len(c0))
-        todo = np.ones(len(c0), bool)
-        for width in (0.8, 0.6, 0.55):
+        corners, contrast = refine_corners(image, c0, widths_cells=(0.8,), max_move=3.0)
+        todo = np.flatnonzero(~(_moved(corners, c0) <= 0.5))
+        for width in (0.6, 0.55):
+            if not len(todo):
+                break
             start = corners[todo]
             new, con = refine_corners(image, start, widths_cells=(width,), max_move=3.0)
             corners[todo], contrast[todo] = new, con
-            moved = np.hypot(*(new - start).transpose(2, 0, 1)).max(axis=1)
-            todo[np.flatnonzero(todo)[moved <= 0.5]] = False
-            if not np.any(todo):
-                break
+            todo = todo[~(_moved(new, start) <= 0.5)]
         area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
         coef = _square_to_quad(corners)
@@ -542,6 +544,12 @@ class ArucoMarkerDetector:
         thr = 0.5 * (white + dark)
         wrong = np.sum((vals > thr[:, None]) != bits, axis=1)
         return (wrong <= 1) & (white - dark > 10.0)
+
+
+def _moved(c: np.ndarray, c0: np.ndarray) -> np.ndarray:
+    """How far the farthest corner of each quad (M, 4, 2) moved from ``c0``, px."""
+    d = c - c0
+    return np.hypot(d[..., 0], d[..., 1]).max(axis=1)
 
 
 def _mosaic_to_frame(
