@@ -49,8 +49,9 @@ _PREV = np.array([3, 0, 1, 2])
 def _square_to_quad(c: np.ndarray) -> tuple[np.ndarray, ...]:
     """Coefficients of the unit square -> quad homography of quads (M, 4, 2), Heckbert's
     closed form: x = (a u + b v + x0) / (g u + h v + 1), y = (d u + e v + y0) / (same).
-    A degenerate quad (zero determinant) gets ``g = h = 0`` and is flagged. Returns ``a, b,
-    d, e, g, h, x0, y0, degenerate``: one computation serves both ``quad_poses`` and
+    A degenerate quad (zero determinant) gets ``g = h = 0`` and is flagged. Returns ``ad, be,
+    g, h, p0, degenerate`` (``ad`` = (a, d), ``be`` = (b, e), ``p0`` = (x0, y0), each
+    (M, 2): x and y are computed together), one computation for both ``quad_poses`` and
     ``verify`` of a frame's quads."""
     p0, p1, p2, p3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]  # (M, 2) each: x and y together
     d1, d2, d3 = p1 - p2, p3 - p2, p0 - p1 + p2 - p3
@@ -63,7 +64,7 @@ def _square_to_quad(c: np.ndarray) -> tuple[np.ndarray, ...]:
         h = np.where(degenerate, 0.0, (dx1 * dy3 - dx3 * dy1) / det)
     ad = p1 - p0 + g[:, None] * p1  # (a, d)
     be = p3 - p0 + h[:, None] * p3  # (b, e)
-    return ad[:, 0], be[:, 0], ad[:, 1], be[:, 1], g, h, p0[:, 0], p0[:, 1], degenerate
+    return ad, be, g, h, p0, degenerate
 
 
 def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -84,22 +85,26 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     return _poses(c, _square_to_quad(c))
 
 
-def _poses(c: np.ndarray, coef: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
-    """``quad_poses`` of quads ``c`` (M, 4, 2) with their ``_square_to_quad`` coefficients."""
-    a, b, d, e, g, h, x0, y0, _ = coef
+def _poses(
+    c: np.ndarray, coef: tuple[np.ndarray, ...], area: np.ndarray | None = None
+) -> tuple[np.ndarray, ...]:
+    """``quad_poses`` of quads ``c`` (M, 4, 2) with their ``_square_to_quad`` coefficients
+    (and ``_shoelace`` areas, if known). x and y go together through (M, 2) arrays."""
+    ad, be, g, h, p0, _ = coef
     w = 0.5 * (g + h) + 1.0  # at the centre u = v = 1/2
-    nx, ny = 0.5 * (a + b) + x0, 0.5 * (d + e) + y0
-    x, y = nx / w, ny / w
+    n = 0.5 * (ad + be) + p0  # (nx, ny)
+    w1, ww = w[:, None], (w * w)[:, None]
+    xy = n / w1
     # Forward is -v (towards the top edge): derivative of the projection w.r.t. v.
-    fx = -(b * w - nx * h) / (w * w)
-    fy = -(e * w - ny * h) / (w * w)
+    f = -(be * w1 - n * h[:, None]) / ww  # (fx, fy)
     # Across (+u, towards the right edge): derivative w.r.t. u.
-    rx = (a * w - nx * g) / (w * w)
-    ry = (d * w - ny * g) / (w * w)
-    shape = np.stack([rx * rx + fx * fx, rx * ry + fx * fy, ry * ry + fy * fy], axis=-1)
-    area2 = _shoelace(c) * 2.0
+    r = (ad * w1 - n * g[:, None]) / ww  # (rx, ry)
+    shape = np.empty((len(c), 3))  # sxx, sxy, syy
+    shape[:, ::2] = r * r + f * f
+    shape[:, 1] = r[:, 0] * r[:, 1] + f[:, 0] * f[:, 1]
+    area2 = (_shoelace(c) if area is None else area) * 2.0
     size = np.sqrt(np.abs(area2) / 2.0)
-    return x, y, np.arctan2(-fy, fx), size, area2 < 0.0, shape
+    return xy[:, 0], xy[:, 1], np.arctan2(-f[:, 1], f[:, 0]), size, area2 < 0.0, shape
 
 
 def quad_pose(
@@ -294,8 +299,8 @@ class ArucoMarkerDetector:
         self._full_scans = 0
         self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
         self._bit_cache: dict[int, np.ndarray] = {}
-        self._ids_key: tuple[int, ...] = ()
-        self._ids_bits = np.zeros((0, 36), bool)
+        self._ids_key: tuple[int, ...] | None = None
+        self._ids_bits: tuple[np.ndarray, ...] = ()
 
     # --- OpenCV --------------------------------------------------------------------------
     def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
@@ -435,11 +440,13 @@ class ArucoMarkerDetector:
         ids: np.ndarray,
         contrast: np.ndarray,
         coef: tuple[np.ndarray, ...] | None = None,
+        area: np.ndarray | None = None,
     ) -> list[Detection]:
-        """Detections of quads ``corners`` (M, 4, 2); ``coef``: their homographies, if known."""
+        """Detections of quads ``corners`` (M, 4, 2); ``coef``, ``area``: their homographies
+        and signed areas, if known."""
         c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
         xs, ys, phis, sizes, mirrored, shapes = _poses(
-            c, _square_to_quad(c) if coef is None else coef
+            c, _square_to_quad(c) if coef is None else coef, area
         )
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
@@ -486,11 +493,12 @@ class ArucoMarkerDetector:
             new, con = refine_corners(image, start, widths_cells=(width,), max_move=3.0)
             corners[todo], contrast[todo] = new, con
             todo = todo[~(_moved(new, start) <= 0.5)]
-        area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
+        signed = _shoelace(corners)
+        area0, area = np.abs(_shoelace(c0)), np.abs(signed)
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
         coef = _square_to_quad(corners)
         ok &= self._verify(image, coef, ids)
-        dets = self._detections(corners, ids, contrast, coef)
+        dets = self._detections(corners, ids, contrast, coef, signed)
         by_id = {d.marker_id: d for d in dets}
         return [
             by_id.get(i) if good else None
@@ -505,14 +513,17 @@ class ArucoMarkerDetector:
             b = self._bit_cache[marker_id] = img.reshape(-1) > 127
         return b
 
-    def _bits_of(self, ids: np.ndarray) -> np.ndarray:
-        """(M, 36) cell patterns of markers ``ids``; the stack of a frame's ids is kept (the
-        tracker checks the same markers frame after frame)."""
+    def _bits_of(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(M, 36) cell patterns of markers ``ids`` (white cells, dark cells) and how many
+        cells of each (at least 1, (M,)); kept for the frame's ids (the tracker checks the
+        same markers frame after frame)."""
         key = tuple(ids.tolist())
         if key != self._ids_key:
-            self._ids_key = key
             bits = [self._bits(i) for i in key]
-            self._ids_bits = np.stack(bits) if bits else np.zeros((0, 36), bool)
+            white = np.stack(bits) if bits else np.zeros((0, 36), bool)
+            n_white = white.sum(axis=1)
+            self._ids_key = key
+            self._ids_bits = (white, ~white, np.maximum(n_white, 1), np.maximum(36 - n_white, 1))
         return self._ids_bits
 
     def verify(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -528,19 +539,18 @@ class ArucoMarkerDetector:
         self, image: np.ndarray, coef: tuple[np.ndarray, ...], ids: np.ndarray
     ) -> np.ndarray:
         """``verify`` with the quads' ``_square_to_quad`` coefficients."""
-        a, b, d, e, g, h, x0, y0, degenerate = coef
+        ad, be, g, h, p0, degenerate = coef
         uu, vv = _CELL_U, _CELL_V
         w = g[:, None] * uu + h[:, None] * vv + 1.0
-        px = (a[:, None] * uu + b[:, None] * vv + x0[:, None]) / w
-        py = (d[:, None] * uu + e[:, None] * vv + y0[:, None]) / w
-        pts = np.stack([px, py], axis=-1)
-        if degenerate.any() or not np.all(np.isfinite(pts)):  # as before: none verified
-            return np.zeros(len(pts), bool)
+        # (M, 2, 36): x and y of every cell centre, mapped through the homography together
+        pxy = (ad[..., None] * uu + be[..., None] * vv + p0[..., None]) / w[:, None]
+        if degenerate.any() or not np.all(np.isfinite(pxy)):  # as before: none verified
+            return np.zeros(len(pxy), bool)
+        pts = np.ascontiguousarray(pxy.transpose(0, 2, 1), dtype=np.float32)  # (M, 36, 2)
         vals = _sample_gray(image, pts)  # (M, 36)
-        bits = self._bits_of(ids)
-        n_white = bits.sum(axis=1)
-        white = np.sum(vals * bits, axis=1) / np.maximum(n_white, 1)
-        dark = np.sum(vals * ~bits, axis=1) / np.maximum(36 - n_white, 1)
+        bits, dark_bits, n_white, n_dark = self._bits_of(ids)
+        white = np.sum(vals * bits, axis=1) / n_white
+        dark = np.sum(vals * dark_bits, axis=1) / n_dark
         thr = 0.5 * (white + dark)
         wrong = np.sum((vals > thr[:, None]) != bits, axis=1)
         return (wrong <= 1) & (white - dark > 10.0)
