@@ -222,7 +222,7 @@ def refine_corners(
         with np.errstate(divide="ignore", invalid="ignore"):
             den = 1.0 / (px * ly - py * lx)
             new = np.stack([(py * lc - pc * ly) * den, (pc * lx - px * lc) * den])
-        ok = np.isfinite(new[0] + new[1]).all(1) & (wsum.min(axis=(1, 2)) > 0)
+        ok = np.isfinite(new).all(axis=(0, 2)) & (wsum.min(axis=(1, 2)) > 0)
         c = np.where(ok[:, None], new, c)
     rise = prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)  # (M, 4, S)
     contrast = rise.sum(axis=(1, 2)) / (rise.shape[1] * rise.shape[2]) * 0.5

@@ -270,7 +270,11 @@ class Tracker:
                 ]
                 if not cands:
                     continue
-                best = min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
+                best = (
+                    cands[0]  # the usual case: the one marker followed there
+                    if len(cands) == 1
+                    else min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
+                )
             else:
                 best = max(cands, key=lambda d: d.quality)
             out[rid] = best
