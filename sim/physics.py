@@ -48,7 +48,24 @@ class RobotPhysics:
         # Speed and turn rate in one (2, N) array (``v``, ``w`` are its rows): one numpy call
         # updates both lags.
         self.vw = np.zeros((2, len(poses)))
-        self.v, self.w = self.vw
+
+    @property
+    def v(self) -> np.ndarray:
+        """Speeds (N,), m/s: a view of ``vw``."""
+        return self.vw[0]
+
+    @v.setter
+    def v(self, value: np.ndarray) -> None:
+        self.vw[0] = value
+
+    @property
+    def w(self) -> np.ndarray:
+        """Turn rates (N,), rad/s: a view of ``vw``."""
+        return self.vw[1]
+
+    @w.setter
+    def w(self, value: np.ndarray) -> None:
+        self.vw[1] = value
 
     @property
     def n(self) -> int:
@@ -72,7 +89,8 @@ class RobotPhysics:
         # The same arithmetic as the textbook form, with in-place updates and minimum/maximum
         # for clip: a lockstep run takes thousands of steps of a few dozen robots, where
         # numpy's per-call cost, not the arithmetic, is what the physics costs.
-        vw, v, w, x, y, theta = self.vw, self.v, self.w, self.x, self.y, self.theta
+        vw, x, y, theta = self.vw, self.x, self.y, self.theta
+        v, w = vw[0], vw[1]
         for _ in range(substeps):
             vw += gain * (target - vw)
             np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
