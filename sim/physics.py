@@ -94,13 +94,17 @@ class RobotPhysics:
         for _ in range(substeps):
             vw += gain * (target - vw)
             np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
-            v_lim = d.wheel_max - np.abs(w) * d.half_track
+            turn = np.abs(w)
+            v_lim = d.wheel_max - turn * d.half_track
             np.minimum(np.maximum(v, -v_lim, out=v), v_lim, out=v)
             # Exact arc over the substep.
             dth = w * h
             half = dth * 0.5
-            small = np.abs(dth) < 1e-9
-            sinc = np.where(small, 1.0, np.sin(half) / np.where(small, 0.5, half))
+            small = turn * abs(h) < 1e-9  # |dth|, exactly
+            if small.any():
+                sinc = np.where(small, 1.0, np.sin(half) / np.where(small, 0.5, half))
+            else:  # every robot turning: no guard needed
+                sinc = np.sin(half) / half
             step = v * h * sinc
             mid = theta + half
             x += step * np.cos(mid)
