@@ -45,8 +45,27 @@ class RobotPhysics:
         self.x = poses[:, 0].copy()
         self.y = poses[:, 1].copy()
         self.theta = poses[:, 2].copy()
-        self.v = np.zeros(len(poses))
-        self.w = np.zeros(len(poses))
+        # Speed and turn rate in one (2, N) array (``v``, ``w`` are its rows): one numpy call
+        # updates both lags.
+        self.vw = np.zeros((2, len(poses)))
+
+    @property
+    def v(self) -> np.ndarray:
+        """Speeds (N,), m/s: a view of ``vw``."""
+        return self.vw[0]
+
+    @v.setter
+    def v(self, value: np.ndarray) -> None:
+        self.vw[0] = value
+
+    @property
+    def w(self) -> np.ndarray:
+        """Turn rates (N,), rad/s: a view of ``vw``."""
+        return self.vw[1]
+
+    @w.setter
+    def w(self, value: np.ndarray) -> None:
+        self.vw[1] = value
 
     @property
     def n(self) -> int:
@@ -55,33 +74,45 @@ class RobotPhysics:
     def step(self, u_left: np.ndarray, u_right: np.ndarray, dt: float, substeps: int = 4) -> None:
         """Advances by ``dt`` with the wheel commands held (zero-order hold)."""
         d = self.dyn
-        ul = np.clip(np.nan_to_num(u_left), -1.0, 1.0)
-        ur = np.clip(np.nan_to_num(u_right), -1.0, 1.0)
+        # NaN -> 0, then within ±1 (±inf to ±1): clip(nan_to_num(u)) without nan_to_num's cost
+        u = np.array((u_left, u_right), float)
+        u = np.minimum(np.maximum(np.where(np.isnan(u), 0.0, u), -1.0), 1.0)
+        ul, ur = u[0], u[1]
         if d.actuator_noise > 0.0:
             ul = ul + self.rng.normal(0.0, d.actuator_noise, ul.shape)
             ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
-        v_target = d.K_v * (ur + ul)
-        w_target = d.K_w * (ur - ul)
+        target = np.stack([d.K_v * (ur + ul), d.K_w * (ur - ul)])  # (2, N): v, w
         h = dt / substeps
-        gv = 1.0 - np.exp(-h / d.T_v)
-        gw = 1.0 - np.exp(-h / d.T_w)
+        gain = np.array([[1.0 - np.exp(-h / d.T_v)], [1.0 - np.exp(-h / d.T_w)]])
+        # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
+        w_lim = d.wheel_max / d.half_track
+        # The same arithmetic as the textbook form, with in-place updates and minimum/maximum
+        # for clip: a lockstep run takes thousands of steps of a few dozen robots, where
+        # numpy's per-call cost, not the arithmetic, is what the physics costs.
+        vw, x, y, theta = self.vw, self.x, self.y, self.theta
+        v, w = vw[0], vw[1]
         for _ in range(substeps):
-            self.v += gv * (v_target - self.v)
-            self.w += gw * (w_target - self.w)
-            # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
-            w_lim = d.wheel_max / d.half_track
-            self.w = np.clip(self.w, -w_lim, w_lim)
-            v_lim = d.wheel_max - np.abs(self.w) * d.half_track
-            self.v = np.clip(self.v, -v_lim, v_lim)
+            vw += gain * (target - vw)
+            np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
+            turn = np.abs(w)
+            v_lim = d.wheel_max - turn * d.half_track
+            np.minimum(np.maximum(v, -v_lim, out=v), v_lim, out=v)
             # Exact arc over the substep.
-            dth = self.w * h
-            small = np.abs(dth) < 1e-9
-            safe = np.where(small, 1.0, dth)
-            sinc = np.where(small, 1.0, np.sin(dth * 0.5) / (safe * 0.5))
-            mid = self.theta + 0.5 * dth
-            self.x += self.v * h * sinc * np.cos(mid)
-            self.y += self.v * h * sinc * np.sin(mid)
-            self.theta += dth
+            dth = w * h
+            half = dth * 0.5
+            small = turn * abs(h) < 1e-9  # |dth|, exactly
+            if small.any():
+                sinc = np.where(small, 1.0, np.sin(half) / np.where(small, 0.5, half))
+            else:  # every robot turning: no guard needed
+                sinc = np.sin(half) / half
+            step = v * h * sinc
+            mid = theta + half
+            x += step * np.cos(mid)
+            y += step * np.sin(mid)
+            theta += dth
 
     def poses(self) -> np.ndarray:
-        return np.column_stack([self.x, self.y, self.theta])
+        """(N, 3) x, y, theta (a copy)."""
+        out = np.empty((self.n, 3))
+        out[:, 0], out[:, 1], out[:, 2] = self.x, self.y, self.theta
+        return out

@@ -20,6 +20,7 @@ Pure: arrays in, lists out, no I/O and no clock.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -39,24 +40,31 @@ from vision.detection import (
 
 _GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299], np.float32)  # BGR, as cv2.COLOR_BGR2GRAY
 _NEXT = np.array([1, 2, 3, 0])
+# Centres of a marker's 6 x 6 cells on the unit square, row-major (``verify``).
+_CELL_U = (np.arange(36) % 6 + 0.5) / 6.0
+_CELL_V = (np.arange(36) // 6 + 0.5) / 6.0
 _PREV = np.array([3, 0, 1, 2])
 
 
-def _square_to_quad(c: np.ndarray, degenerate: float) -> tuple[np.ndarray, ...]:
+def _square_to_quad(c: np.ndarray) -> tuple[np.ndarray, ...]:
     """Coefficients of the unit square -> quad homography of quads (M, 4, 2), Heckbert's
     closed form: x = (a u + b v + x0) / (g u + h v + 1), y = (d u + e v + y0) / (same).
-    A degenerate quad gets ``g = h = degenerate``. Returns ``a, b, d, e, g, h, x0, y0``."""
-    x0, x1, x2, x3 = (c[:, k, 0] for k in range(4))
-    y0, y1, y2, y3 = (c[:, k, 1] for k in range(4))
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+    A degenerate quad (zero determinant) gets ``g = h = 0`` and is flagged. Returns ``ad, be,
+    g, h, p0, degenerate`` (``ad`` = (a, d), ``be`` = (b, e), ``p0`` = (x0, y0), each
+    (M, 2): x and y are computed together), one computation for both ``quad_poses`` and
+    ``verify`` of a frame's quads."""
+    p0, p1, p2, p3 = c[:, 0], c[:, 1], c[:, 2], c[:, 3]  # (M, 2) each: x and y together
+    d1, d2, d3 = p1 - p2, p3 - p2, p0 - p1 + p2 - p3
+    dx1, dx2, dx3 = d1[:, 0], d2[:, 0], d3[:, 0]
+    dy1, dy2, dy3 = d1[:, 1], d2[:, 1], d3[:, 1]
     det = dx1 * dy2 - dx2 * dy1
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(det != 0, (dx3 * dy2 - dx2 * dy3) / det, degenerate)
-        h = np.where(det != 0, (dx1 * dy3 - dx3 * dy1) / det, degenerate)
-    a, b = x1 - x0 + g * x1, x3 - x0 + h * x3
-    d, e = y1 - y0 + g * y1, y3 - y0 + h * y3
-    return a, b, d, e, g, h, x0, y0
+        degenerate = det == 0
+        g = np.where(degenerate, 0.0, (dx3 * dy2 - dx2 * dy3) / det)
+        h = np.where(degenerate, 0.0, (dx1 * dy3 - dx3 * dy1) / det)
+    ad = p1 - p0 + g[:, None] * p1  # (a, d)
+    be = p3 - p0 + h[:, None] * p3  # (b, e)
+    return ad, be, g, h, p0, degenerate
 
 
 def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -74,20 +82,29 @@ def quad_poses(corners: np.ndarray) -> tuple[np.ndarray, ...]:
     away.
     """
     c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-    a, b, d, e, g, h, x0, y0 = _square_to_quad(c, 0.0)
+    return _poses(c, _square_to_quad(c))
+
+
+def _poses(
+    c: np.ndarray, coef: tuple[np.ndarray, ...], area: np.ndarray | None = None
+) -> tuple[np.ndarray, ...]:
+    """``quad_poses`` of quads ``c`` (M, 4, 2) with their ``_square_to_quad`` coefficients
+    (and ``_shoelace`` areas, if known). x and y go together through (M, 2) arrays."""
+    ad, be, g, h, p0, _ = coef
     w = 0.5 * (g + h) + 1.0  # at the centre u = v = 1/2
-    nx, ny = 0.5 * (a + b) + x0, 0.5 * (d + e) + y0
-    x, y = nx / w, ny / w
+    n = 0.5 * (ad + be) + p0  # (nx, ny)
+    w1, ww = w[:, None], (w * w)[:, None]
+    xy = n / w1
     # Forward is -v (towards the top edge): derivative of the projection w.r.t. v.
-    fx = -(b * w - nx * h) / (w * w)
-    fy = -(e * w - ny * h) / (w * w)
+    f = -(be * w1 - n * h[:, None]) / ww  # (fx, fy)
     # Across (+u, towards the right edge): derivative w.r.t. u.
-    rx = (a * w - nx * g) / (w * w)
-    ry = (d * w - ny * g) / (w * w)
-    shape = np.stack([rx * rx + fx * fx, rx * ry + fx * fy, ry * ry + fy * fy], axis=-1)
-    area2 = _shoelace(c) * 2.0
+    r = (ad * w1 - n * g[:, None]) / ww  # (rx, ry)
+    shape = np.empty((len(c), 3))  # sxx, sxy, syy
+    shape[:, ::2] = r * r + f * f
+    shape[:, 1] = r[:, 0] * r[:, 1] + f[:, 0] * f[:, 1]
+    area2 = (_shoelace(c) if area is None else area) * 2.0
     size = np.sqrt(np.abs(area2) / 2.0)
-    return x, y, np.arctan2(-fy, fx), size, area2 < 0.0, shape
+    return xy[:, 0], xy[:, 1], np.arctan2(-f[:, 1], f[:, 0]), size, area2 < 0.0, shape
 
 
 def quad_pose(
@@ -117,6 +134,19 @@ def _sample_gray(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(shape)
 
 
+@functools.lru_cache(maxsize=16)
+def _profile_grid(samples: int, steps: int, t_margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions along an edge (S, 1) and across it (K,) of the profile samples, and the
+    midpoints of the steps across (K - 1,) as float32: constants of a refinement, made once
+    (numpy's per-call cost, not arithmetic, is what a few dozen quads cost)."""
+    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]
+    u = np.linspace(-1.0, 1.0, steps + 1)
+    um = (0.5 * (u[:-1] + u[1:])).astype(np.float32)
+    for a in (t, u, um):
+        a.flags.writeable = False
+    return t, u, um
+
+
 def refine_corners(
     image: np.ndarray,
     corners: np.ndarray,
@@ -135,69 +165,73 @@ def refine_corners(
     gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
     Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
     refinement moves a corner by more than ``max_move`` px keeps its input corners (a bad
-    fit is worse than none). (x and y are kept in separate arrays: numpy's per-call overhead,
-    not arithmetic, is what this costs for a few dozen quads.)
+    fit is worse than none). (x and y are kept in separate arrays, temporaries reused and
+    the sampling grid cached: numpy's per-call overhead, not arithmetic, is what this costs
+    for a few dozen quads — the tracker's hot path.)
     """
     c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
     if len(c0) == 0:
         return c0.copy(), np.zeros(0)
-    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]  # (S, 1)
-    u = np.linspace(-1.0, 1.0, steps + 1)  # (K,)
-    um = 0.5 * (u[:-1] + u[1:])
-    cx, cy = c0[..., 0].copy(), c0[..., 1].copy()  # (M, 4)
+    if len(widths_cells) == 0:  # no pass: nothing measured
+        return c0.copy(), np.zeros(len(c0))
+    t, u, um = _profile_grid(int(samples), int(steps), float(t_margin))
+    # x and y stacked on a leading axis (2, M, 4): one numpy call does both coordinates.
+    c = c0.transpose(2, 0, 1).copy()
     side = np.sqrt(np.abs(_shoelace(c0)))
-    prof = np.zeros((len(c0), 4, samples, steps + 1), np.float32)
+    m = len(c0)
     # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
     # fine: wide enough for the initial corner error, then narrow enough to stay clear of
     # the next edges (the black border is one cell wide, the quiet zone often less).
     for width in widths_cells:
-        half = np.clip(width * side / cells, 0.9, 2.0)[:, None, None, None]  # (M, 1, 1, 1)
-        ax, ay, bx, by = cx, cy, cx[:, _NEXT], cy[:, _NEXT]
-        dx, dy = bx - ax, by - ay
-        inv = 1.0 / np.maximum(np.hypot(dx, dy), 1e-9)
-        nx, ny = dy * inv, -dx * inv  # edge normals (M, 4) ...
-        side_of_centre = (0.5 * (ax + bx) - cx.mean(1, keepdims=True)) * nx + (
-            0.5 * (ay + by) - cy.mean(1, keepdims=True)
-        ) * ny
-        flip = np.where(side_of_centre < 0.0, -1.0, 1.0)
-        nx, ny = nx * flip, ny * flip  # ... pointing outwards
-        bxs = ax[..., None, None] + dx[..., None, None] * t  # (M, 4, S, 1)
-        bys = ay[..., None, None] + dy[..., None, None] * t
-        offs = half * u  # (M, 1, 1, K)
-        mapx = (bxs + offs * nx[..., None, None]).astype(np.float32)
-        mapy = (bys + offs * ny[..., None, None]).astype(np.float32)
-        k = mapx.shape[-1]
+        half = np.minimum(np.maximum(width * side / cells, 0.9), 2.0)[:, None, None]  # (M,1,1)
+        b = c[:, :, _NEXT]  # each edge runs from corner k to corner k + 1
+        d = b - c
+        inv = 1.0 / np.maximum(np.hypot(d[0], d[1]), 1e-9)
+        n = d[::-1] * inv  # edge normals (dy, -dx) / |d| ...
+        n[1] *= -1.0
+        b += c
+        b *= 0.5
+        b -= c.sum(2, keepdims=True) / 4  # edge midpoints from the quad's centre
+        inwards = b[0] * n[0] + b[1] * n[1] < 0.0
+        n = np.where(inwards, -n, n)  # ... pointing outwards
+        base = c[..., None, None] + d[..., None, None] * t  # (2, M, 4, S, 1)
+        offs = (half * u)[:, None]  # (M, 1, 1, K)
+        maps = (base + offs * n[..., None, None]).astype(np.float32)  # (2, M, 4, S, K)
+        # One row per quad: remap's cost grows with the number of map rows.
         s = cv2.remap(
             image,
-            mapx.reshape(-1, k),
-            mapy.reshape(-1, k),
+            maps[0].reshape(m, -1),
+            maps[1].reshape(m, -1),
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
         )
-        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(mapx.shape)
-        grad = np.maximum(np.diff(prof, axis=-1), 0.0)
+        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(maps.shape[1:])
+        grad = prof[..., 1:] - prof[..., :-1]
+        np.maximum(grad, 0.0, out=grad)
         wsum = grad.sum(-1)  # (M, 4, S)
-        off = (grad @ um.astype(np.float32)) / np.maximum(wsum, 1e-9) * half[..., 0]
-        ex = bxs[..., 0] + off * nx[..., None]  # edge points (M, 4, S)
-        ey = bys[..., 0] + off * ny[..., None]
-        mx, my = ex.mean(-1), ey.mean(-1)  # (M, 4)
-        qx, qy = ex - mx[..., None], ey - my[..., None]
-        ang = 0.5 * np.arctan2(2.0 * (qx * qy).sum(-1), (qx * qx).sum(-1) - (qy * qy).sum(-1))
+        off = (grad @ um) / np.maximum(wsum, 1e-9) * half
+        e = base[..., 0] + off * n[..., None]  # edge points (2, M, 4, S)
+        mean = e.sum(-1) / e.shape[-1]  # (2, M, 4)
+        e -= mean[..., None]
+        ee = (e * e).sum(-1)
+        ang = 0.5 * np.arctan2(2.0 * (e[0] * e[1]).sum(-1), ee[0] - ee[1])
         lx, ly = -np.sin(ang), np.cos(ang)  # line normals (principal direction + 90 deg)
-        lc = -(lx * mx + ly * my)
+        lc = -(lx * mean[0] + ly * mean[1])
         # corner k = intersection of edge k-1 and edge k
         px, py, pc = lx[:, _PREV], ly[:, _PREV], lc[:, _PREV]
         with np.errstate(divide="ignore", invalid="ignore"):
             den = 1.0 / (px * ly - py * lx)
-            nxc, nyc = (py * lc - pc * ly) * den, (pc * lx - px * lc) * den
-        ok = np.isfinite(nxc).all(1) & np.isfinite(nyc).all(1) & (wsum.min(axis=(1, 2)) > 0)
-        cx = np.where(ok[:, None], nxc, cx)
-        cy = np.where(ok[:, None], nyc, cy)
-    contrast = (prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)).mean(axis=(1, 2)) * 0.5
-    c = np.stack([cx, cy], axis=-1)
-    moved = np.hypot(cx - c0[..., 0], cy - c0[..., 1]).max(axis=-1)
-    c = np.where((moved <= max_move)[:, None, None], c, c0)
-    return c, contrast.astype(np.float64)
+            new = np.stack([(py * lc - pc * ly) * den, (pc * lx - px * lc) * den])
+        ok = np.isfinite(new).all(axis=(0, 2)) & (wsum.min(axis=(1, 2)) > 0)
+        c = np.where(ok[:, None], new, c)
+    rise = prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)  # (M, 4, S)
+    contrast = rise.sum(axis=(1, 2)) / (rise.shape[1] * rise.shape[2]) * 0.5
+    moved = c - c0.transpose(2, 0, 1)
+    moved = np.hypot(moved[0], moved[1]).max(axis=-1)
+    out = np.ascontiguousarray(c.transpose(1, 2, 0))
+    bad = ~(moved <= max_move)
+    out[bad] = c0[bad]
+    return out, contrast.astype(np.float64)
 
 
 _DICTS = {
@@ -265,6 +299,8 @@ class ArucoMarkerDetector:
         self._full_scans = 0
         self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
         self._bit_cache: dict[int, np.ndarray] = {}
+        self._ids_key: tuple[int, ...] | None = None
+        self._ids_bits: tuple[np.ndarray, ...] = ()
 
     # --- OpenCV --------------------------------------------------------------------------
     def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
@@ -399,18 +435,32 @@ class ArucoMarkerDetector:
         return dedupe(self._detections(corners[ok], ids[ok], contrast[ok]))
 
     def _detections(
-        self, corners: np.ndarray, ids: np.ndarray, contrast: np.ndarray
+        self,
+        corners: np.ndarray,
+        ids: np.ndarray,
+        contrast: np.ndarray,
+        coef: tuple[np.ndarray, ...] | None = None,
+        area: np.ndarray | None = None,
     ) -> list[Detection]:
-        xs, ys, phis, sizes, mirrored, shapes = quad_poses(corners)
+        """Detections of quads ``corners`` (M, 4, 2); ``coef``, ``area``: their homographies
+        and signed areas, if known."""
+        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+        xs, ys, phis, sizes, mirrored, shapes = _poses(
+            c, _square_to_quad(c) if coef is None else coef, area
+        )
         quality = np.clip(contrast / 80.0, 0.0, 1.0) * np.clip(
             sizes / (2.0 * self.min_side_px), 0.0, 1.0
         )
-        shape = [tuple(map(float, sh)) if np.isfinite(sh).all() else None for sh in shapes]
+        # Python scalars in bulk (``tolist``): per-element float() of numpy scalars cost more
+        # than the geometry for a frame of 16 markers.
+        known = np.isfinite(shapes).all(axis=1).tolist()
+        rows = zip(
+            ids.tolist(), xs.tolist(), ys.tolist(), phis.tolist(), sizes.tolist(),
+            quality.tolist(), mirrored.tolist(), corners, shapes.tolist(), known, strict=True,
+        )  # fmt: skip
         return [
-            Detection(int(i), float(x), float(y), float(p), float(s), float(q), bool(m), c, sh)
-            for i, x, y, p, s, q, m, c, sh in zip(
-                ids, xs, ys, phis, sizes, quality, mirrored, corners, shape, strict=True
-            )
+            Detection(i, x, y, p, s, q, m, c, tuple(sh) if k else None)
+            for i, x, y, p, s, q, m, c, sh, k in rows
             if math.isfinite(x) and math.isfinite(y) and math.isfinite(p)
         ]
 
@@ -426,27 +476,34 @@ class ArucoMarkerDetector:
         if not priors:
             return []
         ids = np.array([int(i) for i, _ in priors])
-        c0 = np.stack([np.asarray(c, np.float64).reshape(4, 2) for _, c in priors])
+        try:
+            c0 = np.array([c for _, c in priors], np.float64).reshape(len(ids), 4, 2)
+        except ValueError:
+            raise ValueError("priors: corners must be (4, 2) each") from None
         if not np.all(np.isfinite(c0)):
             raise ValueError("priors: corners must be finite")
         # One narrow pass is enough from a good prediction; quads that still moved go on
         # from where the pass left them, until they settle (at most three passes).
-        corners, contrast = c0.copy(), np.zeros(len(c0))
-        todo = np.ones(len(c0), bool)
-        for width in (0.8, 0.6, 0.55):
+        corners, contrast = refine_corners(image, c0, widths_cells=(0.8,), max_move=3.0)
+        todo = np.flatnonzero(~(_moved(corners, c0) <= 0.5))
+        for width in (0.6, 0.55):
+            if not len(todo):
+                break
             start = corners[todo]
             new, con = refine_corners(image, start, widths_cells=(width,), max_move=3.0)
             corners[todo], contrast[todo] = new, con
-            moved = np.hypot(*(new - start).transpose(2, 0, 1)).max(axis=1)
-            todo[np.flatnonzero(todo)[moved <= 0.5]] = False
-            if not np.any(todo):
-                break
-        area0, area = np.abs(_shoelace(c0)), np.abs(_shoelace(corners))
+            todo = todo[~(_moved(new, start) <= 0.5)]
+        signed = _shoelace(corners)
+        area0, area = np.abs(_shoelace(c0)), np.abs(signed)
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
-        ok &= self.verify(image, corners, ids)
-        dets = self._detections(corners, ids, contrast)
+        coef = _square_to_quad(corners)
+        ok &= self._verify(image, coef, ids)
+        dets = self._detections(corners, ids, contrast, coef, signed)
         by_id = {d.marker_id: d for d in dets}
-        return [by_id.get(int(i)) if good else None for i, good in zip(ids, ok, strict=True)]
+        return [
+            by_id.get(i) if good else None
+            for i, good in zip(ids.tolist(), ok.tolist(), strict=True)
+        ]
 
     def _bits(self, marker_id: int) -> np.ndarray:
         """(36,) True where the 6 x 6 cells of marker ``marker_id`` are white (row-major)."""
@@ -456,6 +513,19 @@ class ArucoMarkerDetector:
             b = self._bit_cache[marker_id] = img.reshape(-1) > 127
         return b
 
+    def _bits_of(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(M, 36) cell patterns of markers ``ids`` (white cells, dark cells) and how many
+        cells of each (at least 1, (M,)); kept for the frame's ids (the tracker checks the
+        same markers frame after frame)."""
+        key = tuple(ids.tolist())
+        if key != self._ids_key:
+            bits = [self._bits(i) for i in key]
+            white = np.stack(bits) if bits else np.zeros((0, 36), bool)
+            n_white = white.sum(axis=1)
+            self._ids_key = key
+            self._ids_bits = (white, ~white, np.maximum(n_white, 1), np.maximum(36 - n_white, 1))
+        return self._ids_bits
+
     def verify(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """Whether each quad shows its marker: the grey level at every cell centre, mapped
         through the quad's homography, is on the right side of the midpoint between the
@@ -463,23 +533,33 @@ class ArucoMarkerDetector:
         c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
         if len(c) == 0:
             return np.zeros(0, bool)
-        a, b, d, e, g, h, x0, y0 = _square_to_quad(c, np.nan)  # degenerate: not a marker
-        uu = (np.arange(36) % 6 + 0.5) / 6.0  # cell centres on the unit square
-        vv = (np.arange(36) // 6 + 0.5) / 6.0
+        return self._verify(image, _square_to_quad(c), ids)
+
+    def _verify(
+        self, image: np.ndarray, coef: tuple[np.ndarray, ...], ids: np.ndarray
+    ) -> np.ndarray:
+        """``verify`` with the quads' ``_square_to_quad`` coefficients."""
+        ad, be, g, h, p0, degenerate = coef
+        uu, vv = _CELL_U, _CELL_V
         w = g[:, None] * uu + h[:, None] * vv + 1.0
-        px = (a[:, None] * uu + b[:, None] * vv + x0[:, None]) / w
-        py = (d[:, None] * uu + e[:, None] * vv + y0[:, None]) / w
-        pts = np.stack([px, py], axis=-1)
-        if not np.all(np.isfinite(pts)):
-            return np.isfinite(pts).all(axis=(1, 2)) & False
+        # (M, 2, 36): x and y of every cell centre, mapped through the homography together
+        pxy = (ad[..., None] * uu + be[..., None] * vv + p0[..., None]) / w[:, None]
+        if degenerate.any() or not np.all(np.isfinite(pxy)):  # as before: none verified
+            return np.zeros(len(pxy), bool)
+        pts = np.ascontiguousarray(pxy.transpose(0, 2, 1), dtype=np.float32)  # (M, 36, 2)
         vals = _sample_gray(image, pts)  # (M, 36)
-        bits = np.stack([self._bits(int(i)) for i in ids])
-        n_white = bits.sum(axis=1)
-        white = np.sum(vals * bits, axis=1) / np.maximum(n_white, 1)
-        dark = np.sum(vals * ~bits, axis=1) / np.maximum(36 - n_white, 1)
+        bits, dark_bits, n_white, n_dark = self._bits_of(ids)
+        white = np.sum(vals * bits, axis=1) / n_white
+        dark = np.sum(vals * dark_bits, axis=1) / n_dark
         thr = 0.5 * (white + dark)
         wrong = np.sum((vals > thr[:, None]) != bits, axis=1)
         return (wrong <= 1) & (white - dark > 10.0)
+
+
+def _moved(c: np.ndarray, c0: np.ndarray) -> np.ndarray:
+    """How far the farthest corner of each quad (M, 4, 2) moved from ``c0``, px."""
+    d = c - c0
+    return np.hypot(d[..., 0], d[..., 1]).max(axis=1)
 
 
 def _mosaic_to_frame(
