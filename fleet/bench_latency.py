@@ -123,7 +123,6 @@ async def _bench(
             (Path(tmp.name) / "site.key").write_text(key.hex())
             bus = Bus(s, site, sealer=Sealer(key))
             world = SimWorld.from_scenario(scn)
-            _widen_markers(world, n)
             geom = world.geometry
             world_svc = WorldService(
                 bus, world, fps=fps, radio_url=ptys[0].robot_port, publish_frames=False,
@@ -154,7 +153,6 @@ async def _bench(
                     except Exception:
                         _report_controller(controller, Path(tmp.name) / "controller.log")
                         raise
-                _widen_tracker(vision, n)
                 await submit_missions(bus, scn, time.time())
                 await asyncio.sleep(2.0)  # warm up: tracks locked, Jacobians moving
                 for box in (radio_states, robot_states, cmds):
@@ -207,32 +205,6 @@ async def _bench(
         **counters,
         "layout": "camera host (world, vision, firmware) + controller host (controller, radio)",
     }
-
-
-DICT_50 = 50  # markers of the default ArUco dictionary (DICT_4X4_50)
-
-
-def _widen_markers(world, n: int) -> None:
-    """More robots than DICT_4X4_50 has markers (robot ids 1..n are the marker ids): the
-    world draws DICT_4X4_100 ones (its renderer draws a marker the first time it needs it)."""
-    if n < DICT_50:
-        return
-    import dataclasses
-
-    renderer = world.renderer
-    renderer.style = dataclasses.replace(renderer.style, dictionary="DICT_4X4_100")
-
-
-def _widen_tracker(vision, n: int) -> None:
-    """A bench-only crutch until vision takes the dictionary from its settings: for more
-    than 49 robots the tracker looks for DICT_4X4_100 markers (swapped after the service's
-    startup built its default one, before any mission moves a robot)."""
-    if n < DICT_50:
-        return
-    from vision.aruco import ArucoMarkerDetector
-    from vision.tracker import Tracker
-
-    vision.step.tracker = Tracker(ArucoMarkerDetector("DICT_4X4_100"), list(vision.markers))
 
 
 def air_figures(recent: list, robots: int) -> dict:

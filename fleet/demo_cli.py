@@ -50,7 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "demo", help="the whole fleet in simulation (embedded zenoh)", description=__doc__,
         epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
-    demo.add_argument("--robots", type=int, default=4, help="number of robots (default 4)")
+    demo.add_argument(
+        "--robots", type=int, default=4,
+        help="number of robots (default 4; up to 64, 16 to a simulated radio)",
+    )  # fmt: skip
     demo.add_argument("--duration", type=float, default=60.0, help="seconds (default 60)")
     demo.add_argument("--headless", action="store_true", help="no live table, log lines only")
     demo.add_argument(
@@ -78,9 +81,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from common.errors import BadInput
     from fleet.session import ZenohSettings
+    from sim.fleet_scenarios import DEMO_MAX
 
-    if not 1 <= args.robots <= 16:
-        raise BadInput("--robots: must be between 1 and 16")
+    if not 1 <= args.robots <= DEMO_MAX:
+        raise BadInput(f"--robots: must be between 1 and {DEMO_MAX}")
     if not args.duration > 0:
         raise BadInput("--duration: must be positive")
     if not 1.0 <= args.fps <= 60.0:

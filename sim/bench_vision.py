@@ -112,6 +112,7 @@ def bench_vision(
     import cv2  # OpenCV, the renderer and the tracker only when the bench runs
 
     from sim.render import FrameRenderer
+    from vision.aruco import dictionary_for
     from vision.detect import make_detector
     from vision.tracker import Tracker
 
@@ -121,7 +122,7 @@ def bench_vision(
     geometry = CameraGeometry(width=width, height=height, focal_px=900.0 * width / 1280.0)
     truth_cam = PinholeCamera(geometry, plane_z=0.05)
     t, x, y, theta = _scene(robots, frames, fps, seed)
-    dictionary = next(f"DICT_4X4_{n}" for n in (50, 100, 250, 1000) if robots <= n)
+    dictionary = dictionary_for(range(robots))
     ids = np.arange(robots)
     out: dict[str, object] = {"robots": robots, "width": width, "height": height}
 

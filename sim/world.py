@@ -70,9 +70,11 @@ class SimWorld:
         self.renderer = None
         if render:
             from sim.render import FrameRenderer
+            from vision.aruco import dictionary_for
 
+            extra = {"dictionary": dictionary_for(self.marker_ids)} if style == "aruco" else {}
             self.renderer = FrameRenderer(
-                geometry, style, seed=seed, marker_height_m=marker_height_m
+                geometry, style, seed=seed, marker_height_m=marker_height_m, **extra
             )
 
     @classmethod

@@ -240,6 +240,17 @@ _DICTS = {
 }
 
 
+def dictionary_for(marker_ids) -> str:
+    """The smallest 4x4 ArUco dictionary holding every id of ``marker_ids``. The predefined
+    dictionaries are nested (DICT_4X4_100 begins with DICT_4X4_50's markers), so a fleet
+    that grows keeps its printed markers; fewer markers means fewer false decodes."""
+    top = max((int(m) for m in marker_ids), default=0)
+    for name in _DICTS:
+        if top < int(name.rsplit("_", 1)[1]):
+            return name
+    raise ValueError(f"marker id {top}: the 4x4 ArUco dictionaries hold ids 0..999")
+
+
 class ArucoMarkerDetector:
     """ArUco markers (default DICT_4X4_50) down to ~10 px a side; see the module docstring.
 

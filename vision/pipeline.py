@@ -71,10 +71,12 @@ def tracker_for(
     """The ROI tracker every driver runs for a detector kind, so the service, the lockstep
     runner and the bench track alike. ``frame_shape`` (height, width): frames of any other
     size are unusable (``VisionStep.track`` returns None for them)."""
+    from vision.aruco import dictionary_for
     from vision.detect import make_detector
     from vision.tracker import Tracker
 
-    return Tracker(make_detector(detector), list(markers), frame_shape=frame_shape)
+    params = {"dictionary": dictionary_for(markers)} if detector == "aruco" else {}
+    return Tracker(make_detector(detector, **params), list(markers), frame_shape=frame_shape)
 
 
 class VisionStep:

@@ -79,3 +79,17 @@ def test_far_robots_publish_the_same_foreshortened_shape_from_pixels_and_ideal(m
         assert b.shape[0] == pytest.approx(a.shape[0], rel=0.15)
         assert b.shape[2] == pytest.approx(a.shape[2], rel=0.15)
         assert abs(b.shape[1] - a.shape[1]) < 0.15 * math.sqrt(a.shape[0] * a.shape[2])
+
+
+def test_sixty_four_robots_are_drawn_and_tracked_with_markers_past_the_first_fifty():
+    """Beyond 49 robots the markers come from DICT_4X4_100 (the first fifty are the same):
+    the renderer draws them and the tracker finds every one, frame after frame."""
+    from sim.fleet_scenarios import demo_scenario
+
+    scn = msgspec.structs.replace(demo_scenario(64, 3.0), settle=1.0)
+    ideal = run_scenario(scn).report["robots"]
+    pixels = run_scenario(msgspec.structs.replace(scn, vision="pixels")).report["robots"]
+    assert len(pixels) == 64
+    worse = {rid: pixels[rid]["max_err_px"] - ideal[rid]["max_err_px"] for rid in ideal}
+    print(f"64 robots through pixels: max err at most {max(worse.values()):+.2f} px off ideal")
+    assert max(worse.values()) < 1.0  # every robot tracked, ids 50..64 included

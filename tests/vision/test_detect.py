@@ -268,3 +268,18 @@ def test_detection_fields() -> None:
         False,
     )
     assert d.corners is None and d.shape is None
+
+
+def test_the_dictionary_grows_with_the_marker_ids_and_keeps_the_printed_ones():
+    import cv2
+
+    from vision.aruco import dictionary_for
+
+    assert dictionary_for([1, 16]) == "DICT_4X4_50"
+    assert dictionary_for(range(1, 65)) == "DICT_4X4_100"
+    assert dictionary_for([300]) == "DICT_4X4_1000"
+    with pytest.raises(ValueError, match="999"):
+        dictionary_for([1000])
+    small = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50).bytesList
+    big = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_100).bytesList
+    assert (big[:50] == small).all()  # a fleet that grows keeps its markers
