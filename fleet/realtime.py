@@ -31,20 +31,42 @@ from sim.world import SimWorld, Truth
 log = logging.getLogger("cellfleet.realtime")
 
 
+RECORDED_FRAMES = 6000  # frames a Recorder keeps: beyond, every other one goes
+
+
 @dataclass
 class Recorder:
-    """Frame-by-frame ground truth and controller records of a realtime run."""
+    """Frame-by-frame ground truth and controller records of a realtime run.
+
+    Memory stays bounded however long the run: once RECORDED_FRAMES frames are kept, every
+    other one is dropped and from then on only every other frame is recorded (the stride
+    doubles each time), so the report and plots cover the whole run, more coarsely."""
 
     ids: list[int]
     truth: dict[float, Truth] = field(default_factory=dict)
     steps: dict[float, StepRecord] = field(default_factory=dict)
     t0: float | None = None
+    max_frames: int = RECORDED_FRAMES
+    stride: int = 1
+    _seen: int = 0
+
+    _index: dict[float, int] = field(default_factory=dict)  # frame time -> frame number
 
     def on_truth(self, truth: Truth) -> None:
+        k, self._seen = self._seen, self._seen + 1
+        if k % self.stride:
+            return
         self.truth[truth.t] = truth
+        self._index[truth.t] = k
+        if len(self.truth) > self.max_frames:
+            self.stride *= 2
+            self._index = {t: i for t, i in self._index.items() if i % self.stride == 0}
+            self.truth = {t: x for t, x in self.truth.items() if t in self._index}
+            self.steps = {t: r for t, r in self.steps.items() if t in self._index}
 
     def on_step(self, rec: StepRecord) -> None:
-        self.steps[rec.t_frame] = rec
+        if rec.t_frame in self.truth:  # a frame not kept (or not rendered here) is skipped
+            self.steps[rec.t_frame] = rec
 
     def history(self) -> dict[str, np.ndarray]:
         """Arrays in the lockstep runner's layout, over frames that have both records."""

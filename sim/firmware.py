@@ -24,6 +24,7 @@ import select
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -51,6 +52,7 @@ FIRMWARE_TIMEOUT_S = 0.5
 """A robot that received no valid frame for this long stops by itself (as real firmware)."""
 
 N_ADDR = MAX_ADDRESS + 1
+EVENTS_KEPT = 100_000  # firmware events kept for tests and logs (about an hour of 16 robots)
 
 OnWheels = Callable[[int, float, float, float], None]
 """(address, u_left, u_right, time): called whenever a robot applies wheel values."""
@@ -111,7 +113,8 @@ class FirmwareCore:
         self._last_seq = np.full(N_ADDR, -1, dtype=np.int64)
         self._reply_seq = np.zeros(N_ADDR, dtype=np.int64)
         self.log_events = log_events
-        self.events: list[FirmwareEvent] = []
+        # the latest EVENTS_KEPT only: a firmware that runs for hours must not grow
+        self.events: deque[FirmwareEvent] = deque(maxlen=EVENTS_KEPT)
 
     def handle(self, frame: Frame, now: float) -> UpFrame | None:
         if isinstance(frame, StopAll | Fleet):

@@ -2,6 +2,7 @@
 against the lockstep runner, and the demo as a user starts it."""
 
 import asyncio
+import itertools
 import json
 import os
 import re
@@ -152,3 +153,20 @@ async def _build_20():
             assert sorted(fleet.world.radio_addresses.values()) == list(range(1, 17))
         finally:
             fleet.close()
+
+
+def test_the_recorder_stays_bounded_and_still_covers_the_whole_run():
+    from types import SimpleNamespace
+
+    from fleet.realtime import Recorder
+
+    rec = Recorder([1], max_frames=100)
+    for k in range(1000):  # 1000 frames: the stride doubles three times
+        t = 1000.0 + k / 30
+        rec.on_truth(SimpleNamespace(t=t))
+        rec.on_step(SimpleNamespace(t_frame=t))
+    assert len(rec.truth) <= 100 and rec.steps.keys() == rec.truth.keys()
+    ts = sorted(rec.truth)
+    assert rec.stride == 16 and ts[0] == 1000.0 and ts[-1] > 1000.0 + 950 / 30
+    gaps = {round((b - a) * 30) for a, b in itertools.pairwise(ts)}
+    assert gaps == {16}  # evenly thinned

@@ -259,3 +259,12 @@ async def test_noisy_radio_never_applies_a_value_that_was_not_sent(tmp_path):
     assert applied and all((l_, r_) in allowed.get(a, {(0, 0)}) for a, l_, r_ in applied)
     driven = {a for a, l_, r_ in applied if (l_, r_) != (0, 0)}
     assert driven == set(allowed)
+
+
+def test_the_event_log_is_bounded_so_a_long_run_does_not_grow():
+    from sim.firmware import EVENTS_KEPT, FirmwareCore
+
+    core = FirmwareCore([1])
+    for k in range(EVENTS_KEPT + 500):
+        core._log(float(k), 1, "wheels", k)
+    assert len(core.events) == EVENTS_KEPT and core.events[-1].seq == EVENTS_KEPT + 499
