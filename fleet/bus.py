@@ -246,14 +246,22 @@ class Bus:
         return True
 
     def subscribe(
-        self, keyexpr: str, type_: Any, deliver: Callable[[Received[Any]], None]
+        self,
+        keyexpr: str,
+        type_: Any,
+        deliver: Callable[[Received[Any]], None],
+        *,
+        skip: Callable[[str], bool] | None = None,
     ) -> zenoh.Subscriber[Any]:
         """Low level: ``deliver(received)`` runs on the loop for every sample that passes
-        :meth:`screen`."""
+        :meth:`screen`. ``skip(key)``, asked on zenoh's thread before anything is decoded,
+        drops samples the reader gets otherwise (cheaply: no decode, no hop to the loop)."""
         fresh = self.freshness()
 
         def callback(sample: zenoh.Sample) -> None:
             try:
+                if skip is not None and skip(str(sample.key_expr)):
+                    return
                 item = _received(type_, sample)
                 if not self.screen(item.key, item, fresh):
                     return
@@ -266,9 +274,17 @@ class Bus:
 
     # -- subscriptions ------------------------------------------------------------------
 
-    def latest(self, keyexpr: str, type_: Any, *, fetch: bool = False) -> Latest[Any]:
-        """Latest value per key under ``keyexpr``; ``fetch`` also gets the latched values."""
-        return Latest(self, keyexpr, type_, fetch=fetch)
+    def latest(
+        self,
+        keyexpr: str,
+        type_: Any,
+        *,
+        fetch: bool = False,
+        skip: Callable[[str], bool] | None = None,
+    ) -> Latest[Any]:
+        """Latest value per key under ``keyexpr``; ``fetch`` also gets the latched values;
+        ``skip(key)`` drops live samples before they are decoded (:meth:`subscribe`)."""
+        return Latest(self, keyexpr, type_, fetch=fetch, skip=skip)
 
     def inbox(self, keyexpr: str, type_: Any, *, maxsize: int = 1024) -> Inbox[Any]:
         """Every sample under ``keyexpr`` (PUT and DELETE), in order, bounded."""
@@ -464,7 +480,15 @@ class Latest(_Watchable, Generic[T]):
     ``fetched`` is set when that request has finished.
     """
 
-    def __init__(self, bus: Bus, keyexpr: str, type_: Any, *, fetch: bool = False) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        keyexpr: str,
+        type_: Any,
+        *,
+        fetch: bool = False,
+        skip: Callable[[str], bool] | None = None,
+    ) -> None:
         super().__init__(bus.loop)
         self.bus, self.keyexpr, self.type = bus, keyexpr, type_
         self.items: dict[str, Received[T]] = {}
@@ -472,7 +496,7 @@ class Latest(_Watchable, Generic[T]):
         self.last_error: Received[T] | None = None
         self.fetched = asyncio.Event()
         self._live: set[str] = set()
-        self._sub = bus.subscribe(keyexpr, type_, self._on_live)
+        self._sub = bus.subscribe(keyexpr, type_, self._on_live, skip=skip)
         if fetch:
             self._fetch()
         else:

@@ -87,6 +87,7 @@ class ControllerService:
         self.frame_latency_ms: list[float] = []
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
         self._batch_poses: dict[int, tuple[Pose, float]] = {}  # rid -> last batched pose
+        self._batch_seen: dict[int, float] = {}  # rid -> when a batch last brought it
         self._t_batch = -math.inf  # monotonic time of the last batch
 
     @property
@@ -98,7 +99,7 @@ class ControllerService:
         k = self.bus.keys
         self._pose_key = {r: k.robot_pose(r) for r in self.robots}  # built once: hot path
         self._assign_key = {r: k.robot_assign(r) for r in self.robots}
-        self.poses = self.bus.latest(k.robot_pose("*"), Pose)
+        self.poses = self.bus.latest(k.robot_pose("*"), Pose, skip=self._in_batches)
         self.batches = self.bus.latest(k.camera_poses("*"), PoseBatch)
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
@@ -148,12 +149,23 @@ class ControllerService:
                     continue
                 for pose in batch.poses:
                     self._batch_poses[pose.rid] = (pose, item.t_recv)
+                    self._batch_seen[pose.rid] = item.t_recv
                 self._t_batch = time.monotonic()
                 gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
                 if gate.newest((batch.seq,), self.clock()) is None:
                     continue  # an old or unbelievable frame number
                 gate.stepped(batch.seq, self.clock())
                 self._step(batch.seq)
+
+    def _in_batches(self, key: str) -> bool:
+        """zenoh thread: a per-robot pose of a robot the batches bring (one of the last
+        pose staleness) is dropped undecoded; at 64 robots that is 64 samples a frame the
+        loop is spared. Other robots' poses (a vision without batches) still count."""
+        rid = self._rid_of.get(key)
+        if rid is None:
+            return False  # the loop learns the key's robot on its first sample
+        seen = self._batch_seen.get(rid)
+        return seen is not None and time.monotonic() - seen <= self.core.settings.pose_stale_s
 
     def _batched(self) -> bool:
         """Batches are arriving (one within the pose staleness): they drive the steps."""

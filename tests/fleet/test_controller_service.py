@@ -187,6 +187,18 @@ async def test_a_pose_batch_is_stepped_on_at_once_one_step_per_frame(rig):
         waits.append((cmd.t - t) * 1e3)
         await asyncio.sleep(0.03)
     assert ctrl.steps - steps0 == 40  # one step per batch, none waiting for a burst
+    # the same robots' per-robot poses, while batches flow: dropped before decoding (the
+    # first of a key goes through, for the controller to learn whose key it is)
+    version = ctrl.poses.version
+    for seq in range(41, 61):
+        t = time.time()
+        poses = [Pose(rid=r, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + r, phi=math.pi / 2,
+                      size=14.0) for r in (1, 2)]  # fmt: skip
+        pub.put(PoseBatch(cam="cam0", seq=seq, t=t, poses=poses))
+        for p in poses:
+            rig["poses"][p.rid].put(p)
+        await asyncio.sleep(0.03)
+    assert ctrl.poses.version - version <= 2 and ctrl.steps - steps0 == 60, ctrl.poses.version - version
     waits.sort()
     print(f"batch -> command issued: median {waits[20]:.2f} ms, max {waits[-1]:.2f} ms")
     # a batch of cam0's robots put on cam1's key: refused, no step
