@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
 from collections.abc import Callable, Sequence
 from typing import BinaryIO
@@ -38,9 +37,10 @@ from control.fleet_core import (
     RobotSetup,
     StepRecord,
 )
-from control.messages import Assignment, Obstacle, Pose, PoseBatch, RobotState, WheelCommand
+from control.messages import Assignment, Obstacle, RobotState, WheelCommand
 from control.params import ControllerParams
 from fleet.bus import Bus, WaitTimeout
+from fleet.poses import PoseBoard
 from fleet.stops import on_fleet_stop
 
 __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
@@ -82,13 +82,9 @@ class ControllerService:
         self._last_state: dict[int, float] = {}
         self.gate = FrameGate(self.core.settings)
         self._obstacles_version = -1
-        self._rid_of: dict[str, int | None] = {}
         self._gate_logged = 0
         self.frame_latency_ms: list[float] = []
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
-        self._batch_poses: dict[int, tuple[Pose, float]] = {}  # rid -> last batched pose
-        self._batch_seen: dict[int, float] = {}  # rid -> when a batch last brought it
-        self._t_batch = -math.inf  # monotonic time of the last batch
 
     @property
     def steps(self) -> int:
@@ -99,8 +95,8 @@ class ControllerService:
         k = self.bus.keys
         self._pose_key = {r: k.robot_pose(r) for r in self.robots}  # built once: hot path
         self._assign_key = {r: k.robot_assign(r) for r in self.robots}
-        self.poses = self.bus.latest(k.robot_pose("*"), Pose, skip=self._in_batches)
-        self.batches = self.bus.latest(k.camera_poses("*"), PoseBatch)
+        self.board = PoseBoard(self.bus, self.core.settings.pose_stale_s)
+        self.poses = self.board.per_robot
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
         self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
@@ -135,41 +131,20 @@ class ControllerService:
     async def _on_batches(self) -> None:
         """Steps as soon as a camera's batch of a new frame arrives: one message per frame,
         no burst to wait for. Each camera numbers its own frames (a gate per camera)."""
-        seen: dict[str, int] = {}
+        batches = self.board.batches
         while True:
-            await self.batches.updated.wait()
-            self.batches.updated.clear()
-            for key, item in list(self.batches.items.items()):
-                batch = item.value
-                if batch is None or seen.get(key) == item.t_recv:
-                    continue
-                seen[key] = item.t_recv
-                if self.bus.keys.chunk(key, "camera_poses") != batch.cam:
-                    self.bus.refuse(key, "cam_mismatch")  # camera/a/poses must not speak for b
-                    continue
-                for pose in batch.poses:
-                    self._batch_poses[pose.rid] = (pose, item.t_recv)
-                    self._batch_seen[pose.rid] = item.t_recv
-                self._t_batch = time.monotonic()
+            await batches.updated.wait()
+            batches.updated.clear()
+            for batch in self.board.take_batches():
                 gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
                 if gate.newest((batch.seq,), self.clock()) is None:
                     continue  # an old or unbelievable frame number
                 gate.stepped(batch.seq, self.clock())
                 self._step(batch.seq)
 
-    def _in_batches(self, key: str) -> bool:
-        """zenoh thread: a per-robot pose of a robot the batches bring (one of the last
-        pose staleness) is dropped undecoded; at 64 robots that is 64 samples a frame the
-        loop is spared. Other robots' poses (a vision without batches) still count."""
-        rid = self._rid_of.get(key)
-        if rid is None:
-            return False  # the loop learns the key's robot on its first sample
-        seen = self._batch_seen.get(rid)
-        return seen is not None and time.monotonic() - seen <= self.core.settings.pose_stale_s
-
     def _batched(self) -> bool:
         """Batches are arriving (one within the pose staleness): they drive the steps."""
-        return time.monotonic() - self._t_batch <= self.core.settings.pose_stale_s
+        return self.board.batched()
 
     async def _watch_vision(self) -> None:
         """A vision process that (re)starts numbers its frames afresh: believe it at once."""
@@ -269,17 +244,8 @@ class ControllerService:
         drive, which the safety layer keeps clear of), arrival moved from the monotonic clock
         to ours."""
         now_m = time.monotonic()
-        out = {}
-        for key, it in list(self.poses.items.items()):
-            rid = self._rid_of.get(key)
-            if rid is None:
-                rid = self._rid_of[key] = self.bus.keys.rid_of(key, "robot_pose")
-            if rid is not None and it.value is not None and it.value.rid == rid:
-                out[rid] = ReceivedPose(it.value, now - (now_m - it.t_recv))
-        for rid, (pose, t_recv) in self._batch_poses.items():  # the newer of the two wins
-            have = out.get(rid)
-            if have is None or pose.t >= have.pose.t:
-                out[rid] = ReceivedPose(pose, now - (now_m - t_recv))
+        out = {rid: ReceivedPose(pose, now - (now_m - t_recv))
+               for rid, (pose, t_recv) in self.board.latest().items()}  # fmt: skip
         return out
 
     def _sync_inputs(self) -> None:

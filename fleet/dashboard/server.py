@@ -39,7 +39,6 @@ from control.messages import (
     FleetStop,
     MissionState,
     Obstacle,
-    Pose,
     RadioState,
     RobotState,
     encode,
@@ -54,6 +53,7 @@ from fleet.dashboard.model import (
     planned_path,
     robot_row,
 )
+from fleet.poses import PoseBoard
 from vision.sources import frame_meta
 
 log = logging.getLogger("cellfleet.dashboard")
@@ -118,7 +118,7 @@ class Dashboard:
 
     async def startup(self) -> None:
         k = self.bus.keys
-        self.poses = self.bus.latest(k.robot_pose("*"), Pose)
+        self.board = PoseBoard(self.bus, spec("robot_pose").stale_s or 0.25)
         self.states = self.bus.latest(k.robot_state("*"), RobotState, fetch=True)
         self.assigns = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.missions = self.bus.latest(k.mission_state("*"), MissionState, fetch=True)
@@ -200,13 +200,14 @@ class Dashboard:
         k = self.bus.keys
         radio_stale = spec("radio_state").stale_s or 3.0
         radios = _values(self.radios)
-        rids = sorted({r for key in self.poses.items if (r := k.rid_of(key, "robot_pose"))
-                       is not None} | {r for key in self.states.items
-                                       if (r := k.rid_of(key)) is not None})  # fmt: skip
+        self.board.take_batches()
+        poses = {rid: pose for rid, (pose, _) in self.board.latest().items()}
+        rids = sorted(poses.keys() | {r for key in self.states.items
+                                      if (r := k.rid_of(key)) is not None})  # fmt: skip
         positions = {}
         robots = []
         for rid in rids:
-            pose = self.poses.get(k.robot_pose(rid))
+            pose = poses.get(rid)
             state = self.states.get(k.robot_state(rid))
             row = robot_row(rid, pose, state, link_of(rid, radios, now, radio_stale), now)
             if row.get("x") is not None:
