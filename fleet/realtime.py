@@ -31,26 +31,31 @@ from sim.world import SimWorld, Truth
 log = logging.getLogger("cellfleet.realtime")
 
 
-RECORDED_FRAMES = 6000  # frames a Recorder keeps: beyond, every other one goes
+RECORDED_ROBOT_FRAMES = 200_000  # robot-frames a Recorder keeps (~10 kB per frame at 64)
 
 
 @dataclass
 class Recorder:
     """Frame-by-frame ground truth and controller records of a realtime run.
 
-    Memory stays bounded however long the run: once RECORDED_FRAMES frames are kept, every
-    other one is dropped and from then on only every other frame is recorded (the stride
-    doubles each time), so the report and plots cover the whole run, more coarsely."""
+    Memory stays bounded however long the run: once ``max_frames`` frames are kept (by
+    default RECORDED_ROBOT_FRAMES over the number of robots, at least 1000), every other one
+    is dropped and from then on only every other frame is recorded (the stride doubles each
+    time), so the report and plots cover the whole run, more coarsely."""
 
     ids: list[int]
     truth: dict[float, Truth] = field(default_factory=dict)
     steps: dict[float, StepRecord] = field(default_factory=dict)
     t0: float | None = None
-    max_frames: int = RECORDED_FRAMES
+    max_frames: int = 0  # 0: from the number of robots
     stride: int = 1
     _seen: int = 0
 
     _index: dict[float, int] = field(default_factory=dict)  # frame time -> frame number
+
+    def __post_init__(self) -> None:
+        if self.max_frames <= 0:
+            self.max_frames = max(1000, RECORDED_ROBOT_FRAMES // max(len(self.ids), 1))
 
     def on_truth(self, truth: Truth) -> None:
         k, self._seen = self._seen, self._seen + 1
