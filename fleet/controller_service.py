@@ -47,6 +47,8 @@ __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
 
 log = logging.getLogger("cellfleet.controller")
 
+STATE_DEFER_S = 0.002  # a step's states are published this long after its commands
+
 
 class ControllerService:
     """One component driving ``robots``; ``clock`` is wall time (capture times are wall)."""
@@ -84,6 +86,7 @@ class ControllerService:
         self._obstacles_version = -1
         self._gate_logged = 0
         self.frame_latency_ms: list[float] = []
+        self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
 
     @property
@@ -225,19 +228,29 @@ class ControllerService:
         poses = self._received(now)
         out = self.core.update(poses, newest, now)
         t_sent = self.clock()
-        self._log_step("update", now, out, poses, newest)
-        if self.on_step is not None and out.record is not None:
-            self.on_step(out.record)
         for cmd in out.commands:  # commands first: the states can wait, the robots should not
             self.cmd_pub[cmd.rid].put(cmd)
             self.frame_latency_ms.append((t_sent - cmd.t_frame) * 1e3)
-        for state in out.states:  # the latency the state reports is the real one, to the send
+        del self.frame_latency_ms[:-4096]
+        # The states go a moment later: the loop idles meanwhile, so a radio gateway in this
+        # process takes the commands on zenoh's threads without waiting for the GIL.
+        self.bus.loop.call_later(STATE_DEFER_S, self._publish_states, out.states, now, t_sent,
+                                 self._epoch)  # fmt: skip
+        self._log_step("update", now, out, poses, newest)
+        if self.on_step is not None and out.record is not None:
+            self.on_step(out.record)
+
+    def _publish_states(
+        self, states: list[RobotState], now: float, t_sent: float, epoch: int
+    ) -> None:
+        if epoch != self._epoch or self.bus.session.is_closed():
+            return  # a stop, a lost robot or shutdown came in between: its states stand
+        for state in states:  # the latency the state reports is the real one, to the send
             if state.latency_ms is not None:
                 state = msgspec.structs.replace(
                     state, latency_ms=(t_sent - now) * 1e3 + state.latency_ms
                 )
             self._publish_state(state, force=state.mission_done)
-        del self.frame_latency_ms[:-4096]
 
     def _received(self, now: float) -> dict[int, ReceivedPose]:
         """The latest pose of every robot on the bus (its own and those other controllers
@@ -273,6 +286,7 @@ class ControllerService:
 
     # -- outputs -----------------------------------------------------------------------
     def _publish(self, out: Output, force: bool = False) -> None:
+        self._epoch += 1  # states of a step still to be published are older than these
         for cmd in out.commands:
             self.cmd_pub[cmd.rid].put(cmd)
         for state in out.states:

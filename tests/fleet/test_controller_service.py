@@ -209,3 +209,23 @@ async def test_a_pose_batch_is_stepped_on_at_once_one_step_per_frame(rig):
                                              y=361.0, phi=0.0, size=14.0)])))  # fmt: skip
     await asyncio.sleep(0.3)
     assert ctrl.bus.refused.get("cam_mismatch", 0) == refused + 1
+
+
+async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(rig):
+    """A step's states go out a moment after its commands; a stop-all (or a shutdown) in
+    between must stay the robots' latched state."""
+    ctrl = rig["ctrl"]
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    seq = await feed_poses(rig, (1, 2), 0.5)
+    published = []
+    for rid in (1, 2):  # every state the controller puts, in order
+        pub = ctrl.state_pub[rid]
+        put = pub.put
+        pub.put = lambda msg, put=put, **kw: (published.append(msg), put(msg, **kw))[1]
+    ctrl.state_period_s = 0.0  # no rate limit: every state the controller has goes out
+    ctrl._step(seq)  # a frame step: its states are scheduled ...
+    ctrl._halt("test")  # ... and the operator's stop comes before they go out
+    await asyncio.sleep(0.1)
+    assert [s.mode for s in published] == ["stopped", "stopped"], [
+        (s.rid, s.mode) for s in published]  # fmt: skip
