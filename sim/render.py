@@ -104,6 +104,16 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     return patch
 
 
+def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
+    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
+    dst * (1 - alpha) + patch * gain, rounded, in float32 OpenCV calls (no numpy temporaries;
+    the GIL is released while they run)."""
+    keep = cv2.cvtColor(cv2.bitwise_not(cv2.extractChannel(patch, 3)), cv2.COLOR_GRAY2BGR)
+    under = cv2.multiply(dst, keep, scale=1.0 / 255.0, dtype=cv2.CV_32F)
+    colour = cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)
+    cv2.addWeighted(under, 1.0, colour, gain, 0.0, dst=dst, dtype=cv2.CV_8U)
+
+
 def _floor_texture(rng: np.random.Generator, size_px: int) -> np.ndarray:
     """Concrete-like grey with a faint warm tint and tile joints (low saturation, no dark
     squares that could pass for markers)."""
@@ -177,6 +187,12 @@ class FrameRenderer:
         # Top-face corners (robot frame) in patch order: front-left, front-right,
         # back-right, back-left = patch top-left, top-right, bottom-right, bottom-left.
         self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
+        # Patch texel (column, row, 1) -> robot frame (x, y, 1), texel centres at +0.5: the
+        # patch's outer corners are the top face's corners in the order above.
+        k = style.body_size_m / marker_patch(0, style).shape[0]
+        self._texel_to_robot = np.array(
+            [[0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]]
+        )
 
     # --- one-off -------------------------------------------------------------------------
     def _render_floor(self, extent_m: float) -> np.ndarray:
@@ -237,10 +253,7 @@ class FrameRenderer:
         for disc in obstacles_px:
             self._draw_disc(img, *disc)
         if len(x):
-            velocities = self._image_velocities(x, y, theta, t)
-            order = np.argsort(-self._depths(x, y))  # far robots first, near ones on top
-            for i in order:
-                self._draw_robot(img, x[i], y[i], theta[i], int(ids[i]), velocities[i])
+            self._draw_robots(img, x, y, theta, ids, self._image_velocities(x, y, theta, t))
         if st.noise_std > 0.0:
             ox, oy = self.rng.integers(0, self._pad, 2)
             sl = (slice(oy, oy + self.height), slice(ox, ox + self.width))
@@ -263,10 +276,6 @@ class FrameRenderer:
         roi = img[y0:y1, x0:x1]
         roi[...] = np.clip(roi * (1.0 - cover) + color * cover + 0.5, 0, 255).astype(np.uint8)
 
-    def _depths(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        pts = np.stack([x, y, np.full_like(x, self.style.marker_height_m)], axis=-1)
-        return self.marker_camera.project_3d(pts)[1]
-
     def _image_velocities(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, t: float
     ) -> np.ndarray:
@@ -285,56 +294,88 @@ class FrameRenderer:
         iv = min(max(int(v), 0), self.height - 1)
         return float(self._gain[iv, iu])
 
-    def _draw_robot(
-        self, img: np.ndarray, x: float, y: float, th: float, marker_id: int, blur: np.ndarray
+    def _draw_robots(
+        self,
+        img: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,
+        theta: np.ndarray,
+        ids: np.ndarray,
+        blur: np.ndarray,
     ) -> None:
+        """Every robot, far ones first: the geometry of the whole fleet in a few array
+        operations (one projection, one batch of homographies), then per robot only OpenCV
+        calls (which release the GIL) on its small region of interest."""
         st = self.style
-        c, s = np.cos(th), np.sin(th)
-        rot = np.array([[c, -s], [s, c]])
-        ring = self._ring @ rot.T + (x, y)
-        h = st.marker_height_m
-        pts3 = np.concatenate(
-            [
-                np.column_stack([ring, np.zeros(len(ring))]),
-                np.column_stack([ring, np.full(len(ring), h)]),
-            ]
-        )
-        uv, depth = self.marker_camera.project_3d(pts3)
-        if np.any(depth <= 0.0):
-            return
-        top3 = np.column_stack([self._top @ rot.T + (x, y), np.full(4, h)])
-        top_uv, _ = self.marker_camera.project_3d(top3)
-        lo = np.floor(uv.min(axis=0)).astype(int) - 2
-        hi = np.ceil(uv.max(axis=0)).astype(int) + 3
-        spread = np.abs(blur)
-        lo -= np.ceil(spread).astype(int)
-        hi += np.ceil(spread).astype(int)
-        x0, y0 = max(lo[0], 0), max(lo[1], 0)
-        x1, y1 = min(hi[0], self.width), min(hi[1], self.height)
-        if x1 <= x0 or y1 <= y0:
-            return
         ss = st.supersample
-        bw, bh = x1 - x0, y1 - y0
-        roi = img[y0:y1, x0:x1]
-        gain = self._gain_at(*uv.mean(axis=0))
-        # Body silhouette (sides + top outline), anti-aliased at 1/16 px.
-        hull = cv2.convexHull(np.round((uv - (x0, y0)) * 16).astype(np.int32))
-        cv2.fillConvexPoly(roi, hull, tuple(float(v) * gain for v in st.body_bgr), cv2.LINE_AA, 4)
-        # Top face: warp the premultiplied BGRA patch at ss x resolution, box-filter down.
-        patch = self._patch(marker_id)
-        n = patch.shape[0]
-        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
-        dst = (top_uv - (x0, y0) + 0.5) * ss - 0.5  # pixel-centre convention both ways
-        m = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
-        warped = cv2.warpPerspective(
-            patch, m, (bw * ss, bh * ss), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
-        )
-        small = cv2.resize(warped, (bw, bh), interpolation=cv2.INTER_AREA).astype(np.float32)
-        a = small[..., 3:4] * (1.0 / 255.0)
-        comp = roi.astype(np.float32) * (1.0 - a) + small[..., :3] * gain
-        if np.any(spread > 0.25):
-            comp = self._motion_blur(comp, blur)
-        roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
+        n, k = len(x), len(self._ring)
+        c, s = np.cos(theta), np.sin(theta)
+        rot = np.empty((n, 2, 2))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
+        xy = np.stack([x, y], axis=-1)
+        # Points per robot: body ring on the floor, ring at the top, top-face corners, centre.
+        local = np.concatenate([self._ring, self._ring, self._top, np.zeros((1, 2))])
+        pts = np.empty((n, len(local), 3))
+        pts[..., :2] = local @ rot.transpose(0, 2, 1) + xy[:, None, :]
+        pts[..., 2] = st.marker_height_m
+        pts[:, :k, 2] = 0.0
+        uv, depth = self.marker_camera.project_3d(pts)
+        body, top = uv[:, : 2 * k], uv[:, 2 * k : 2 * k + 4]
+        visible = np.all(depth[:, : 2 * k] > 0.0, axis=1)
+        spread = np.ceil(np.abs(blur)).astype(int)
+        lo = np.floor(body.min(axis=1)).astype(int) - 2 - spread
+        hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
+        size = np.array([self.width, self.height])
+        b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
+        # The top face's own box (a pixel further than one from its quad gets no coverage),
+        # inside the body's: only there is the patch warped and composited.
+        t0 = np.clip(np.floor(top.min(axis=1)).astype(int) - 1, b0, b1)
+        t1 = np.clip(np.ceil(top.max(axis=1)).astype(int) + 2, t0, b1)
+        mean = body.mean(axis=1)
+        iu = np.clip(np.trunc(mean[:, 0]), 0, self.width - 1).astype(int)
+        iv = np.clip(np.trunc(mean[:, 1]), 0, self.height - 1).astype(int)
+        gain = self._gain[iv, iu].astype(float)
+        colour = (gain[:, None] * np.asarray(st.body_bgr, float)).tolist()
+        hull_pts = np.round((body - b0[:, None, :]) * 16).astype(np.int32)
+        # Patch texel -> supersampled top-face box: box scale o image from plane o robot pose
+        # o patch-to-robot (the same homography the four projected corners define).
+        pose = np.zeros((n, 3, 3))
+        pose[:, :2, :2], pose[:, :2, 2], pose[:, 2, 2] = rot, xy, 1.0
+        box = np.zeros((n, 3, 3))
+        box[:, 0, 0] = box[:, 1, 1] = ss
+        box[:, :2, 2] = (0.5 - t0) * ss - 0.5
+        box[:, 2, 2] = 1.0
+        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot
+        blurred = np.any(np.abs(blur) > 0.25, axis=1)
+        order = np.argsort(-depth[:, -1])  # far robots first, near ones on top
+        rows = zip(
+            visible[order].tolist(), b0[order].tolist(), b1[order].tolist(),
+            t0[order].tolist(), t1[order].tolist(), order.tolist(), strict=True,
+        )  # fmt: skip
+        for vis, (x0, y0), (x1, y1), (tx0, ty0), (tx1, ty1), i in rows:
+            if not vis or x1 <= x0 or y1 <= y0:
+                continue
+            roi = img[y0:y1, x0:x1]
+            hull = cv2.convexHull(hull_pts[i])
+            cv2.fillConvexPoly(roi, hull, colour[i], cv2.LINE_AA, 4)
+            if tx1 <= tx0 or ty1 <= ty0:
+                continue
+            tw, th = tx1 - tx0, ty1 - ty0
+            warped = cv2.warpPerspective(
+                self._patch(int(ids[i])), warp[i], (tw * ss, th * ss),
+                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+            )  # fmt: skip
+            small = cv2.resize(warped, (tw, th), interpolation=cv2.INTER_AREA)
+            face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))
+            if blurred[i]:
+                comp = roi.astype(np.float32)
+                sf = small.astype(np.float32)
+                a = sf[..., 3:4] * (1.0 / 255.0)
+                comp[face] = comp[face] * (1.0 - a) + sf[..., :3] * gain[i]
+                comp = self._motion_blur(comp, blur[i])
+                roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
+            else:
+                _composite(roi[face], small, gain[i])
 
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
