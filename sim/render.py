@@ -346,36 +346,34 @@ class FrameRenderer:
         box[:, :2, 2] = (0.5 - t0) * ss - 0.5
         box[:, 2, 2] = 1.0
         warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot
-        blurred = np.any(np.abs(blur) > 0.25, axis=1)
-        order = np.argsort(-depth[:, -1])  # far robots first, near ones on top
-        rows = zip(
-            visible[order].tolist(), b0[order].tolist(), b1[order].tolist(),
-            t0[order].tolist(), t1[order].tolist(), order.tolist(), strict=True,
-        )  # fmt: skip
-        for vis, (x0, y0), (x1, y1), (tx0, ty0), (tx1, ty1), i in rows:
-            if not vis or x1 <= x0 or y1 <= y0:
+        # Python scalars in bulk: the loop below indexes lists, not arrays.
+        blurred = np.any(np.abs(blur) > 0.25, axis=1).tolist()
+        visible, gains, markers = visible.tolist(), gain.tolist(), ids.tolist()
+        b0, b1, t0, t1 = b0.tolist(), b1.tolist(), t0.tolist(), t1.tolist()
+        linear, constant, area = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT, cv2.INTER_AREA
+        for i in np.argsort(-depth[:, -1]).tolist():  # far robots first, near ones on top
+            (x0, y0), (x1, y1) = b0[i], b1[i]
+            if not visible[i] or x1 <= x0 or y1 <= y0:
                 continue
             roi = img[y0:y1, x0:x1]
-            hull = cv2.convexHull(hull_pts[i])
-            cv2.fillConvexPoly(roi, hull, colour[i], cv2.LINE_AA, 4)
-            if tx1 <= tx0 or ty1 <= ty0:
-                continue
+            cv2.fillConvexPoly(roi, cv2.convexHull(hull_pts[i]), colour[i], cv2.LINE_AA, 4)
+            (tx0, ty0), (tx1, ty1) = t0[i], t1[i]
             tw, th = tx1 - tx0, ty1 - ty0
-            warped = cv2.warpPerspective(
-                self._patch(int(ids[i])), warp[i], (tw * ss, th * ss),
-                flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-            )  # fmt: skip
-            small = cv2.resize(warped, (tw, th), interpolation=cv2.INTER_AREA)
+            if tw <= 0 or th <= 0:
+                continue
+            tex = self._patch(markers[i])
+            warped = cv2.warpPerspective(tex, warp[i], (tw * ss, th * ss), None, linear, constant)
+            small = cv2.resize(warped, (tw, th), interpolation=area)
             face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))
             if blurred[i]:
                 comp = roi.astype(np.float32)
                 sf = small.astype(np.float32)
                 a = sf[..., 3:4] * (1.0 / 255.0)
-                comp[face] = comp[face] * (1.0 - a) + sf[..., :3] * gain[i]
+                comp[face] = comp[face] * (1.0 - a) + sf[..., :3] * gains[i]
                 comp = self._motion_blur(comp, blur[i])
                 roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
             else:
-                _composite(roi[face], small, gain[i])
+                _composite(roi[face], small, gains[i])
 
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
