@@ -167,6 +167,7 @@ class FrameRenderer:
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
         self._patches: dict[int, np.ndarray] = {}
+        self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
         self._base = self._render_floor(floor_extent_m)
         pad = 64
@@ -263,18 +264,34 @@ class FrameRenderer:
 
     def _draw_disc(self, img: np.ndarray, cx: float, cy: float, r: float) -> None:
         """A flat disc, anti-aliased by pixel coverage (1-px ramp across the rim), so its
-        area is right to a fraction of a pixel (cv2.circle's LINE_AA draws ~0.5 px wide)."""
+        area is right to a fraction of a pixel (cv2.circle's LINE_AA draws ~0.5 px wide).
+        Obstacles stand still: each disc's coverage is computed once, then composited with
+        two OpenCV calls a frame."""
+        key = (cx, cy, r)
+        disc = self._discs.get(key)
+        if disc is None:
+            if len(self._discs) >= 256:  # moving obstacles: keep the cache bounded
+                self._discs.clear()
+            disc = self._discs[key] = self._disc(cx, cy, r)
+        if disc is not None:
+            y0, y1, x0, x1, keep, paint = disc
+            roi = img[y0:y1, x0:x1]
+            under = cv2.multiply(roi, keep, dtype=cv2.CV_32F)
+            cv2.add(under, paint, dst=roi, dtype=cv2.CV_8U)
+
+    def _disc(self, cx: float, cy: float, r: float) -> tuple | None:
+        """``_draw_disc``'s box and its (1 - coverage), colour x coverage (float32 BGR)."""
         if not (np.isfinite(cx) and np.isfinite(cy) and np.isfinite(r)) or r <= 0.0:
             raise ValueError("obstacles_px: expected finite (cx, cy, r) with r > 0")
         x0, y0 = max(int(cx - r - 2), 0), max(int(cy - r - 2), 0)
         x1, y1 = min(int(cx + r + 3), self.width), min(int(cy + r + 3), self.height)
         if x1 <= x0 or y1 <= y0:
-            return
+            return None
         yy, xx = np.mgrid[y0:y1, x0:x1]
         cover = np.clip(r - np.hypot(xx - cx, yy - cy) + 0.5, 0.0, 1.0)[..., None]
         color = np.array(self.style.obstacle_bgr, np.float32) * self._gain_at(cx, cy)
-        roi = img[y0:y1, x0:x1]
-        roi[...] = np.clip(roi * (1.0 - cover) + color * cover + 0.5, 0, 255).astype(np.uint8)
+        keep = np.repeat(1.0 - cover, 3, axis=-1).astype(np.float32)
+        return y0, y1, x0, x1, keep, (color * cover).astype(np.float32)
 
     def _image_velocities(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, t: float
