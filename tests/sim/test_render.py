@@ -122,3 +122,37 @@ def test_bad_input_names_the_field() -> None:
         RenderStyle(style="qr")
     with pytest.raises(ValueError, match="marker_side_m"):
         RenderStyle(marker_side_m=0.2)
+
+
+def test_nearer_robot_drawn_over_the_farther_one() -> None:
+    """Robots are drawn far first: where two overlap, the nearer one's top face shows
+    exactly as it does alone, and the farther one is hidden there."""
+    g = CameraGeometry()
+    r = FrameRenderer(g, seed=6, noise_std=0.0)
+    cam = PinholeCamera(g)
+    near, far = (0.0, 0.0, 0.3), (0.02, 0.07, -0.4)  # +y is away from the camera
+    alone = r.render([near[0]], [near[1]], [near[2]], [1])
+    for xs, ys, ths, ids in (
+        ([near[0], far[0]], [near[1], far[1]], [near[2], far[2]], [1, 2]),
+        ([far[0], near[0]], [far[1], near[1]], [far[2], near[2]], [2, 1]),  # any order given
+    ):
+        both = r.render(xs, ys, ths, ids)
+        quad = _top_quad(cam, *near, r.style.body_size_m / 2, r.style.marker_height_m)
+        mask = np.zeros(both.shape[:2], np.uint8)
+        cv2.fillConvexPoly(mask, np.round(quad).astype(np.int32), 1)
+        inner = cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0
+        assert inner.sum() > 200
+        assert np.array_equal(both[inner], alone[inner])
+        assert not np.array_equal(both, alone)  # the far robot is in the picture
+
+
+def test_obstacle_disc_is_the_same_every_frame_and_checked_every_time() -> None:
+    r = FrameRenderer(CameraGeometry(), seed=4, noise_std=0.0)
+    disc = [(400.5, 300.25, 20.0)]
+    first = r.render([], [], [], [], disc)
+    assert np.array_equal(r.render([], [], [], [], disc), first)
+    assert np.array_equal(r.render([], [], [], []), r.floor)  # nothing left behind
+    with pytest.raises(ValueError, match="obstacles_px"):
+        r.render([], [], [], [], [(float("nan"), 300.0, 20.0)])
+    with pytest.raises(ValueError, match="obstacles_px"):
+        r.render([], [], [], [], [(400.0, 300.0, -1.0)])
