@@ -7,6 +7,9 @@ lighting, marker patches, a bank of sensor noise); a frame is a copy of the floo
 convex polygons and one small perspective warp per robot, and a random window of the noise
 bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
 times the resolution, then box-filter down), which is what sub-pixel detection relies on.
+The fleet's geometry (projections, boxes, homographies, lighting) is computed for all robots
+at once; per robot only OpenCV calls remain, which release the GIL while they run (the
+renderer shares its process with vision and the controllers).
 
 Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
 """
