@@ -193,7 +193,8 @@ class FrameRenderer:
         self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
         # Patch texel (column, row, 1) -> robot frame (x, y, 1), texel centres at +0.5: the
         # patch's outer corners are the top face's corners in the order above.
-        k = style.body_size_m / marker_patch(0, style).shape[0]
+        self._patch_px = marker_patch(0, style).shape[0]
+        k = style.body_size_m / self._patch_px
         self._texel_to_robot = np.array(
             [[0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]]
         )
@@ -347,10 +348,15 @@ class FrameRenderer:
         hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
         size = np.array([self.width, self.height])
         b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
-        # The top face's own box (a pixel further than one from its quad gets no coverage),
-        # inside the body's: only there is the patch warped and composited.
-        t0 = np.clip(np.floor(top.min(axis=1)).astype(int) - 1, b0, b1)
-        t1 = np.clip(np.ceil(top.max(axis=1)).astype(int) + 2, t0, b1)
+        # The top face's own box, inside the body's: only there is the patch warped and
+        # composited. A pixel gets coverage if one of its supersamples (the outermost 0.5/ss
+        # inside its edge) falls within bilinear reach of the quad: half a texel, bounded
+        # here by a whole one (the longest projected side over the patch's texels).
+        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
+        reach = sides / self._patch_px
+        margin = (0.5 - 0.5 / ss + reach + 1.0 / 16.0)[:, None]
+        t0 = np.clip(np.floor(top.min(axis=1) - margin).astype(int), b0, b1)
+        t1 = np.clip(np.floor(top.max(axis=1) + margin).astype(int) + 1, t0, b1)
         mean = body.mean(axis=1)
         iu = np.clip(np.trunc(mean[:, 0]), 0, self.width - 1).astype(int)
         iv = np.clip(np.trunc(mean[:, 1]), 0, self.height - 1).astype(int)
