@@ -7,6 +7,9 @@ lighting, marker patches, a bank of sensor noise); a frame is a copy of the floo
 convex polygons and one small perspective warp per robot, and a random window of the noise
 bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
 times the resolution, then box-filter down), which is what sub-pixel detection relies on.
+The fleet's geometry (projections, boxes, homographies, lighting) is computed for all robots
+at once; per robot only OpenCV calls remain, which release the GIL while they run (the
+renderer shares its process with vision and the controllers).
 
 Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
 """
@@ -104,6 +107,16 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     return patch
 
 
+def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
+    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
+    dst * (1 - alpha) + patch * gain, rounded, in float32 OpenCV calls (no numpy temporaries;
+    the GIL is released while they run)."""
+    keep = cv2.cvtColor(cv2.bitwise_not(cv2.extractChannel(patch, 3)), cv2.COLOR_GRAY2BGR)
+    under = cv2.multiply(dst, keep, scale=1.0 / 255.0, dtype=cv2.CV_32F)
+    colour = cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)
+    cv2.addWeighted(under, 1.0, colour, gain, 0.0, dst=dst, dtype=cv2.CV_8U)
+
+
 def _floor_texture(rng: np.random.Generator, size_px: int) -> np.ndarray:
     """Concrete-like grey with a faint warm tint and tile joints (low saturation, no dark
     squares that could pass for markers)."""
@@ -157,6 +170,7 @@ class FrameRenderer:
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
         self._patches: dict[int, np.ndarray] = {}
+        self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
         self._base = self._render_floor(floor_extent_m)
         pad = 64
@@ -177,6 +191,13 @@ class FrameRenderer:
         # Top-face corners (robot frame) in patch order: front-left, front-right,
         # back-right, back-left = patch top-left, top-right, bottom-right, bottom-left.
         self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
+        # Patch texel (column, row, 1) -> robot frame (x, y, 1), texel centres at +0.5: the
+        # patch's outer corners are the top face's corners in the order above.
+        self._patch_px = marker_patch(0, style).shape[0]
+        k = style.body_size_m / self._patch_px
+        self._texel_to_robot = np.array(
+            [[0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]]
+        )
 
     # --- one-off -------------------------------------------------------------------------
     def _render_floor(self, extent_m: float) -> np.ndarray:
@@ -237,10 +258,7 @@ class FrameRenderer:
         for disc in obstacles_px:
             self._draw_disc(img, *disc)
         if len(x):
-            velocities = self._image_velocities(x, y, theta, t)
-            order = np.argsort(-self._depths(x, y))  # far robots first, near ones on top
-            for i in order:
-                self._draw_robot(img, x[i], y[i], theta[i], int(ids[i]), velocities[i])
+            self._draw_robots(img, x, y, theta, ids, self._image_velocities(x, y, theta, t))
         if st.noise_std > 0.0:
             ox, oy = self.rng.integers(0, self._pad, 2)
             sl = (slice(oy, oy + self.height), slice(ox, ox + self.width))
@@ -250,22 +268,34 @@ class FrameRenderer:
 
     def _draw_disc(self, img: np.ndarray, cx: float, cy: float, r: float) -> None:
         """A flat disc, anti-aliased by pixel coverage (1-px ramp across the rim), so its
-        area is right to a fraction of a pixel (cv2.circle's LINE_AA draws ~0.5 px wide)."""
+        area is right to a fraction of a pixel (cv2.circle's LINE_AA draws ~0.5 px wide).
+        Obstacles stand still: each disc's coverage is computed once, then composited with
+        two OpenCV calls a frame."""
+        key = (cx, cy, r)
+        disc = self._discs.get(key)
+        if disc is None:
+            if len(self._discs) >= 256:  # moving obstacles: keep the cache bounded
+                self._discs.clear()
+            disc = self._discs[key] = self._disc(cx, cy, r)
+        if disc is not None:
+            y0, y1, x0, x1, keep, paint = disc
+            roi = img[y0:y1, x0:x1]
+            under = cv2.multiply(roi, keep, dtype=cv2.CV_32F)
+            cv2.add(under, paint, dst=roi, dtype=cv2.CV_8U)
+
+    def _disc(self, cx: float, cy: float, r: float) -> tuple | None:
+        """``_draw_disc``'s box and its (1 - coverage), colour x coverage (float32 BGR)."""
         if not (np.isfinite(cx) and np.isfinite(cy) and np.isfinite(r)) or r <= 0.0:
             raise ValueError("obstacles_px: expected finite (cx, cy, r) with r > 0")
         x0, y0 = max(int(cx - r - 2), 0), max(int(cy - r - 2), 0)
         x1, y1 = min(int(cx + r + 3), self.width), min(int(cy + r + 3), self.height)
         if x1 <= x0 or y1 <= y0:
-            return
+            return None
         yy, xx = np.mgrid[y0:y1, x0:x1]
         cover = np.clip(r - np.hypot(xx - cx, yy - cy) + 0.5, 0.0, 1.0)[..., None]
         color = np.array(self.style.obstacle_bgr, np.float32) * self._gain_at(cx, cy)
-        roi = img[y0:y1, x0:x1]
-        roi[...] = np.clip(roi * (1.0 - cover) + color * cover + 0.5, 0, 255).astype(np.uint8)
-
-    def _depths(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        pts = np.stack([x, y, np.full_like(x, self.style.marker_height_m)], axis=-1)
-        return self.marker_camera.project_3d(pts)[1]
+        keep = np.repeat(1.0 - cover, 3, axis=-1).astype(np.float32)
+        return y0, y1, x0, x1, keep, (color * cover).astype(np.float32)
 
     def _image_velocities(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, t: float
@@ -285,56 +315,91 @@ class FrameRenderer:
         iv = min(max(int(v), 0), self.height - 1)
         return float(self._gain[iv, iu])
 
-    def _draw_robot(
-        self, img: np.ndarray, x: float, y: float, th: float, marker_id: int, blur: np.ndarray
+    def _draw_robots(
+        self,
+        img: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,
+        theta: np.ndarray,
+        ids: np.ndarray,
+        blur: np.ndarray,
     ) -> None:
+        """Every robot, far ones first: the geometry of the whole fleet in a few array
+        operations (one projection, one batch of homographies), then per robot only OpenCV
+        calls (which release the GIL) on its small region of interest."""
         st = self.style
-        c, s = np.cos(th), np.sin(th)
-        rot = np.array([[c, -s], [s, c]])
-        ring = self._ring @ rot.T + (x, y)
-        h = st.marker_height_m
-        pts3 = np.concatenate(
-            [
-                np.column_stack([ring, np.zeros(len(ring))]),
-                np.column_stack([ring, np.full(len(ring), h)]),
-            ]
-        )
-        uv, depth = self.marker_camera.project_3d(pts3)
-        if np.any(depth <= 0.0):
-            return
-        top3 = np.column_stack([self._top @ rot.T + (x, y), np.full(4, h)])
-        top_uv, _ = self.marker_camera.project_3d(top3)
-        lo = np.floor(uv.min(axis=0)).astype(int) - 2
-        hi = np.ceil(uv.max(axis=0)).astype(int) + 3
-        spread = np.abs(blur)
-        lo -= np.ceil(spread).astype(int)
-        hi += np.ceil(spread).astype(int)
-        x0, y0 = max(lo[0], 0), max(lo[1], 0)
-        x1, y1 = min(hi[0], self.width), min(hi[1], self.height)
-        if x1 <= x0 or y1 <= y0:
-            return
         ss = st.supersample
-        bw, bh = x1 - x0, y1 - y0
-        roi = img[y0:y1, x0:x1]
-        gain = self._gain_at(*uv.mean(axis=0))
-        # Body silhouette (sides + top outline), anti-aliased at 1/16 px.
-        hull = cv2.convexHull(np.round((uv - (x0, y0)) * 16).astype(np.int32))
-        cv2.fillConvexPoly(roi, hull, tuple(float(v) * gain for v in st.body_bgr), cv2.LINE_AA, 4)
-        # Top face: warp the premultiplied BGRA patch at ss x resolution, box-filter down.
-        patch = self._patch(marker_id)
-        n = patch.shape[0]
-        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
-        dst = (top_uv - (x0, y0) + 0.5) * ss - 0.5  # pixel-centre convention both ways
-        m = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
-        warped = cv2.warpPerspective(
-            patch, m, (bw * ss, bh * ss), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
-        )
-        small = cv2.resize(warped, (bw, bh), interpolation=cv2.INTER_AREA).astype(np.float32)
-        a = small[..., 3:4] * (1.0 / 255.0)
-        comp = roi.astype(np.float32) * (1.0 - a) + small[..., :3] * gain
-        if np.any(spread > 0.25):
-            comp = self._motion_blur(comp, blur)
-        roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
+        n, k = len(x), len(self._ring)
+        c, s = np.cos(theta), np.sin(theta)
+        rot = np.empty((n, 2, 2))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
+        xy = np.stack([x, y], axis=-1)
+        # Points per robot: body ring on the floor, ring at the top, top-face corners, centre.
+        local = np.concatenate([self._ring, self._ring, self._top, np.zeros((1, 2))])
+        pts = np.empty((n, len(local), 3))
+        pts[..., :2] = local @ rot.transpose(0, 2, 1) + xy[:, None, :]
+        pts[..., 2] = st.marker_height_m
+        pts[:, :k, 2] = 0.0
+        uv, depth = self.marker_camera.project_3d(pts)
+        body, top = uv[:, : 2 * k], uv[:, 2 * k : 2 * k + 4]
+        visible = np.all(depth[:, : 2 * k] > 0.0, axis=1)
+        spread = np.ceil(np.abs(blur)).astype(int)
+        lo = np.floor(body.min(axis=1)).astype(int) - 2 - spread
+        hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
+        size = np.array([self.width, self.height])
+        b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
+        # The top face's own box, inside the body's: only there is the patch warped and
+        # composited. A pixel gets coverage if one of its supersamples (the outermost 0.5/ss
+        # inside its edge) falls within bilinear reach of the quad: half a texel, bounded
+        # here by a whole one (the longest projected side over the patch's texels).
+        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
+        reach = sides / self._patch_px
+        margin = (0.5 - 0.5 / ss + reach + 1.0 / 16.0)[:, None]
+        t0 = np.clip(np.floor(top.min(axis=1) - margin).astype(int), b0, b1)
+        t1 = np.clip(np.floor(top.max(axis=1) + margin).astype(int) + 1, t0, b1)
+        mean = body.mean(axis=1)
+        iu = np.clip(np.trunc(mean[:, 0]), 0, self.width - 1).astype(int)
+        iv = np.clip(np.trunc(mean[:, 1]), 0, self.height - 1).astype(int)
+        gain = self._gain[iv, iu].astype(float)
+        colour = (gain[:, None] * np.asarray(st.body_bgr, float)).tolist()
+        hull_pts = np.round((body - b0[:, None, :]) * 16).astype(np.int32)
+        # Patch texel -> supersampled top-face box: box scale o image from plane o robot pose
+        # o patch-to-robot (the same homography the four projected corners define).
+        pose = np.zeros((n, 3, 3))
+        pose[:, :2, :2], pose[:, :2, 2], pose[:, 2, 2] = rot, xy, 1.0
+        box = np.zeros((n, 3, 3))
+        box[:, 0, 0] = box[:, 1, 1] = ss
+        box[:, :2, 2] = (0.5 - t0) * ss - 0.5
+        box[:, 2, 2] = 1.0
+        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot
+        # Python scalars in bulk: the loop below indexes lists, not arrays.
+        blurred = np.any(np.abs(blur) > 0.25, axis=1).tolist()
+        visible, gains, markers = visible.tolist(), gain.tolist(), ids.tolist()
+        b0, b1, t0, t1 = b0.tolist(), b1.tolist(), t0.tolist(), t1.tolist()
+        linear, constant, area = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT, cv2.INTER_AREA
+        for i in np.argsort(-depth[:, -1]).tolist():  # far robots first, near ones on top
+            (x0, y0), (x1, y1) = b0[i], b1[i]
+            if not visible[i] or x1 <= x0 or y1 <= y0:
+                continue
+            roi = img[y0:y1, x0:x1]
+            cv2.fillConvexPoly(roi, cv2.convexHull(hull_pts[i]), colour[i], cv2.LINE_AA, 4)
+            (tx0, ty0), (tx1, ty1) = t0[i], t1[i]
+            tw, th = tx1 - tx0, ty1 - ty0
+            if tw <= 0 or th <= 0:
+                continue
+            tex = self._patch(markers[i])
+            warped = cv2.warpPerspective(tex, warp[i], (tw * ss, th * ss), None, linear, constant)
+            small = cv2.resize(warped, (tw, th), interpolation=area)
+            face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))
+            if blurred[i]:
+                comp = roi.astype(np.float32)
+                sf = small.astype(np.float32)
+                a = sf[..., 3:4] * (1.0 / 255.0)
+                comp[face] = comp[face] * (1.0 - a) + sf[..., :3] * gains[i]
+                comp = self._motion_blur(comp, blur[i])
+                roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
+            else:
+                _composite(roi[face], small, gains[i])
 
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
