@@ -11,23 +11,28 @@ is integrated into an offset of the reference, which decays once the robot is cl
 robot comes back to its trajectory after the obstacle.
 
 Distances to other robots are measured in their apparent sizes, so the margin stays the same
-physical distance across a tilted image.
+physical distance across a tilted image. The loops over robots and pairs are compiled
+(``control.kernels``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from control.angles import heading_vector, rotate_image
+from control import kernels
+from control.angles import heading_vector
 from control.params import Avoidance
+
+_NONE2 = np.zeros((0, 2))  # stands in for an absent array (the kernel is told so)
+_NO_IGNORE = np.zeros((0, 0), bool)
 
 
 def force_law(d: np.ndarray, d_min: np.ndarray, d_max: np.ndarray, a: float, n: float):
-    """(3.35) with (3.36): ``a`` at ``d_min`` and closer, 0 from ``d_max`` on."""
-    b = a / np.power(d_max - d_min, n)
-    inside = np.maximum(d - d_min, 0.0)  # np.clip's bounds, without its per-call overhead
-    f = a - b * np.power(inside, n)
-    return np.where(d < d_max, np.minimum(np.maximum(f, 0.0), a), 0.0)
+    """(3.35) with (3.36): ``a`` at ``d_min`` and closer, 0 from ``d_max`` on (the
+    impedance's kernel takes the same ``kernels.force1`` at every pair)."""
+    d, d_min, d_max = np.broadcast_arrays(*(np.asarray(x, float) for x in (d, d_min, d_max)))
+    flat = [np.ascontiguousarray(x).reshape(-1) for x in (d, d_min, d_max)]
+    return kernels.forces(*flat, float(a), float(n)).reshape(d.shape)
 
 
 class ImpedanceAvoidance:
@@ -41,6 +46,8 @@ class ImpedanceAvoidance:
         self.psi = np.zeros(n)
         self.force = np.zeros(n)
         self.clearance = np.full(n, np.inf)  # px, nearest static obstacle edge
+        self._prm: np.ndarray | None = None  # the constants, as the kernel takes them
+        kernels.warm_up()
 
     def step(
         self,
@@ -68,111 +75,35 @@ class ImpedanceAvoidance:
         ``near``: ``(dx, dy, d2)`` (N, N + K + M), robot minus body, to the fleet's robots
         first and to ``obstacles`` last (``SafetyLayer.prepare`` works them out anyway).
         """
-        p = self.p
-        n = len(pos)
-        vx, vy = v_d[:, 0], v_d[:, 1]
-        speed = np.sqrt(vx * vx + vy * vy)  # |v_d| (np.linalg.norm's sum, without its overhead)
-        travel = np.where(
-            (speed > 1e-6)[:, None], v_d / np.maximum(speed, 1e-9)[:, None],
-            heading_vector(phi) if heading is None else heading,
+        # Per robot (compiled, control.kernels): the travel direction (that of v_d, the
+        # heading where v_d is 0); the static obstacles' forces (nothing beyond d_max) split
+        # into the approaching part and the lateral part that picks the side (of the obstacles
+        # ahead only, the ones that drive the turn: one being passed must not send the robot
+        # round the next one on its own side, in a field that leads into the pocket between
+        # two obstacles);
+        # the other robots' forces within robot_d_max sizes, weighted by how fast i closes on
+        # j against its own speed: a robot ahead going the same way at the same speed does
+        # not push at all, a standing one pushes as the paper's static obstacle does (cos of
+        # bearing); other robots are always passed on the right, so they add no lateral
+        # part. Then the impedance (3.34) driven by the approaching part, semi-implicit
+        # Euler; the side held while the rotation lasts, so noise cannot flip it
+        # mid-manoeuvre; and the offset's rate. Once no static obstacle is ahead, the offset
+        # decays back to the trajectory, at a lateral speed capped below the travel speed so
+        # the robot never cuts back into what it passed (out of every static obstacle's
+        # repulsive zone there is nothing to cut back into: the offset may go at
+        # ``return_speed_clear`` however slowly the reference moves). Other robots move on
+        # and the safety layer keeps the gaps, so an offset they caused never holds a robot
+        # away from its path for good.
+        if self._prm is None:
+            self._prm = kernels.impedance_params(self.p)
+        if heading is None:
+            heading = heading_vector(phi)
+        none2 = _NONE2
+        self.x_a, self.x_a_dot, self.psi, self.force, self.clearance, rate = kernels.impedance(
+            pos, heading, size, v_d, active, obstacles, dt,
+            none2 if vel is None else vel, vel is not None,
+            _NO_IGNORE if ignore is None else ignore, ignore is not None,
+            none2 if near is None else near[2], near is not None,
+            self.x_a, self.x_a_dot, self.psi, self.offset, self._prm,
         )  # fmt: skip
-        total_t = np.zeros(n)
-        total_r = np.zeros(n)
-        self.clearance = np.full(n, np.inf)
-        if p.enabled and len(obstacles):
-            m = len(obstacles)
-            if near is None:
-                rx = obstacles[None, :, 0] - pos[:, None, 0]  # (N, M) from robot to obstacle
-                ry = obstacles[None, :, 1] - pos[:, None, 1]
-                centre = np.sqrt(rx * rx + ry * ry)
-            else:  # the same numbers: -(p - o) is o - p, and (p - o)² is (o - p)²
-                rx, ry, centre = -near[0][:, -m:], -near[1][:, -m:], np.sqrt(near[2][:, -m:])
-            dist = centre - obstacles[None, :, 2]
-            self.clearance = dist.min(axis=1)
-            if (dist < p.d_max).any():  # beyond d_max every force is 0: nothing to add
-                f = force_law(dist, np.float64(p.d_min), np.float64(p.d_max), p.force_a, p.n)
-                if ignore is not None:
-                    f = np.where(ignore[:, n:], 0.0, f)
-                ft, fr = self._components(f, rx, ry, centre, travel)
-                total_t += ft
-                total_r += fr
-        static_t = total_t
-        if p.enabled and n > 1:
-            # pairs within the repulsive zone only: the cost follows the crowding
-            scale = np.maximum(size, 1.0)
-            reach = p.robot_d_max * scale[:, None]
-            if near is None:
-                dx = pos[None, :, 0] - pos[:, None, 0]  # from robot i to robot j
-                dy = pos[None, :, 1] - pos[:, None, 1]
-                cand = dx * dx + dy * dy < reach * reach
-            else:
-                cand = near[2][:, :n] < reach * reach
-            if not active.all():  # (all present is the common case: two passes saved)
-                cand &= active[:, None] & active[None, :]
-            cand.reshape(-1)[:: n + 1] = False  # not oneself
-            if ignore is not None:
-                cand &= ~ignore[:, :n]
-            ii, jj = np.divmod(np.flatnonzero(cand), n)  # np.nonzero, faster: rows in order
-            if len(ii):
-                px, py = pos[:, 0], pos[:, 1]
-                ux, uy = px.take(jj) - px.take(ii), py.take(jj) - py.take(ii)  # i to j
-                dist = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-9)
-                f = force_law(dist, p.robot_d_min * scale[ii], p.robot_d_max * scale[ii],
-                              p.force_a, p.n)  # fmt: skip
-                # What pushes is how fast i closes on j, against i's own speed: a robot
-                # ahead going the same way at the same speed does not push at all, a
-                # standing one pushes as the paper's static obstacle does (cos of bearing).
-                rel_x = v_d[ii, 0] - (0.0 if vel is None else vel[jj, 0])
-                rel_y = v_d[ii, 1] - (0.0 if vel is None else vel[jj, 1])
-                closing = (rel_x * ux + rel_y * uy) / dist
-                weight = np.minimum(np.maximum(closing / np.maximum(speed[ii], 1e-6), 0.0), 1.0)
-                # other robots are always passed on the right: no lateral side to pick
-                total_t = total_t + np.bincount(ii, f * weight, minlength=n)
-        total_t = np.where(active, total_t, 0.0)
-        # Impedance (3.34) driven by the approaching component, semi-implicit Euler.
-        acc = (total_t - p.damping * self.x_a_dot - p.stiffness * self.x_a) / p.inertia
-        self.x_a_dot += acc * dt
-        self.x_a += self.x_a_dot * dt
-        self.x_a = np.minimum(np.maximum(self.x_a, 0.0), p.psi_max)
-        self.x_a_dot = np.where(self.x_a <= 0.0, np.maximum(self.x_a_dot, 0.0), self.x_a_dot)
-        side = np.where(total_r < 0.0, -1.0, 1.0)  # sign(f_r) with sign(0) = +1
-        # Hold the side while the rotation lasts, so noise cannot flip it mid-manoeuvre.
-        keep = (self.x_a > 1e-3) & (self.psi != 0.0)  # sign(psi) != 0
-        side = np.where(keep & (total_r == 0.0), -np.sign(self.psi), side)
-        self.psi = -self.x_a * side
-        self.force = total_t
-        rotated = rotate_image(v_d, self.psi)
-        # Once no static obstacle is ahead, the offset decays back to the trajectory, at a
-        # lateral speed capped below the travel speed so the robot never cuts back into what
-        # it passed. Other robots move on and the safety layer keeps the gaps, so an offset
-        # they caused never holds a robot away from its path for good.
-        clear = static_t <= 0.0
-        ox, oy = self.offset[:, 0], self.offset[:, 1]
-        mag = np.sqrt(ox * ox + oy * oy)
-        cap = p.return_speed_ratio * speed + 2.0
-        # Out of every static obstacle's repulsive zone there is nothing to cut back into:
-        # the offset may go at ``return_speed_clear`` however slowly the reference moves.
-        cap = np.where(self.clearance > p.d_max, np.maximum(cap, p.return_speed_clear), cap)
-        back = np.minimum(p.return_rate * mag, cap)
-        back_vel = -self.offset * (back / np.maximum(mag, 1e-9))[:, None]
-        rate = rotated - v_d + np.where(clear[:, None], back_vel, 0.0)
-        rate = np.where(active[:, None], rate, 0.0)
-        self.offset += rate * dt
         return self.offset, rate
-
-    @staticmethod
-    def _components(f: np.ndarray, rx: np.ndarray, ry: np.ndarray, centre: np.ndarray,
-                    travel: np.ndarray):  # fmt: skip
-        """Tangential (approaching) and lateral parts of forces (N, M) on each robot. The
-        lateral part, which picks the side, counts the obstacles ahead only, the ones that
-        drive the turn: one being passed must not send the robot round the next one on its
-        own side (in a field that leads into the pocket between two obstacles). ``rx, ry``
-        (N, M): robot to obstacle centre, ``centre`` its length."""
-        norm = np.maximum(centre, 1e-9)
-        ux, uy = rx / norm, ry / norm
-        hx, hy = travel[:, None, 0], travel[:, None, 1]
-        cos_b = hx * ux + hy * uy
-        sin_b = hy * ux - hx * uy  # counter-clockwise as seen (image y is down)
-        ft = (f * np.maximum(cos_b, 0.0)).sum(axis=1)
-        fr = (f * sin_b * (cos_b > 0.0)).sum(axis=1)
-        return ft, fr

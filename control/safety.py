@@ -19,7 +19,8 @@ safe; the commanded speed is clipped into it, and a robot whose interval is empt
 Turning in place never changes a gap, so the heading law keeps steering: that is what lets
 the impedance's right-hand rotation lead a blocked robot around.
 
-Vectorised over robots and bodies; time is an argument; no I/O.
+The loops over robots and bodies are compiled (``control.kernels``); time is an argument;
+no I/O.
 """
 
 from __future__ import annotations
@@ -28,18 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control import kernels
 from control.params import Safety
-
-# Columns of the body table ``SafetyLayer.bounds`` works on: one row per body (the fleet's
-# robots, other controllers' robots, static obstacles), so that one gather per side of the
-# candidate pairs gives every property at once.
-_X, _Y, _VX, _VY, _S0, _S1, _S2, _WIDE, _RANK, _YIELDS, _GROUP = range(11)
-_STALE, _RADIUS, _ROBOT, _VALID, _GAP, _SPEED, _REACH = range(11, 18)
-_COLS = 18
-# an obstacle's row from _VX up to _RADIUS: standing, unit shape, no width, the lowest
-# rank, does not yield, no group, not stale
-_OBSTACLE_ROW = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, -np.inf, 0.0, -1.0, 0.0])
-_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # edges, inwards
 
 
 @dataclass(slots=True)
@@ -73,8 +64,7 @@ def extent(shape: np.ndarray, n: np.ndarray) -> np.ndarray:
     ``S = J Jᵀ`` (M, 3: sxx, sxy, syy; J maps a marker side to the picture): sqrt(nᵀ S n).
     A tilted camera foreshortens one way, so a margin in sizes must be taken along the line
     between two bodies, not as one number."""
-    q = shape[:, 0] * n[:, 0] ** 2 + 2.0 * shape[:, 1] * n[:, 0] * n[:, 1] + shape[:, 2] * n[:, 1] ** 2
-    return np.sqrt(np.maximum(q, 1.0))
+    return kernels.extents(np.ascontiguousarray(shape, float), np.ascontiguousarray(n, float))
 
 
 def widest(shape: np.ndarray) -> np.ndarray:
@@ -99,6 +89,9 @@ class SafetyLayer:
         self.probed: np.ndarray | None = None  # (N, K) highest speeds along the last probes
         self.near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see prepare
         self._off = True
+        self._prm: np.ndarray | None = None  # the constants, as the pair kernel takes them
+        self._prm_image: tuple[float, float] | None = None
+        kernels.warm_up()
 
     def bounds(
         self,
@@ -153,123 +146,40 @@ class SafetyLayer:
         if self._off:
             return
         own_shape = isotropic(size) if shape is None else shape
-        sz = widest(own_shape)  # the widest way: what pairs may be near enough to matter
-        # -- every body as one row of a table: the fleet itself, other robots, static
-        # obstacles; one gather per pair side then gives every column at once --
-        k_oth, k_obs = len(others.pos), len(obstacles)
-        b = np.empty((n + k_oth + k_obs, _COLS))
-        b[:n, _X:_Y + 1] = pos
-        b[:n, _VX:_VY + 1] = vel
-        b[:n, _S0:_S2 + 1] = own_shape
-        b[:n, _WIDE] = sz
-        b[:n, _RANK] = self.rank
-        # The share of a closing gap robot i takes against body j: all of it when j does
-        # not yield (parked, stale, an obstacle); against another moving robot it is split
-        # by priority, so the lower-ranked robot yields more and symmetry cannot stall both.
-        b[:n, _YIELDS] = moving
-        b[:n, _GROUP] = self.group
-        b[:n, _STALE:_ROBOT + 1] = (0.0, 0.0, 1.0)  # not stale, no radius, a robot
-        b[:n, _VALID] = present
-        if k_oth:
-            o_shape = isotropic(others.size) if others.shape is None else others.shape
-            o = b[n:n + k_oth]
-            o[:, _X:_Y + 1] = others.pos
-            o[:, _VX:_VY + 1] = others.vel
-            o[:, _S0:_S2 + 1] = o_shape
-            o[:, _WIDE] = widest(o_shape)
-            o[:, _RANK] = others.rank
-            o[:, _YIELDS] = others.yields
-            o[:, _GROUP] = -1.0
-            o[:, _STALE] = ~others.yields
-            o[:, _RADIUS:_VALID + 1] = (0.0, 1.0, 1.0)
-        if k_obs:
-            o = b[n + k_oth:]
-            o[:, _X:_Y + 1] = obstacles[:, :2]
-            o[:, _VX:_RADIUS] = _OBSTACLE_ROW
-            o[:, _RADIUS] = obstacles[:, 2] + p.obstacle_margin_px
-            o[:, _ROBOT:_VALID + 1] = (0.0, 1.0)
-        b[:, _GAP] = 0.5 * p.robot_gap + b[:, _STALE] * p.stale_margin
-        bvx, bvy = b[:, _VX], b[:, _VY]
-        b[:, _SPEED] = np.sqrt(bvx * bvx + bvy * bvy)
-        robot_body = b[:, _ROBOT] > 0.5
+        o_shape = isotropic(others.size) if others.shape is None else others.shape
+        if self._prm is None or self._prm_image != self.image:
+            self._prm, self._prm_image = kernels.safety_params(p, self.image), self.image
+        # Every body in one table: the fleet itself, other robots, static obstacles. The
+        # share of a closing gap robot i takes against body j: all of it when j does not
+        # yield (parked, stale, an obstacle); against another moving robot it is split by
+        # priority, so the lower-ranked robot yields more and symmetry cannot stall both.
         # Candidate pairs: centre distance within the horizon, judged by the widest sizes
-        # (cheap, all pairs), then the rest of the work on those pairs only, so the cost
-        # follows the crowding, not N*K.
-        dx = pos[:, None, 0] - b[None, :, _X]
-        dy = pos[:, None, 1] - b[None, :, _Y]
-        d2 = dx * dx + dy * dy
-        self.near = (dx, dy, d2)
-        wide_j = b[:, _REACH] = np.where(robot_body, b[:, _GAP] * b[:, _WIDE], b[:, _RADIUS])
-        own_reach = max(0.5 * p.robot_gap, p.obstacle_sizes) + p.horizon
-        # The gap is judged ``lead_s`` ahead at the closing rate, which is at most the two
-        # speeds together: a pair further apart than its two reaches plus that can never
-        # pass the horizon test below (1 px spare for rounding), so it is not worked on.
-        # (The horizon at a closing rate of 200 px/s stays the outer limit: tested on the
-        # pairs left, below.)
-        tight = (own_reach * sz + p.lead_s * b[:n, _SPEED] + 1.0)[:, None] + (
-            wide_j + p.lead_s * b[:, _SPEED])[None, :]  # fmt: skip
-        cand = d2 < tight * tight
-        if not present.all():  # a robot without a pose is neither judged nor in the way
-            cand &= (b[:, _VALID] > 0.5)[None, :] & present[:, None]
-        cand.reshape(-1)[:: len(b) + 1] = False  # not oneself (the first n columns)
-        ii, jj = np.divmod(np.flatnonzero(cand), len(b))  # np.nonzero, faster: rows in order
-        a, bj = b.take(ii, axis=0), b.take(jj, axis=0)
-        dx = a[:, _X] - bj[:, _X]
-        dy = a[:, _Y] - bj[:, _Y]
-        dist = np.sqrt(dx * dx + dy * dy)
-        pair = np.empty((len(ii), 4))  # nrm (2), h, rhs: one boolean index keeps them all
-        nrm = pair[:, 0:2]
-        length = np.maximum(dist, 1e-9)
-        np.divide(dx, length, out=pair[:, 0])
-        np.divide(dy, length, out=pair[:, 1])
-        # Where the bodies would touch, plus the margin, along the line between them: each
-        # robot's apparent size that way (foreshortening differs by direction).
-        ext_i = extent(a[:, _S0:_S2 + 1], nrm)
-        ext_j = extent(bj[:, _S0:_S2 + 1], nrm)
-        # An obstacle stands on the floor, while a marker is seen above it: across a tilt
-        # the marker is shifted off its footprint along the foreshortened way, so against
+        # and what both speeds close within ``lead_s`` (cheap, all pairs), then the rest of
+        # the work on those pairs only, so the cost follows the crowding, not N*K. Where
+        # the bodies would touch, plus the margin, is taken along the line between them:
+        # each robot's apparent size that way (foreshortening differs by direction). An
+        # obstacle stands on the floor, while a marker is seen above it: across a tilt the
+        # marker is shifted off its footprint along the foreshortened way, so against
         # obstacles the robot's widest size counts (two markers shift alike: not between
-        # robots).
-        robot_j = bj[:, _ROBOT] > 0.5
-        reach_i = np.where(robot_j, 0.5 * p.robot_gap * ext_i, p.obstacle_sizes * a[:, _WIDE])
-        reach_j = np.where(robot_j, bj[:, _GAP] * ext_j, bj[:, _RADIUS])
-        h = dist - reach_i - reach_j
-        # The robots answer a command with a lag: judge the gap where the present closing
-        # rate takes it within ``lead_s``, so braking starts early enough.
-        dv = a[:, _VX:_VY + 1] - bj[:, _VX:_VY + 1]
-        closing = nrm[:, 0] * dv[:, 0] + nrm[:, 1] * dv[:, 1]
-        h = h + p.lead_s * np.minimum(closing, 0.0)
-        keep = h < p.horizon * a[:, _WIDE]
-        far = bj[:, _REACH] + own_reach * a[:, _WIDE] + p.lead_s * 200.0  # the outer limit
-        keep &= dx * dx + dy * dy < far * far
-        lead = p.priority_split
-        mine = np.where(a[:, _RANK] < bj[:, _RANK], 0.5 - lead, 0.5 + lead)
-        share_p = np.where(bj[:, _YIELDS] > 0.5, mine, 1.0)
-        # what body j's own motion does to the gap, when j does not take a share itself
-        j_towards = nrm[:, 0] * bj[:, _VX] + nrm[:, 1] * bj[:, _VY]
+        # robots). The robots answer a command with a lag: the gap is judged where the
+        # present closing rate takes it within ``lead_s``, so braking starts early enough.
         # Inside the margin (h < 0, e.g. robots that start close) the gap must not close any
         # further, rather than open at once: parting is not always possible, holding is.
         # Against a body that does not yield, robot i answers for j's motion too; against a
-        # cooperating robot that is moving away (j_towards < 0), i may follow it at a part of
-        # that speed: j's own constraint never slows its leaving, so the gap still holds.
-        # Only within a mission whose robots share one progress (a convoy, a formation, a
+        # cooperating robot that is moving away, i may follow it at ``follow_credit`` of
+        # that speed (j's own constraint never slows its leaving, so the gap still holds),
+        # only within a mission whose robots share one progress (a convoy, a formation, a
         # swap): their references move together, so the one ahead does not stop unannounced.
-        mates = (a[:, _GROUP] >= 0.0) & (a[:, _GROUP] == bj[:, _GROUP])
-        follow = np.where(mates, p.follow_credit * np.minimum(j_towards, 0.0), 0.0)
-        credit = np.where(share_p >= 1.0, j_towards, follow)
-        pair[:, 2] = h
-        pair[:, 3] = -share_p * p.gamma * np.maximum(h, 0.0) + credit
-        # every pair was worked on (fewer, larger calls); those beyond the horizon drop now
-        ii, pair = ii[keep], pair[keep]
-        if self.image is not None:  # the picture's four edges, as walls nobody yields
-            ii, pair = self._with_edges(pos, vel, sz, present, ii, pair)
-        nrm, h, rhs = pair[:, 0:2], pair[:, 2], pair[:, 3]
-        self._ii, self._nrm, self._rhs, self._h = ii, nrm, rhs, h
-        # ii is sorted (flatnonzero walks rows in order): each robot's pairs are one segment
-        first = np.ones(len(ii), bool)
-        np.not_equal(ii[1:], ii[:-1], out=first[1:])
-        self._starts = np.flatnonzero(first)
-        self._rows = ii[self._starts]
+        # The picture's edges, when known (``image``), are walls nobody yields: a robot that
+        # leaves the picture is lost to the camera, so its centre keeps at least
+        # ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px`` inside.
+        dx, dy, d2, starts, nrm, h, rhs, min_gap = kernels.safety_pairs(
+            pos, vel, own_shape, widest(own_shape), self.rank, moving, self.group, present,
+            others.pos, others.vel, o_shape, widest(o_shape), others.rank, others.yields,
+            obstacles, self._prm,
+        )  # fmt: skip
+        self.near = (dx, dy, d2)
+        self._starts, self._nrm, self._rhs, self._h, self._min_gap = starts, nrm, rhs, h, min_gap
 
     def judge(self, heading: np.ndarray, probes: np.ndarray | None = None):
         """The second half of :meth:`bounds` (its ``heading`` and ``probes``): ``(lo, hi)``
@@ -282,91 +192,29 @@ class SafetyLayer:
             self.probed = None if probes is None else np.full(probes.shape[:-1], np.inf)
             return lo, hi
         # the heading and every probe direction in one pass over the pairs
-        dirs = heading if probes is None else np.concatenate([heading[:, None], probes], axis=1)
-        hi, lo, side_on = self._bounds_along(dirs)
-        if probes is not None:
-            hi, self.probed = hi[:, 0], hi[:, 1:]
-        stuck = side_on | (lo > hi)
-        lo = np.where(stuck, 0.0, lo)
-        hi = np.where(stuck, 0.0, hi)
-        self.min_gap = np.full(n, np.inf)
-        np.minimum.at(self.min_gap, self._ii, self._h)
+        if probes is None:
+            dirs = heading[:, None]
+        else:
+            dirs = np.empty((n, probes.shape[1] + 1, 2))
+            dirs[:, 0] = heading
+            dirs[:, 1:] = probes
+        lo, hi, probed = kernels.judge(self._starts, self._nrm, self._rhs, dirs)
+        self.probed = None if probes is None else probed
+        self.min_gap = self._min_gap
         self.lo, self.hi = lo, hi
         return lo, hi
-
-    def _with_edges(self, pos, vel, sz, present, ii, pair):
-        """Pairs plus one row per robot and edge of the picture near it: a robot that leaves
-        the picture is lost to the camera, so the edges hold it like a wall: its centre at
-        least ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px``
-        inside. ``pair`` (P, 4): nrm, h, rhs of each row; rows stay sorted by robot."""
-        p = self.p
-        w, hgt = self.image
-        keep = p.edge_sizes * sz + p.obstacle_margin_px
-        gaps = np.empty((len(pos), 4))  # to the left, right, top and bottom edge
-        gaps[:, 0] = pos[:, 0]
-        gaps[:, 1] = w - pos[:, 0]
-        gaps[:, 2] = pos[:, 1]
-        gaps[:, 3] = hgt - pos[:, 1]
-        gaps -= keep[:, None]
-        near = gaps < p.horizon * sz[:, None]
-        if not present.all():
-            near &= present[:, None]
-        flat = np.flatnonzero(near)
-        if not len(flat):
-            return ii, pair
-        ri, ei = np.divmod(flat, 4)
-        edge = np.empty((len(flat), 4))
-        ne = edge[:, 0:2]
-        ne[:] = _NORMALS.take(ei, axis=0)
-        # judged ahead at the present rate towards the edge, as the pairs are
-        he = gaps.take(flat) + p.lead_s * np.minimum((ne * vel.take(ri, axis=0)).sum(axis=1), 0.0)
-        edge[:, 2] = he
-        edge[:, 3] = -p.gamma * np.maximum(he, 0.0)
-        ii = np.concatenate([ii, ri])
-        order = np.argsort(ii, kind="stable")
-        return ii.take(order), np.concatenate([pair, edge]).take(order, axis=0)
-
-    def _bounds_along(self, direction: np.ndarray, lower: bool = True):
-        """(hi, lo, side_on) of the constraints for motion along ``direction`` (N, 2), or for
-        R directions of each robot at once (N, R, 2, robot first: one row gather per pair)
-        giving hi (N, R): ``c s >= rhs`` gives ``s <= rhs / c`` for ``c < 0`` and
-        ``s >= rhs / c`` for ``c > 0``; a closing gap met side-on (``c ~ 0``) cannot be
-        helped by the speed at all. ``lo`` and ``side_on`` (N,) are of the first direction
-        only, and only with ``lower`` (else None): the heading's, the one the speed is
-        clipped along. The pairs are sorted by robot, so each robot's bound is one segment
-        reduction."""
-        ii, nrm, rhs, n = self._ii, self._nrm, self._rhs, self._n
-        rows, starts = self._rows, self._starts
-        d = direction.take(ii, axis=0)
-        many = d.ndim == 3
-        nx, ny, r = (nrm[:, 0, None], nrm[:, 1, None], rhs[:, None]) if many else (
-            nrm[:, 0], nrm[:, 1], rhs)  # fmt: skip
-        c = nx * d[..., 0] + ny * d[..., 1]
-        eps = 1e-3
-        bound = r / np.where(np.abs(c) > eps, c, 1.0)  # used only where |c| > eps
-        hi = np.full(direction.shape[:-1], np.inf)
-        if len(ii):
-            hi[rows] = np.minimum.reduceat(np.where(c < -eps, bound, np.inf), starts, axis=0)
-        if not lower:
-            return hi, None, None
-        c0, bound0 = (c[:, 0], bound[:, 0]) if many else (c, bound)
-        lo = np.full(n, -np.inf)
-        side_on = np.zeros(n, bool)
-        if len(ii):
-            lo[rows] = np.maximum.reduceat(np.where(c0 > eps, bound0, -np.inf), starts)
-            blocked = (np.abs(c0) <= eps) & (rhs > 0.0)
-            side_on[rows] = np.logical_or.reduceat(blocked, starts)
-        return hi, lo, side_on
 
     def limit_along(self, direction: np.ndarray) -> np.ndarray:
         """The highest speed each robot could take along ``direction`` ((N, 2), or (K, N, 2)
         for K candidates at once) under the last step's constraints (what a heading would
-        allow, before turning to it)."""
+        allow, before turning to it). Each constraint ``c s >= rhs`` along a direction
+        with ``c = n . d < 0`` gives ``s <= rhs / c`` (the judgement of :meth:`judge`)."""
         if self._off:  # disabled, or no step with robots yet
             return np.full(direction.shape[:-1], np.inf)
-        if direction.ndim == 3:
-            return self._bounds_along(direction.transpose(1, 0, 2), lower=False)[0].T
-        return self._bounds_along(direction, lower=False)[0]
+        many = direction.ndim == 3
+        dirs = np.ascontiguousarray(direction.transpose(1, 0, 2)) if many else direction[:, None]
+        hi = kernels.bounds_along(self._starts, self._nrm, self._rhs, dirs, False)[0]
+        return hi.T if many else hi[:, 0]
 
     def apply(self, speed: np.ndarray) -> np.ndarray:
         """The commanded speeds clipped into the last bounds (``binding`` where changed)."""

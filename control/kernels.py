@@ -1,0 +1,411 @@
+"""The control step's hot loops over robots and pairs, compiled with numba.
+
+One job: the loops that would otherwise be hundreds of small numpy calls per frame (the
+safety layer's pairs and its judgement of directions, the impedance's forces and update).
+The laws, their meaning and their documentation live with their classes
+(``control.safety``, ``control.avoidance``); these kernels only do the arithmetic, in the
+same order of operations as the vectorised form they replaced (sums may run in another
+order, so results agree to rounding).
+
+Compiled once per machine (``cache=True``: numba keeps the machine code next to this file,
+or in its user cache where that is read-only) and loaded at the first call of a process;
+:func:`warm_up` makes that call on tiny inputs, so no frame pays for it. Pure: arrays in,
+arrays out, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+EPS_SIDE_ON = 1e-3  # |n . e| below which a constraint is met side-on (the speed cannot help)
+
+# indices into the safety layer's parameter vector (``safety_params``)
+_GAP, _STALE_M, _OBS_M, _OBS_S, _HORIZON, _LEAD, _SPLIT, _GAMMA, _FOLLOW, _EDGE, _W, _H = (
+    range(12))  # fmt: skip
+# indices into the impedance's parameter vector (``impedance_params``)
+(_ENABLED, _DMIN, _DMAX, _N, _A, _INERTIA, _DAMP, _STIFF, _PSI_MAX, _RET_RATE, _RET_RATIO,
+ _RET_CLEAR, _RDMIN, _RDMAX) = range(14)  # fmt: skip
+
+
+def safety_params(p, image: tuple[float, float] | None) -> np.ndarray:
+    """The constants of ``control.params.Safety`` the pair kernel needs, as one vector
+    (``image``: the picture's size, its edges are walls; None: no edges)."""
+    w, h = (0.0, 0.0) if image is None else image
+    return np.array([p.robot_gap, p.stale_margin, p.obstacle_margin_px, p.obstacle_sizes,
+                     p.horizon, p.lead_s, p.priority_split, p.gamma, p.follow_credit,
+                     p.edge_sizes, w, h], float)  # fmt: skip
+
+
+def impedance_params(p) -> np.ndarray:
+    """The constants of ``control.params.Avoidance``, as one vector."""
+    return np.array([float(p.enabled), p.d_min, p.d_max, p.n, p.force_a, p.inertia,
+                     p.damping, p.stiffness, p.psi_max, p.return_rate, p.return_speed_ratio,
+                     p.return_speed_clear, p.robot_d_min, p.robot_d_max], float)  # fmt: skip
+
+
+# -- scalar helpers: numpy's semantics (NaN propagates through minimum and maximum) ----------
+
+
+@njit(cache=True, inline="always")
+def _max(a, b):
+    if a != a:
+        return a
+    return a if a >= b else b
+
+
+@njit(cache=True, inline="always")
+def _min(a, b):
+    if a != a:
+        return a
+    return a if a <= b else b
+
+
+@njit(cache=True)
+def extent1(s0, s1, s2, nx, ny):
+    """``control.safety.extent`` of one shape along one unit direction."""
+    q = s0 * nx**2 + 2.0 * s1 * nx * ny + s2 * ny**2
+    return math.sqrt(_max(q, 1.0))
+
+
+@njit(cache=True)
+def extents(shape, n):
+    out = np.empty(len(shape))
+    for i in range(len(shape)):
+        out[i] = extent1(shape[i, 0], shape[i, 1], shape[i, 2], n[i, 0], n[i, 1])
+    return out
+
+
+@njit(cache=True)
+def force1(d, d_min, d_max, a, n):
+    """``control.avoidance.force_law`` at one distance."""
+    b = a / (d_max - d_min) ** n
+    f = a - b * _max(d - d_min, 0.0) ** n
+    return _min(_max(f, 0.0), a) if d < d_max else 0.0
+
+
+@njit(cache=True)
+def forces(d, d_min, d_max, a, n):
+    out = np.empty(len(d))
+    for i in range(len(d)):
+        out[i] = force1(d[i], d_min[i], d_max[i], a, n)
+    return out
+
+
+# -- the safety layer ---------------------------------------------------------------------
+
+
+@njit(cache=True)
+def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
+                 opos, ovel, oshape, owide, orank, oyields, obstacles, prm):  # fmt: skip
+    """Every constraint of the fleet's robots (``SafetyLayer.prepare``).
+
+    Bodies are the fleet (``pos``… ``present``, N), other robots (``opos``… ``oyields``, K)
+    and obstacles (M, 3), in that order. Returns ``(dx, dy, d2)`` (N, N + K + M), robot
+    minus body, and the kept constraints sorted by robot (its pairs in body order, then the
+    picture's edges left, right, top, bottom): ``starts`` (N + 1) the segment of each robot,
+    ``nrm`` (P, 2), ``h`` (P,), ``rhs`` (P,), and ``min_gap`` (N,)."""
+    n, k, m = len(pos), len(opos), len(obstacles)
+    nb = n + k + m
+    gap_half = 0.5 * prm[_GAP]
+    lead = prm[_LEAD]
+    horizon = prm[_HORIZON]
+    own_reach = max(gap_half, prm[_OBS_S]) + horizon
+    # every body's properties, as columns
+    bx, by = np.empty(nb), np.empty(nb)
+    bvx, bvy = np.zeros(nb), np.zeros(nb)
+    s0, s1, s2 = np.ones(nb), np.ones(nb), np.ones(nb)
+    bwide, brank = np.zeros(nb), np.full(nb, -np.inf)
+    yields = np.zeros(nb, np.bool_)
+    bgroup = np.full(nb, -1.0)
+    radius, robot = np.zeros(nb), np.zeros(nb, np.bool_)
+    valid = np.ones(nb, np.bool_)
+    bgap, reach, speed = np.empty(nb), np.empty(nb), np.empty(nb)
+    for j in range(n):
+        bx[j], by[j], bvx[j], bvy[j] = pos[j, 0], pos[j, 1], vel[j, 0], vel[j, 1]
+        s0[j], s1[j], s2[j] = shape[j, 0], shape[j, 1], shape[j, 2]
+        bwide[j], brank[j], yields[j], bgroup[j] = wide[j], rank[j], moving[j], group[j]
+        robot[j], valid[j] = True, present[j]
+        bgap[j] = gap_half
+    for q in range(k):
+        j = n + q
+        bx[j], by[j], bvx[j], bvy[j] = opos[q, 0], opos[q, 1], ovel[q, 0], ovel[q, 1]
+        s0[j], s1[j], s2[j] = oshape[q, 0], oshape[q, 1], oshape[q, 2]
+        bwide[j], brank[j], yields[j] = owide[q], orank[q], oyields[q]
+        robot[j] = True
+        bgap[j] = gap_half + (0.0 if oyields[q] else 1.0) * prm[_STALE_M]
+    for q in range(m):
+        j = n + k + q
+        bx[j], by[j] = obstacles[q, 0], obstacles[q, 1]
+        radius[j] = obstacles[q, 2] + prm[_OBS_M]
+        bgap[j] = gap_half
+    for j in range(nb):
+        speed[j] = math.sqrt(bvx[j] * bvx[j] + bvy[j] * bvy[j])
+        reach[j] = bgap[j] * bwide[j] if robot[j] else radius[j]
+    dxs, dys, d2s = np.empty((n, nb)), np.empty((n, nb)), np.empty((n, nb))
+    cap = 8 * n + 16
+    nrm = np.empty((cap, 2))
+    hs, rhs = np.empty(cap), np.empty(cap)
+    starts = np.zeros(n + 1, np.int64)
+    min_gap = np.full(n, np.inf)
+    split, gamma, follow = prm[_SPLIT], prm[_GAMMA], prm[_FOLLOW]
+    edges = prm[_W] > 0.0
+    p = 0
+    for i in range(n):
+        starts[i] = p
+        xi, yi, wi = pos[i, 0], pos[i, 1], wide[i]
+        ti = own_reach * wi + lead * speed[i] + 1.0
+        for j in range(nb):
+            dx, dy = xi - bx[j], yi - by[j]
+            d2 = dx * dx + dy * dy
+            dxs[i, j], dys[i, j], d2s[i, j] = dx, dy, d2
+            # broad phase: within both reaches plus what both speeds close in lead_s
+            tight = ti + (reach[j] + lead * speed[j])
+            if not (d2 < tight * tight) or j == i or not (present[i] and valid[j]):
+                continue
+            dist = math.sqrt(d2)
+            length = max(dist, 1e-9)
+            nx, ny = dx / length, dy / length
+            if robot[j]:
+                r_i = gap_half * extent1(shape[i, 0], shape[i, 1], shape[i, 2], nx, ny)
+                r_j = bgap[j] * extent1(s0[j], s1[j], s2[j], nx, ny)
+            else:
+                r_i = prm[_OBS_S] * wi
+                r_j = radius[j]
+            h = dist - r_i - r_j
+            closing = nx * (vel[i, 0] - bvx[j]) + ny * (vel[i, 1] - bvy[j])
+            h = h + lead * _min(closing, 0.0)
+            far = reach[j] + own_reach * wi + lead * 200.0  # the outer limit: 200 px/s
+            if not (h < horizon * wi and d2 < far * far):
+                continue
+            mine = 0.5 - split if rank[i] < brank[j] else 0.5 + split
+            share = mine if yields[j] else 1.0
+            j_towards = nx * bvx[j] + ny * bvy[j]
+            mates = group[i] >= 0 and group[i] == bgroup[j]
+            credit_follow = follow * _min(j_towards, 0.0) if mates else 0.0
+            credit = j_towards if share >= 1.0 else credit_follow
+            if p == cap:
+                cap, nrm, hs, rhs = _grow(cap, p, nrm, hs, rhs)
+            nrm[p, 0], nrm[p, 1], hs[p] = nx, ny, h
+            rhs[p] = -share * gamma * _max(h, 0.0) + credit
+            min_gap[i] = _min(min_gap[i], h)
+            p += 1
+        if edges and present[i]:  # the picture's edges, as walls nobody yields
+            keep_in = prm[_EDGE] * wi + prm[_OBS_M]
+            for e in range(4):
+                if e == 0:
+                    g, ex, ey = xi, 1.0, 0.0
+                elif e == 1:
+                    g, ex, ey = prm[_W] - xi, -1.0, 0.0
+                elif e == 2:
+                    g, ex, ey = yi, 0.0, 1.0
+                else:
+                    g, ex, ey = prm[_H] - yi, 0.0, -1.0
+                g = g - keep_in
+                if not (g < horizon * wi):
+                    continue
+                he = g + lead * _min(ex * vel[i, 0] + ey * vel[i, 1], 0.0)
+                if p == cap:
+                    cap, nrm, hs, rhs = _grow(cap, p, nrm, hs, rhs)
+                nrm[p, 0], nrm[p, 1], hs[p] = ex, ey, he
+                rhs[p] = -gamma * _max(he, 0.0)
+                min_gap[i] = _min(min_gap[i], he)
+                p += 1
+    starts[n] = p
+    return dxs, dys, d2s, starts, nrm[:p].copy(), hs[:p].copy(), rhs[:p].copy(), min_gap
+
+
+@njit(cache=True)
+def _grow(cap, p, nrm, hs, rhs):
+    cap2 = 2 * cap
+    nrm2, hs2, rhs2 = np.empty((cap2, 2)), np.empty(cap2), np.empty(cap2)
+    nrm2[:p] = nrm[:p]
+    hs2[:p] = hs[:p]
+    rhs2[:p] = rhs[:p]
+    return cap2, nrm2, hs2, rhs2
+
+
+@njit(cache=True)
+def bounds_along(starts, nrm, rhs, dirs, lower):
+    """Speed bounds of every robot along R directions each (``dirs`` (N, R, 2)) under the
+    constraints of ``safety_pairs``: ``c s >= rhs`` with ``c = n . d`` gives ``s <= rhs / c``
+    for ``c < 0`` and ``s >= rhs / c`` for ``c > 0``. Returns ``hi`` (N, R), and (with
+    ``lower``) ``lo`` and ``side_on`` (N,) of the first direction: a closing gap met
+    side-on (``|c|`` at most ``EPS_SIDE_ON``) that the speed cannot help."""
+    n, r = dirs.shape[0], dirs.shape[1]
+    eps = EPS_SIDE_ON
+    hi = np.full((n, r), np.inf)
+    lo = np.full(n, -np.inf)
+    side_on = np.zeros(n, np.bool_)
+    for i in range(n):
+        for q in range(starts[i], starts[i + 1]):
+            nx, ny, b = nrm[q, 0], nrm[q, 1], rhs[q]
+            for d in range(r):
+                c = nx * dirs[i, d, 0] + ny * dirs[i, d, 1]
+                if c < -eps:
+                    hi[i, d] = _min(hi[i, d], b / c)
+                elif lower and d == 0:
+                    if c > eps:
+                        lo[i] = _max(lo[i], b / c)
+                    elif abs(c) <= eps and b > 0.0:
+                        side_on[i] = True
+    return hi, lo, side_on
+
+
+@njit(cache=True)
+def judge(starts, nrm, rhs, dirs):
+    """``(lo, hi)`` along each robot's first direction (its heading), both 0 where the
+    interval is empty or a side-on constraint blocks it, and ``hi`` (N, R - 1) along the
+    others (``SafetyLayer.judge``)."""
+    hi, lo, side_on = bounds_along(starts, nrm, rhs, dirs, True)
+    n = len(lo)
+    hi0 = np.empty(n)
+    for i in range(n):
+        h0 = hi[i, 0]
+        if side_on[i] or lo[i] > h0:
+            lo[i], h0 = 0.0, 0.0
+        hi0[i] = h0
+    return lo, hi0, hi[:, 1:].copy()
+
+
+# -- the impedance ------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, ignore,
+              has_ignore, near_d2, has_near, x_a, x_a_dot, psi, offset, prm):  # fmt: skip
+    """One step of ``ImpedanceAvoidance`` for N robots: forces from the obstacles (M, 3) and
+    the other robots, the impedance driven by them, the rotation and the offset's rate.
+    ``offset`` is advanced in place; returns ``(x_a, x_a_dot, psi, force, clearance,
+    rate)``, new arrays. ``near_d2`` (N, >= N): squared distances to the fleet's robots
+    where ``has_near`` (else worked out here, the same numbers)."""
+    n, m = len(pos), len(obstacles)
+    enabled = prm[_ENABLED] > 0.5
+    fa, fn = prm[_A], prm[_N]
+    d_max = prm[_DMAX]
+    speed, tx, ty = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        vx, vy = v_d[i, 0], v_d[i, 1]
+        s = math.sqrt(vx * vx + vy * vy)
+        speed[i] = s
+        if s > 1e-6:
+            ls = max(s, 1e-9)
+            tx[i], ty[i] = vx / ls, vy / ls
+        else:
+            tx[i], ty[i] = heading[i, 0], heading[i, 1]
+    total_t, total_r = np.zeros(n), np.zeros(n)
+    clearance = np.full(n, np.inf)
+    if enabled and m:
+        dist = np.empty((n, m))
+        pushed = False  # beyond d_max every force is 0: nothing to add
+        for i in range(n):
+            cl = np.inf
+            for j in range(m):
+                rx, ry = obstacles[j, 0] - pos[i, 0], obstacles[j, 1] - pos[i, 1]
+                d = math.sqrt(rx * rx + ry * ry) - obstacles[j, 2]
+                dist[i, j] = d
+                cl = d if j == 0 else _min(cl, d)
+                pushed |= d < d_max
+            clearance[i] = cl
+        for i in range(n if pushed else 0):
+            ft, fr = 0.0, 0.0
+            for j in range(m):
+                rx, ry = obstacles[j, 0] - pos[i, 0], obstacles[j, 1] - pos[i, 1]
+                centre = math.sqrt(rx * rx + ry * ry)
+                f = force1(dist[i, j], prm[_DMIN], d_max, fa, fn)
+                if has_ignore and ignore[i, n + j]:
+                    f = 0.0
+                norm = _max(centre, 1e-9)
+                ux, uy = rx / norm, ry / norm
+                cos_b = tx[i] * ux + ty[i] * uy
+                sin_b = ty[i] * ux - tx[i] * uy  # counter-clockwise as seen (image y is down)
+                ft += f * _max(cos_b, 0.0)
+                fr += f * sin_b * (1.0 if cos_b > 0.0 else 0.0)
+            total_t[i], total_r[i] = ft, fr
+    static_t = total_t.copy()
+    if enabled and n > 1:
+        rdmax = prm[_RDMAX]
+        for i in range(n):
+            if not active[i]:
+                continue
+            scale = max(size[i], 1.0)
+            reach = rdmax * scale
+            acc = 0.0
+            for j in range(n):
+                if j == i or not active[j] or (has_ignore and ignore[i, j]):
+                    continue
+                ux, uy = pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1]
+                d2 = near_d2[i, j] if has_near else ux * ux + uy * uy
+                if not (d2 < reach * reach):
+                    continue
+                dist = max(math.sqrt(ux * ux + uy * uy), 1e-9)
+                f = force1(dist, prm[_RDMIN] * scale, rdmax * scale, fa, fn)
+                rel_x = v_d[i, 0] - (vel[j, 0] if has_vel else 0.0)
+                rel_y = v_d[i, 1] - (vel[j, 1] if has_vel else 0.0)
+                closing = (rel_x * ux + rel_y * uy) / dist
+                acc += f * _min(_max(closing / max(speed[i], 1e-6), 0.0), 1.0)
+            total_t[i] = total_t[i] + acc
+    new_xa, new_xd, new_psi = np.empty(n), np.empty(n), np.empty(n)
+    force = np.empty(n)
+    rate = np.zeros((n, 2))
+    for i in range(n):
+        t_i = total_t[i] if active[i] else 0.0
+        acc = (t_i - prm[_DAMP] * x_a_dot[i] - prm[_STIFF] * x_a[i]) / prm[_INERTIA]
+        xd = x_a_dot[i] + acc * dt
+        xa = x_a[i] + xd * dt
+        xa = _min(_max(xa, 0.0), prm[_PSI_MAX])
+        if xa <= 0.0:
+            xd = _max(xd, 0.0)
+        side = -1.0 if total_r[i] < 0.0 else 1.0  # sign(f_r) with sign(0) = +1
+        if xa > 1e-3 and psi[i] != 0.0 and total_r[i] == 0.0:
+            side = -np.sign(psi[i])
+        ps = -xa * side
+        new_xa[i], new_xd[i], new_psi[i], force[i] = xa, xd, ps, t_i
+        if not active[i]:
+            continue
+        c, s = math.cos(ps), math.sin(ps)
+        vx, vy = v_d[i, 0], v_d[i, 1]
+        rot_x, rot_y = c * vx + s * vy, -s * vx + c * vy
+        ox, oy = offset[i, 0], offset[i, 1]
+        mag = math.sqrt(ox * ox + oy * oy)
+        cap = prm[_RET_RATIO] * speed[i] + 2.0
+        if clearance[i] > d_max:
+            cap = _max(cap, prm[_RET_CLEAR])
+        back = _min(prm[_RET_RATE] * mag, cap)
+        k = back / max(mag, 1e-9)
+        bx, by = (-ox * k, -oy * k) if static_t[i] <= 0.0 else (0.0, 0.0)
+        rx, ry = rot_x - vx + bx, rot_y - vy + by
+        rate[i, 0], rate[i, 1] = rx, ry
+        offset[i, 0] = ox + rx * dt
+        offset[i, 1] = oy + ry * dt
+    return new_xa, new_xd, new_psi, force, clearance, rate
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Calls every kernel once on tiny inputs (loading, or the first time compiling, their
+    machine code), so that no control step pays for it; once per process."""
+    global _warm
+    if _warm:
+        return
+    from control.params import Avoidance, Safety
+
+    z2, z1 = np.zeros((1, 2)), np.zeros(1)
+    one = np.ones(1, np.bool_)
+    sh = np.ones((1, 3))
+    out = safety_pairs(z2, z2, sh, z1 + 1.0, z1, one, np.full(1, -1, np.int64), one,
+                       z2[:0], z2[:0], sh[:0], z1[:0], z1[:0], one[:0],
+                       np.array([[1.0, 1.0, 1.0]]), safety_params(Safety(), (10.0, 10.0)))
+    starts, nrm, rhs = out[3], out[4], out[6]
+    judge(starts, nrm, rhs, np.zeros((1, 3, 2)))
+    bounds_along(starts, nrm, rhs, np.zeros((1, 2, 2)), False)
+    impedance(z2, z2, z1, z2, one, np.array([[1.0, 1.0, 1.0]]), 0.05, z2, True,
+              np.zeros((1, 2), np.bool_), True, np.zeros((1, 1)), True, z1, z1.copy(),
+              z1.copy(), z2.copy(), impedance_params(Avoidance()))
+    extents(sh, z2)
+    forces(z1, z1, z1 + 1.0, 1.0, 2.0)
+    _warm = True

@@ -1,0 +1,132 @@
+"""The compiled kernels (control.kernels) against the vectorised numpy they replaced
+(numpy_oracle.py, the test oracle): the same bounds, forces and commands up to rounding, on
+random crowds with other controllers' robots, stale ones, obstacles, the picture's edges,
+robots without a pose, parked ones, mission groups and narrow-gate ignores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy_oracle import NumpyImpedance, NumpySafetyLayer
+
+from control.avoidance import ImpedanceAvoidance
+from control.controller import FleetController, Measurement, Targets
+from control.params import Avoidance, ControllerParams, Safety
+from control.safety import Bodies, SafetyLayer
+
+RTOL = 1e-9
+
+
+def close(a, b, atol=1e-9) -> None:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape
+    assert np.array_equal(np.isinf(a) & (a > 0), np.isinf(b) & (b > 0))
+    assert np.array_equal(np.isinf(a) & (a < 0), np.isinf(b) & (b < 0))
+    fin = np.isfinite(a) & np.isfinite(b)
+    np.testing.assert_allclose(a[fin], b[fin], rtol=RTOL, atol=atol)
+
+
+def shapes(rng, n: int, size: np.ndarray) -> np.ndarray:
+    """Random apparent marker shapes J Jᵀ (a foreshortened, rotated square)."""
+    ang = rng.uniform(0, np.pi, n)
+    squash = rng.uniform(0.6, 1.0, n)
+    c, s = np.cos(ang), np.sin(ang)
+    a, b = size, size * squash
+    return np.stack([a * a * c * c + b * b * s * s, (a * a - b * b) * c * s,
+                     a * a * s * s + b * b * c * c], axis=1)  # fmt: skip
+
+
+def crowd(rng, n: int, k: int, m: int):
+    size = rng.uniform(12.0, 18.0, n)
+    pos = rng.uniform([20.0, 20.0], [420.0, 320.0], (n, 2))
+    vel = rng.normal(0.0, 30.0, (n, 2))
+    present = rng.random(n) > 0.1
+    moving = present & (rng.random(n) > 0.2)
+    if k:
+        osize = rng.uniform(12.0, 18.0, k)
+        yields = rng.random(k) > 0.4
+        others = Bodies(rng.uniform([20.0, 20.0], [420.0, 320.0], (k, 2)),
+                        np.where(yields[:, None], rng.normal(0, 20, (k, 2)), 0.0), osize,
+                        yields, rng.permutation(k) + 100.0, shapes(rng, k, osize))  # fmt: skip
+    else:
+        others = Bodies.none()
+    obstacles = np.column_stack([rng.uniform([50, 50], [400, 300], (m, 2)),
+                                 rng.uniform(10, 40, m)])  # fmt: skip
+    shape = shapes(rng, n, size) if rng.random() < 0.7 else None
+    return size, pos, vel, present, moving, others, obstacles, shape
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_safety_kernels_give_the_numpy_bounds(seed):
+    rng = np.random.default_rng(seed)
+    n, k, m = int(rng.integers(1, 70)), int(rng.integers(0, 5)), int(rng.integers(0, 4))
+    size, pos, vel, present, moving, others, obstacles, shape = crowd(rng, n, k, m)
+    layers = [SafetyLayer(n, Safety()), NumpySafetyLayer(n, Safety())]
+    group = np.where(rng.random(n) < 0.5, rng.integers(0, 3, n), -1)
+    rank = rng.permutation(n).astype(float)
+    image = (440.0, 340.0) if seed % 3 else None
+    heading = rng.normal(size=(n, 2))
+    heading /= np.linalg.norm(heading, axis=1)[:, None]
+    probes = rng.normal(size=(n, 6, 2))
+    probes /= np.linalg.norm(probes, axis=2)[..., None]
+    speed = rng.normal(0, 50, n)
+    out = []
+    for layer in layers:
+        layer.group, layer.rank, layer.image = group, rank, image
+        lo, hi = layer.bounds(pos, heading, size, vel, present, moving, others, obstacles,
+                              shape, probes)  # fmt: skip
+        out.append((lo, hi, layer.probed, layer.min_gap, *layer.near,
+                    layer.limit_along(heading), layer.limit_along(probes.transpose(1, 0, 2)),
+                    layer.apply(speed), layer.binding))  # fmt: skip
+    for a, b in zip(*out, strict=True):
+        close(a, b)
+    assert np.isfinite(out[0][1]).any()  # the crowd is dense enough to bind somewhere
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_impedance_kernel_gives_the_numpy_impedance(seed):
+    rng = np.random.default_rng(100 + seed)
+    n, m = int(rng.integers(1, 70)), int(rng.integers(0, 4))
+    size, pos, vel, _, moving, _, obstacles, _ = crowd(rng, n, 0, m)
+    imps = [ImpedanceAvoidance(n, Avoidance()), NumpyImpedance(n, Avoidance())]
+    ignore = rng.random((n, n + m)) < 0.1 if seed % 2 else None
+    phi = rng.uniform(-np.pi, np.pi, n)
+    for step in range(40):
+        v_d = rng.normal(0.0, 30.0, (n, 2))
+        v_d[rng.random(n) < 0.1] = 0.0  # standing references travel along the heading
+        p = pos + step * 0.5 * vel * 0.05
+        res = [imp.step(p, phi, size, v_d, moving, obstacles, 0.05,
+                        vel if seed % 3 else None, ignore) for imp in imps]  # fmt: skip
+        for a, b in zip(*res, strict=True):
+            close(a, b)
+        for name in ("x_a", "x_a_dot", "psi", "force", "clearance"):
+            close(getattr(imps[0], name), getattr(imps[1], name))
+    assert (imps[0].x_a > 0).any() or n == 1  # some robot was pushed
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
+    """Whole control steps on a random crowd closing in on itself: the commands agree to
+    1e-9 relative over many steps (the state, Jacobians and detours included)."""
+    rng = np.random.default_rng(200 + seed)
+    n = 48
+    size, pos, vel, present, moving, others, obstacles, shape = crowd(rng, n, 3, 3)
+    ctrls = [FleetController(n, ControllerParams()), FleetController(n, ControllerParams())]
+    ref_ctrl = ctrls[1]
+    ref_ctrl.avoid = NumpyImpedance(n, ref_ctrl.params.avoidance)
+    ref_ctrl.safety = NumpySafetyLayer(n, ref_ctrl.params.safety)
+    for c in ctrls:
+        c.safety.image = (440.0, 340.0)
+    goal = rng.uniform([20.0, 20.0], [420.0, 320.0], (n, 2))
+    phi = rng.uniform(-np.pi, np.pi, n)
+    for step in range(60):
+        p = pos + (goal - pos) * min(step / 60.0, 1.0)
+        meas = Measurement(p, vel, phi + 0.01 * step, rng.normal(0, 0.2, n), size,
+                           np.ones(n, bool), ~present, shape)  # fmt: skip
+        ref = Targets(goal, (goal - p) * 0.2, np.zeros((n, 2)), moving)
+        cmds = [c.step(meas, ref, obstacles, 0.05, others) for c in ctrls]
+        close(cmds[0].u_left, cmds[1].u_left, atol=1e-12)
+        close(cmds[0].u_right, cmds[1].u_right, atol=1e-12)
+        assert np.array_equal(cmds[0].avoiding, cmds[1].avoiding)
+        close(ctrls[0].detour, ctrls[1].detour, atol=1e-12)
+    assert ctrls[0].safety.binding.any()
