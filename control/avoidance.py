@@ -98,12 +98,12 @@ class ImpedanceAvoidance:
             self._prm = kernels.impedance_params(self.p)
         if heading is None:
             heading = heading_vector(phi)
-        none2 = _NONE2
+        f64, none2 = kernels.f64, _NONE2
         self.x_a, self.x_a_dot, self.psi, self.force, self.clearance, rate = kernels.impedance(
-            pos, heading, size, v_d, active, obstacles, dt,
-            none2 if vel is None else vel, vel is not None,
-            _NO_IGNORE if ignore is None else ignore, ignore is not None,
-            none2 if near is None else near[2], near is not None,
+            f64(pos), f64(heading), f64(size), f64(v_d), kernels.flags(active),
+            f64(obstacles).reshape(-1, 3), float(dt), none2 if vel is None else f64(vel),
+            vel is not None, _NO_IGNORE if ignore is None else kernels.flags(ignore),
+            ignore is not None, none2 if near is None else f64(near[2]), near is not None,
             self.x_a, self.x_a_dot, self.psi, self.offset, self._prm,
         )  # fmt: skip
         return self.offset, rate

@@ -46,6 +46,18 @@ def impedance_params(p) -> np.ndarray:
                      p.return_speed_clear, p.robot_d_min, p.robot_d_max], float)  # fmt: skip
 
 
+def f64(x) -> np.ndarray:
+    """``x`` as the kernels take arrays: C-contiguous float64 (the same array where it
+    already is). One layout and dtype per argument, so warm_up's compile serves every call;
+    another one would compile anew in the middle of a run."""
+    return np.ascontiguousarray(x, np.float64)
+
+
+def flags(x) -> np.ndarray:
+    """``x`` as a C-contiguous bool array (see :func:`f64`)."""
+    return np.ascontiguousarray(x, np.bool_)
+
+
 # -- scalar helpers: numpy's semantics (NaN propagates through minimum and maximum) ----------
 
 

@@ -173,10 +173,12 @@ class SafetyLayer:
         # The picture's edges, when known (``image``), are walls nobody yields: a robot that
         # leaves the picture is lost to the camera, so its centre keeps at least
         # ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px`` inside.
+        f64, flags = kernels.f64, kernels.flags
         dx, dy, d2, starts, nrm, h, rhs, min_gap = kernels.safety_pairs(
-            pos, vel, own_shape, widest(own_shape), self.rank, moving, self.group, present,
-            others.pos, others.vel, o_shape, widest(o_shape), others.rank, others.yields,
-            obstacles, self._prm,
+            f64(pos), f64(vel), f64(own_shape), widest(own_shape), f64(self.rank),
+            flags(moving), np.ascontiguousarray(self.group, np.int64), flags(present),
+            f64(others.pos), f64(others.vel), f64(o_shape), widest(o_shape), f64(others.rank),
+            flags(others.yields), f64(obstacles).reshape(-1, 3), self._prm,
         )  # fmt: skip
         self.near = (dx, dy, d2)
         self._starts, self._nrm, self._rhs, self._h, self._min_gap = starts, nrm, rhs, h, min_gap
@@ -198,7 +200,7 @@ class SafetyLayer:
             dirs = np.empty((n, probes.shape[1] + 1, 2))
             dirs[:, 0] = heading
             dirs[:, 1:] = probes
-        lo, hi, probed = kernels.judge(self._starts, self._nrm, self._rhs, dirs)
+        lo, hi, probed = kernels.judge(self._starts, self._nrm, self._rhs, kernels.f64(dirs))
         self.probed = None if probes is None else probed
         self.min_gap = self._min_gap
         self.lo, self.hi = lo, hi
@@ -212,7 +214,7 @@ class SafetyLayer:
         if self._off:  # disabled, or no step with robots yet
             return np.full(direction.shape[:-1], np.inf)
         many = direction.ndim == 3
-        dirs = np.ascontiguousarray(direction.transpose(1, 0, 2)) if many else direction[:, None]
+        dirs = kernels.f64(direction.transpose(1, 0, 2) if many else direction[:, None])
         hi = kernels.bounds_along(self._starts, self._nrm, self._rhs, dirs, False)[0]
         return hi.T if many else hi[:, 0]
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from numpy_oracle import NumpyImpedance, NumpySafetyLayer
 
+from control import kernels
 from control.avoidance import ImpedanceAvoidance
 from control.controller import FleetController, Measurement, Targets
 from control.params import Avoidance, ControllerParams, Safety
@@ -130,3 +131,36 @@ def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
         assert np.array_equal(cmds[0].avoiding, cmds[1].avoiding)
         close(ctrls[0].detour, ctrls[1].detour, atol=1e-12)
     assert ctrls[0].safety.binding.any()
+
+
+def test_after_warm_up_no_step_compiles_anything():
+    """warm_up compiles (or loads) every kernel for the one layout and dtype the callers
+    give it, whatever arrays come in (slices of other controllers' rows, integer
+    obstacles, masks): a step never compiles in the middle of a run."""
+    kernels.warm_up()
+    before = {name: len(k.signatures) for name, k in _dispatchers()}
+    assert all(count == 1 for count in before.values()), before
+    rng = np.random.default_rng(7)
+    n = 12
+    size, pos, vel, present, moving, _, _, _ = crowd(rng, n, 0, 0)
+    rows = np.column_stack([rng.uniform(20, 400, (3, 2)), np.zeros((3, 2)), np.full(3, 15.0),
+                            np.ones(3), np.arange(3) + 50.0, np.ones((3, 3))])  # fmt: skip
+    others = Bodies(rows[:, 0:2], rows[:, 2:4], rows[:, 4], rows[:, 5] > 0.5, rows[:, 6],
+                    rows[:, 7:10])  # as control.fleet_core builds them: slices of rows
+    ctrl = FleetController(n)
+    ctrl.safety.image = (440, 340)
+    ctrl.safety.group = np.zeros(n, np.int32)
+    meas = Measurement(pos, vel, rng.uniform(-3, 3, n), np.zeros(n), size, np.ones(n, bool),
+                       ~present)  # fmt: skip
+    ref = Targets(pos + 5.0, vel[:, ::-1], np.zeros((n, 2)), moving)
+    ignore = np.zeros((n, n + 1), np.int8)
+    ctrl.step(meas, ref, np.array([[200, 150, 20]]), 1, others, ignore)
+    ctrl.step(meas, ref, np.zeros((0, 3)), 0.05)
+    ImpedanceAvoidance(n, Avoidance()).step(pos[:, ::-1], meas.phi, size, vel.T.T, moving,
+                                            [[100.0, 100.0, 10.0]], 0.05)  # fmt: skip
+    assert {name: len(k.signatures) for name, k in _dispatchers()} == before
+
+
+def _dispatchers():
+    names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces")
+    return [(name, getattr(kernels, name)) for name in names]
