@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control import kernels
 from control.angles import heading_vector, wrap
 from control.avoidance import ImpedanceAvoidance
 from control.jacobian import update_jacobian
@@ -207,19 +208,7 @@ class FleetController:
         """``(speed, probes)`` of the desired velocities: the directions the detour
         asks the barrier about (N, K + 2, 2): straight on, each right turn of ``_turns``,
         and the turn now taken; judged in the safety layer's own pass over its pairs."""
-        speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
-        unit = v_cr / np.maximum(speed, 1e-9)[:, None]
-        k = len(self._turns)
-        probes = np.empty((len(v_cr), k + 2, 2))
-        probes[:, 0] = unit
-        psi = np.empty((len(v_cr), k + 1))
-        psi[:, :k] = -self._turns
-        psi[:, k] = -self.detour
-        c, s = np.cos(psi), np.sin(psi)  # rotate_image's rotation, into the buffer
-        x, y = unit[:, 0, None], unit[:, 1, None]
-        probes[:, 1:, 0] = c * x + s * y
-        probes[:, 1:, 1] = -s * x + c * y
-        return speed, probes
+        return kernels.detour_probes(kernels.f64(v_cr), self._turns, self.detour)
 
     def _detour(self, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
         """Right turn (rad) of each robot's desired velocity: the smallest of 0, 30°, 60°, …
@@ -228,22 +217,10 @@ class FleetController:
         ``detour_decay``, so the choice does not chatter from frame to frame. ``allowed``
         (N, K + 2): the barrier's highest speeds along the probes of ``_detour_probes``."""
         sp = self.params.safety
-        want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
-        cur = self.detour
-        steps = self._turns
-        ok = allowed >= want[:, None]
-        open_ahead = ok[:, 0]
-        first = np.zeros(len(speed))
-        if len(steps):  # the first open turn, for the robots held back straight on
-            turn_ok = ok[:, 1:-1]
-            turn_ok[open_ahead] = False
-            any_ok = turn_ok.any(axis=1)
-            first = np.where(open_ahead, 0.0,
-                             np.where(any_ok, steps[turn_ok.argmax(axis=1)], steps[-1]))  # fmt: skip
-        turning = cur > 0.0
-        cur_ok = ok[:, -1]
-        target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
-        return np.where(go & (speed > 1e-6), target, 0.0)
+        return kernels.detour_choice(
+            speed, kernels.f64(allowed), kernels.flags(go), self.detour, self._turns,
+            sp.detour_min_ratio, sp.detour_min_speed, sp.detour_decay, float(dt),
+        )  # fmt: skip
 
 
 def _column(v: float, w: float) -> np.ndarray:

@@ -282,6 +282,55 @@ def judge(starts, nrm, rhs, dirs):
     return lo, hi0, hi[:, 1:].copy()
 
 
+# -- the controller's detour -----------------------------------------------------------
+
+
+@njit(cache=True)
+def detour_probes(v_cr, turns, detour):
+    """``(speed, probes)``: each robot's desired speed and the directions (N, K + 2, 2) the
+    detour asks the barrier about: straight on, each right turn of ``turns`` (K,), and the
+    turn ``detour`` (N,) now taken (``FleetController._detour_probes``)."""
+    n, k = len(v_cr), len(turns)
+    speed = np.empty(n)
+    probes = np.empty((n, k + 2, 2))
+    for i in range(n):
+        s = math.hypot(v_cr[i, 0], v_cr[i, 1])
+        speed[i] = s
+        ls = max(s, 1e-9)
+        x, y = v_cr[i, 0] / ls, v_cr[i, 1] / ls
+        probes[i, 0, 0], probes[i, 0, 1] = x, y
+        for q in range(k + 1):
+            psi = -turns[q] if q < k else -detour[i]
+            c, sn = math.cos(psi), math.sin(psi)  # rotate_image's rotation
+            probes[i, q + 1, 0] = c * x + sn * y
+            probes[i, q + 1, 1] = -sn * x + c * y
+    return speed, probes
+
+
+@njit(cache=True)
+def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, dt):
+    """Each robot's right turn (``FleetController._detour``): 0 where the way ahead is
+    open, else the first open one of ``turns`` (the widest when none is), the current one
+    kept while it still works, relaxing towards the first open one at ``decay``."""
+    n, k = len(speed), len(turns)
+    out = np.zeros(n)
+    for i in range(n):
+        want = _max(min_ratio * speed[i], min_speed)
+        first = 0.0
+        if k and not allowed[i, 0] >= want:
+            first = turns[k - 1]
+            for q in range(k):
+                if allowed[i, q + 1] >= want:
+                    first = turns[q]
+                    break
+        target = first
+        if allowed[i, k + 1] >= want and cur[i] > 0.0:
+            target = _max(cur[i] - decay * dt, first)
+        if go[i] and speed[i] > 1e-6:
+            out[i] = target
+    return out
+
+
 # -- the impedance ------------------------------------------------------------------------
 
 
@@ -419,5 +468,7 @@ def warm_up() -> None:
               np.zeros((1, 2), np.bool_), True, np.zeros((1, 1)), True, z1, z1.copy(),
               z1.copy(), z2.copy(), impedance_params(Avoidance()))
     extents(sh, z2)
+    speed = detour_probes(z2, z1 + 0.5, z1)[0]
+    detour_choice(speed, np.zeros((1, 3)), one, z1, z1 + 0.5, 0.3, 3.0, 0.5, 0.05)
     forces(z1, z1, z1 + 1.0, 1.0, 2.0)
     _warm = True

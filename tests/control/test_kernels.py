@@ -138,8 +138,8 @@ def test_after_warm_up_no_step_compiles_anything():
     give it, whatever arrays come in (slices of other controllers' rows, integer
     obstacles, masks): a step never compiles in the middle of a run."""
     kernels.warm_up()
-    before = {name: len(k.signatures) for name, k in _dispatchers()}
-    assert all(count == 1 for count in before.values()), before
+    before = {name: k.signatures for name, k in _dispatchers()}
+    assert all(len(sigs) == 1 for sigs in before.values()), before
     rng = np.random.default_rng(7)
     n = 12
     size, pos, vel, present, moving, _, _, _ = crowd(rng, n, 0, 0)
@@ -158,9 +158,10 @@ def test_after_warm_up_no_step_compiles_anything():
     ctrl.step(meas, ref, np.zeros((0, 3)), 0.05)
     ImpedanceAvoidance(n, Avoidance()).step(pos[:, ::-1], meas.phi, size, vel.T.T, moving,
                                             [[100.0, 100.0, 10.0]], 0.05)  # fmt: skip
-    assert {name: len(k.signatures) for name, k in _dispatchers()} == before
+    assert {name: k.signatures for name, k in _dispatchers()} == before
 
 
 def _dispatchers():
-    names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces")
+    names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
+             "detour_probes", "detour_choice")
     return [(name, getattr(kernels, name)) for name in names]
