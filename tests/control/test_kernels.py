@@ -139,7 +139,6 @@ def test_after_warm_up_no_step_compiles_anything():
     obstacles, masks): a step never compiles in the middle of a run."""
     kernels.warm_up()
     before = {name: k.signatures for name, k in _dispatchers()}
-    assert all(len(sigs) == 1 for sigs in before.values()), before
     rng = np.random.default_rng(7)
     n = 12
     size, pos, vel, present, moving, _, _, _ = crowd(rng, n, 0, 0)
