@@ -32,6 +32,8 @@ import numpy as np
 from control import kernels
 from control.params import Safety
 
+_NO_SHAPE, _NO_SIZE = np.zeros((0, 3)), np.zeros(0)  # no other robots
+
 
 @dataclass(slots=True)
 class Bodies:
@@ -145,8 +147,13 @@ class SafetyLayer:
         self._off = not p.enabled or n == 0
         if self._off:
             return
-        own_shape = isotropic(size) if shape is None else shape
-        o_shape = isotropic(others.size) if others.shape is None else others.shape
+        f64, flags = kernels.f64, kernels.flags
+        own_shape = f64(isotropic(size) if shape is None else shape)
+        if len(others.pos):
+            o_shape = f64(isotropic(others.size) if others.shape is None else others.shape)
+            o_wide = widest(o_shape)
+        else:  # (the common case: its few numpy calls saved)
+            o_shape, o_wide = _NO_SHAPE, _NO_SIZE
         if self._prm is None or self._prm_image != self.image:
             self._prm, self._prm_image = kernels.safety_params(p, self.image), self.image
         # Every body in one table: the fleet itself, other robots, static obstacles. The
@@ -173,11 +180,10 @@ class SafetyLayer:
         # The picture's edges, when known (``image``), are walls nobody yields: a robot that
         # leaves the picture is lost to the camera, so its centre keeps at least
         # ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px`` inside.
-        f64, flags = kernels.f64, kernels.flags
         dx, dy, d2, starts, nrm, h, rhs, min_gap = kernels.safety_pairs(
-            f64(pos), f64(vel), f64(own_shape), widest(own_shape), f64(self.rank),
+            f64(pos), f64(vel), own_shape, widest(own_shape), f64(self.rank),
             flags(moving), np.ascontiguousarray(self.group, np.int64), flags(present),
-            f64(others.pos), f64(others.vel), f64(o_shape), widest(o_shape), f64(others.rank),
+            f64(others.pos), f64(others.vel), o_shape, o_wide, f64(others.rank),
             flags(others.yields), f64(obstacles).reshape(-1, 3), self._prm,
         )  # fmt: skip
         self.near = (dx, dy, d2)
