@@ -118,7 +118,7 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     and obstacles (M, 3), in that order. Returns ``(dx, dy, d2)`` (N, N + K + M), robot
     minus body, and the kept constraints sorted by robot (its pairs in body order, then the
     picture's edges left, right, top, bottom): ``starts`` (N + 1) the segment of each robot,
-    ``nrm`` (P, 2), ``h`` (P,), ``rhs`` (P,), and ``min_gap`` (N,)."""
+    ``nrm`` (P, 2) and ``rhs`` (P,); and ``min_gap`` (N,), each robot's smallest gap ``h``."""
     n, k, m = len(pos), len(opos), len(obstacles)
     nb = n + k + m
     gap_half = 0.5 * prm[_GAP]
@@ -159,7 +159,7 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     dxs, dys, d2s = np.empty((n, nb)), np.empty((n, nb)), np.empty((n, nb))
     cap = 8 * n + 16
     nrm = np.empty((cap, 2))
-    hs, rhs = np.empty(cap), np.empty(cap)
+    rhs = np.empty(cap)
     starts = np.zeros(n + 1, np.int64)
     min_gap = np.full(n, np.inf)
     split, gamma, follow = prm[_SPLIT], prm[_GAMMA], prm[_FOLLOW]
@@ -199,8 +199,8 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
             credit_follow = follow * _min(j_towards, 0.0) if mates else 0.0
             credit = j_towards if share >= 1.0 else credit_follow
             if p == cap:
-                cap, nrm, hs, rhs = _grow(cap, p, nrm, hs, rhs)
-            nrm[p, 0], nrm[p, 1], hs[p] = nx, ny, h
+                cap, nrm, rhs = _grow(cap, p, nrm, rhs)
+            nrm[p, 0], nrm[p, 1] = nx, ny
             rhs[p] = -share * gamma * _max(h, 0.0) + credit
             min_gap[i] = _min(min_gap[i], h)
             p += 1
@@ -220,23 +220,22 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
                     continue
                 he = g + lead * _min(ex * vel[i, 0] + ey * vel[i, 1], 0.0)
                 if p == cap:
-                    cap, nrm, hs, rhs = _grow(cap, p, nrm, hs, rhs)
-                nrm[p, 0], nrm[p, 1], hs[p] = ex, ey, he
+                    cap, nrm, rhs = _grow(cap, p, nrm, rhs)
+                nrm[p, 0], nrm[p, 1] = ex, ey
                 rhs[p] = -gamma * _max(he, 0.0)
                 min_gap[i] = _min(min_gap[i], he)
                 p += 1
     starts[n] = p
-    return dxs, dys, d2s, starts, nrm[:p].copy(), hs[:p].copy(), rhs[:p].copy(), min_gap
+    return dxs, dys, d2s, starts, nrm[:p].copy(), rhs[:p].copy(), min_gap
 
 
 @njit(cache=True)
-def _grow(cap, p, nrm, hs, rhs):
+def _grow(cap, p, nrm, rhs):
     cap2 = 2 * cap
-    nrm2, hs2, rhs2 = np.empty((cap2, 2)), np.empty(cap2), np.empty(cap2)
+    nrm2, rhs2 = np.empty((cap2, 2)), np.empty(cap2)
     nrm2[:p] = nrm[:p]
-    hs2[:p] = hs[:p]
     rhs2[:p] = rhs[:p]
-    return cap2, nrm2, hs2, rhs2
+    return cap2, nrm2, rhs2
 
 
 @njit(cache=True)
@@ -461,7 +460,7 @@ def warm_up() -> None:
     out = safety_pairs(z2, z2, sh, z1 + 1.0, z1, one, np.full(1, -1, np.int64), one,
                        z2[:0], z2[:0], sh[:0], z1[:0], z1[:0], one[:0],
                        np.array([[1.0, 1.0, 1.0]]), safety_params(Safety(), (10.0, 10.0)))
-    starts, nrm, rhs = out[3], out[4], out[6]
+    starts, nrm, rhs = out[3], out[4], out[5]
     judge(starts, nrm, rhs, np.zeros((1, 3, 2)))
     bounds_along(starts, nrm, rhs, np.zeros((1, 2, 2)), False)
     impedance(z2, z2, z1, z2, one, np.array([[1.0, 1.0, 1.0]]), 0.05, z2, True,
