@@ -1,9 +1,10 @@
 """The control step's hot loops over robots and pairs, compiled with numba.
 
 One job: the loops that would otherwise be hundreds of small numpy calls per frame (the
-safety layer's pairs and its judgement of directions, the impedance's forces and update).
+safety layer's pairs and its judgement of directions, the impedance's forces and update,
+the controller's detour probes and choice).
 The laws, their meaning and their documentation live with their classes
-(``control.safety``, ``control.avoidance``); these kernels only do the arithmetic, in the
+(``control.safety``, ``control.avoidance``, ``control.controller``); these kernels only do the arithmetic, in the
 same order of operations as the vectorised form they replaced (sums may run in another
 order, so results agree to rounding).
 

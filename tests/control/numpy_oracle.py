@@ -1,6 +1,7 @@
-"""The test oracle: the safety layer and the impedance as vectorised numpy, as they were
-before their loops were compiled (control.kernels). Kept here only, to check the kernels
-against on random crowds (test_kernels.py); not used by the code."""
+"""The test oracle: the safety layer, the impedance and the controller's detour as
+vectorised numpy, as they were before their loops were compiled (control.kernels). Kept
+here only, to check the kernels against on random crowds (test_kernels.py); not used by
+the code."""
 
 from __future__ import annotations
 
@@ -476,3 +477,41 @@ class NumpyImpedance:
         ft = (f * np.maximum(cos_b, 0.0)).sum(axis=1)
         fr = (f * sin_b * (cos_b > 0.0)).sum(axis=1)
         return ft, fr
+
+
+def detour_probes(ctrl, v_cr: np.ndarray):
+    """``FleetController._detour_probes`` of controller ``ctrl``, as numpy."""
+    speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
+    unit = v_cr / np.maximum(speed, 1e-9)[:, None]
+    k = len(ctrl._turns)
+    probes = np.empty((len(v_cr), k + 2, 2))
+    probes[:, 0] = unit
+    psi = np.empty((len(v_cr), k + 1))
+    psi[:, :k] = -ctrl._turns
+    psi[:, k] = -ctrl.detour
+    c, s = np.cos(psi), np.sin(psi)  # rotate_image's rotation, into the buffer
+    x, y = unit[:, 0, None], unit[:, 1, None]
+    probes[:, 1:, 0] = c * x + s * y
+    probes[:, 1:, 1] = -s * x + c * y
+    return speed, probes
+
+
+def detour(ctrl, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
+    """``FleetController._detour`` of controller ``ctrl``, as numpy."""
+    sp = ctrl.params.safety
+    want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
+    cur = ctrl.detour
+    steps = ctrl._turns
+    ok = allowed >= want[:, None]
+    open_ahead = ok[:, 0]
+    first = np.zeros(len(speed))
+    if len(steps):  # the first open turn, for the robots held back straight on
+        turn_ok = ok[:, 1:-1]
+        turn_ok[open_ahead] = False
+        any_ok = turn_ok.any(axis=1)
+        first = np.where(open_ahead, 0.0,
+                         np.where(any_ok, steps[turn_ok.argmax(axis=1)], steps[-1]))  # fmt: skip
+    turning = cur > 0.0
+    cur_ok = ok[:, -1]
+    target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
+    return np.where(go & (speed > 1e-6), target, 0.0)

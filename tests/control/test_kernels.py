@@ -5,7 +5,10 @@ robots without a pose, parked ones, mission groups and narrow-gate ignores."""
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
+import numpy_oracle
 import pytest
 from numpy_oracle import NumpyImpedance, NumpySafetyLayer
 
@@ -116,6 +119,8 @@ def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
     ref_ctrl = ctrls[1]
     ref_ctrl.avoid = NumpyImpedance(n, ref_ctrl.params.avoidance)
     ref_ctrl.safety = NumpySafetyLayer(n, ref_ctrl.params.safety)
+    ref_ctrl._detour_probes = types.MethodType(numpy_oracle.detour_probes, ref_ctrl)
+    ref_ctrl._detour = types.MethodType(numpy_oracle.detour, ref_ctrl)
     for c in ctrls:
         c.safety.image = (440.0, 340.0)
     goal = rng.uniform([20.0, 20.0], [420.0, 320.0], (n, 2))
@@ -130,7 +135,7 @@ def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
         close(cmds[0].u_right, cmds[1].u_right, atol=1e-12)
         assert np.array_equal(cmds[0].avoiding, cmds[1].avoiding)
         close(ctrls[0].detour, ctrls[1].detour, atol=1e-12)
-    assert ctrls[0].safety.binding.any()
+    assert ctrls[0].safety.binding.any() and (ctrls[0].detour > 0).any()
 
 
 def test_after_warm_up_no_step_compiles_anything():
