@@ -84,6 +84,8 @@ SERVICES: dict[str, KeySpec] = {
         _spec("camera_poses", "camera/{cam}/poses", "vision", 30.0, 0.25, False),
         _spec("robot_pose", "robot/{rid}/pose", "vision", 30.0, 0.25, False),
         _spec("robot_cmd", "robot/{rid}/cmd", "controller", 30.0, 0.25, False),
+        # extension: one controller's commands of one step in one message (the radios')
+        _spec("controller_cmds", "controller/{name}/cmds", "controller", 30.0, 0.25, False),
         _spec("robot_state", "robot/{rid}/state", "controller", 10.0, 1.0, True),
         _spec("robot_assign", "robot/{rid}/assign", "mission manager", None, None, True),
         _spec("obstacle", "obstacle/{oid}", "vision or config", None, None, True),
@@ -139,6 +141,10 @@ class Keys:
 
     def robot_cmd(self, rid: int | str) -> str:
         return self._k("robot_cmd", rid=rid)
+
+    def controller_cmds(self, name: str) -> str:
+        """Extension of §3: every command of one step of controller ``name`` (CommandBatch)."""
+        return self._k("controller_cmds", name=name)
 
     def robot_state(self, rid: int | str) -> str:
         return self._k("robot_state", rid=rid)

@@ -146,6 +146,21 @@ class WheelCommand(_Msg):
         )
 
 
+class CommandBatch(_Msg):
+    """Every wheel command of one control step of controller ``controller`` in one message
+    (``P/controller/<name>/cmds``): a radio gateway takes its robots' commands from it, one
+    delivery a step instead of one a robot. The per-robot ``P/robot/<rid>/cmd`` keys carry
+    the same commands for everyone else."""
+
+    controller: Name
+    t: Time
+    commands: Annotated[list[WheelCommand], msgspec.Meta(max_length=4096)] = []
+
+    def __post_init__(self) -> None:
+        if len({c.rid for c in self.commands}) != len(self.commands):
+            raise ValueError("commands must hold each robot once")
+
+
 class RobotState(_Msg):
     """What a robot's controller is doing; ``mission_done`` reports a finite mission's end."""
 

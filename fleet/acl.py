@@ -117,7 +117,7 @@ ROLES: dict[str, Role] = {
         Role(
             "controller",
             "publishes wheel commands and robot states",
-            put=("robot_cmd", "robot_state"),
+            put=("robot_cmd", "controller_cmds", "robot_state"),
             # camera_poses: the per-frame batch it steps on; robot_pose: robots others drive
             read=("robot_pose", "camera_poses", "robot_assign", "obstacle", "fleet_stop"),
             get=("robot_assign", "obstacle"),
@@ -136,7 +136,7 @@ ROLES: dict[str, Role] = {
             "radio",
             "the radio gateway: forwards commands to robots, publishes its state",
             put=("radio_state",),
-            read=("robot_cmd", "robot_state", "fleet_stop"),
+            read=("robot_cmd", "controller_cmds", "robot_state", "fleet_stop"),
             get=("robot_state",),
             token="radio",
         ),

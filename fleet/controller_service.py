@@ -37,7 +37,7 @@ from control.fleet_core import (
     RobotSetup,
     StepRecord,
 )
-from control.messages import Assignment, Obstacle, RobotState, WheelCommand
+from control.messages import Assignment, CommandBatch, Obstacle, RobotState, WheelCommand
 from control.params import ControllerParams
 from fleet.bus import Bus, WaitTimeout
 from fleet.poses import PoseBoard
@@ -103,6 +103,7 @@ class ControllerService:
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
         self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
+        self.batch_pub = self.bus.publisher(k.controller_cmds(self.instance), CommandBatch)
         self.state_pub = {
             r: self.bus.publisher(k.robot_state(r), RobotState, latched=True) for r in self.robots
         }
@@ -228,9 +229,8 @@ class ControllerService:
         poses = self._received(now)
         out = self.core.update(poses, newest, now)
         t_sent = self.clock()
-        for cmd in out.commands:  # commands first: the states can wait, the robots should not
-            self.cmd_pub[cmd.rid].put(cmd)
-            self.frame_latency_ms.append((t_sent - cmd.t_frame) * 1e3)
+        self._send(out.commands, t_sent)  # commands first: the states can wait, not the robots
+        self.frame_latency_ms.extend((t_sent - cmd.t_frame) * 1e3 for cmd in out.commands)
         del self.frame_latency_ms[:-4096]
         # The states go a moment later: the loop idles meanwhile, so a radio gateway in this
         # process takes the commands on zenoh's threads without waiting for the GIL.
@@ -285,10 +285,18 @@ class ControllerService:
                 self._publish(out, force=True)
 
     # -- outputs -----------------------------------------------------------------------
+    def _send(self, commands: list[WheelCommand], t: float) -> None:
+        """The step's commands as one batch (what the radios take), then on the robots'
+        own keys (for everyone else: the simulated world, recorders, dashboards)."""
+        if not commands:
+            return
+        self.batch_pub.put(CommandBatch(controller=self.instance, t=t, commands=commands))
+        for cmd in commands:
+            self.cmd_pub[cmd.rid].put(cmd)
+
     def _publish(self, out: Output, force: bool = False) -> None:
         self._epoch += 1  # states of a step still to be published are older than these
-        for cmd in out.commands:
-            self.cmd_pub[cmd.rid].put(cmd)
+        self._send(out.commands, self.clock())
         for state in out.states:
             self._publish_state(state, force=force)
 

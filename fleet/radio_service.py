@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import zenoh
 
 from common.keys import spec
-from control.messages import RadioState, RobotState, WheelCommand, decode
+from control.messages import CommandBatch, RadioState, RobotState, WheelCommand, decode
 from fleet.bus import Bus, Received
 from fleet.stops import on_fleet_stop
 from radio.gateway import RadioGateway
@@ -59,10 +59,18 @@ class RadioService:
         self.state_pub = self.bus.publisher(k.radio_state(self.radio), RadioState, latched=True)
         self._fresh = self.bus.freshness()
         self._state_key = {r: k.robot_state(r) for r in self.rids}
+        self._rid_of_key = {k.robot_cmd(r): r for r in self.rids}
         self._state_stale_s = spec("robot_state").stale_s or 1.0
         self.robot_states = self.bus.latest(k.robot_state("*"), RobotState, fetch=True)
-        sub = self.bus.session.declare_subscriber(k.robot_cmd("*"), self._on_sample)
-        self.bus._track(sub)
+        # The controllers' batches: one delivery a step. And its own robots' keys, for a
+        # controller that sends no batches: with several radios on one host each command
+        # then reaches only the gateway that sends it.
+        self._batched: dict[int, float] = {}  # rid -> when a batch last brought its command
+        self._cmd_stale_s = spec("robot_cmd").stale_s or 0.25
+        session = self.bus.session
+        self.bus._track(session.declare_subscriber(k.controller_cmds("*"), self._on_batch))
+        for rid in sorted(self.rids):
+            self.bus._track(session.declare_subscriber(k.robot_cmd(rid), self._on_sample))
         on_fleet_stop(self.bus, self.name, lambda _reason: self.gateway.on_operator_stop())
         self.bus.token("radio", self.radio)
         log.info(
@@ -72,9 +80,9 @@ class RadioService:
             ", ".join(map(str, sorted(self.rids))),
         )  # fmt: skip
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """zenoh thread: screen (concrete key, seal), decode and hand over; a bad command is
-        counted, never raised."""
+    def _screened(self, sample: zenoh.Sample, type_) -> tuple[str, object]:
+        """zenoh thread: (key, decoded value or None) of a sample that passes the screen
+        (concrete key, seal); a bad payload is counted, never raised."""
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
@@ -82,16 +90,46 @@ class RadioService:
             deleted = sample.kind == zenoh.SampleKind.DELETE
             item = Received(key, None, None, deleted, payload, attachment, 0.0)
             if deleted or not self.bus.screen(key, item, self._fresh):
-                return
-            cmd = decode(WheelCommand, payload)
+                return key, None
+            value = decode(type_, payload)
         except Exception:  # pragma: no cover - decode never raises, belt and braces
-            cmd = None
-        if not isinstance(cmd, WheelCommand):
+            return "", None
+        if not isinstance(value, type_):
             self.bad_commands += 1
+            return key, None
+        return key, value
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        """zenoh thread: a controller's step; this radio's robots' commands go to the
+        gateway together (one fleet frame)."""
+        key, batch = self._screened(sample, CommandBatch)
+        if batch is None:
             return
-        if cmd.rid not in self.rids:
+        now = time.monotonic()
+        mine = []
+        for cmd in batch.commands:
+            if cmd.rid not in self.rids:
+                continue
+            if not self._owned(cmd.rid):
+                self.bus.refuse(key, "no_controller")
+                continue
+            self._batched[cmd.rid] = now
+            mine.append(cmd)
+        if mine:
+            self.gateway.submit_many(mine)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """zenoh thread: one robot's command. Dropped unread while the batches bring that
+        robot's commands (the same commands, already taken)."""
+        key = str(sample.key_expr)
+        rid = self._rid_of_key.get(key)
+        seen = self._batched.get(rid) if rid is not None else None
+        if seen is not None and time.monotonic() - seen <= self._cmd_stale_s:
             return
-        if self.bus.keys.rid_of(key, "robot_cmd") != cmd.rid:
+        key, cmd = self._screened(sample, WheelCommand)
+        if cmd is None or cmd.rid not in self.rids:
+            return
+        if rid != cmd.rid:
             self.bus.refuse(key, "rid_mismatch")  # robot/4/cmd must not move robot 1
             return
         if not self._owned(cmd.rid):

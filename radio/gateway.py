@@ -162,6 +162,19 @@ class RadioGateway:
                 self._flush_wake.set()
         return result
 
+    def submit_many(self, cmds: list[Any]) -> list[str]:
+        """Several WheelCommands at once (a controller's step): one lock, one hand-over to
+        the link. What :meth:`submit` returns, per command."""
+        with self._lock:
+            now = self._clock()
+            results = [self.scheduler.submit(cmd, now) for cmd in cmds]
+        wake = self._wake
+        if "accepted" in results and wake is not None:
+            self._tick()
+            if self.fleet_frames:
+                self._flush_wake.set()
+        return results
+
     def on_session_lost(self) -> None:
         """The zenoh session is gone, so no fresh command can arrive: stop-all now, and
         ``stop`` for every robot until new commands come. Thread-safe, returns at once."""

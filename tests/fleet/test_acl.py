@@ -37,7 +37,7 @@ ROUTER_FILE = DEPLOY / "zenoh" / "router-secure.json5"
 CLIENT_FILE = DEPLOY / "zenoh" / "client-secure.json5"
 
 SITE = "lab"
-VALUES = {"cam": "cam0", "rid": "1", "oid": "o1", "mid": "m1", "radio": "r0"}
+VALUES = {"cam": "cam0", "rid": "1", "oid": "o1", "mid": "m1", "radio": "r0", "name": "0"}
 KINDS = [*SERVICES, *(k for k in acl.PENDING_TEMPLATES if k not in SERVICES)]
 GETTABLE = [k for k in KINDS if acl._latched(k)] + ["missions"]
 STRANGER = "nobody"  # a valid user and password, in no role
@@ -446,7 +446,7 @@ def test_the_role_table_gives_each_role_its_job_and_each_kind_one_owner():
             {"robot_pose", "camera_poses", "camera_info", "obstacle"},
             {k for k in ("camera_poses", "camera_info", "obstacle") if acl._latched(k)},
         ),
-        "controller": ({"robot_cmd", "robot_state"}, {"robot_state"}),
+        "controller": ({"robot_cmd", "controller_cmds", "robot_state"}, {"robot_state"}),
         "missions": (
             {"robot_assign", "mission_state", "fleet_state"},
             {"robot_assign", "mission_state", "fleet_state", "missions"},
