@@ -181,7 +181,7 @@ class Bus:
     def _forget(self, entity: Any) -> None:
         if entity in self._declared:
             self._declared.remove(entity)
-        with contextlib.suppress(zenoh.ZError):
+        with contextlib.suppress(zenoh.ZError, RuntimeError):  # RuntimeError: see close()
             entity.undeclare()
 
     def _note_bad(self, item: Received[Any]) -> None:
@@ -297,10 +297,20 @@ class Bus:
     # -- publishing ---------------------------------------------------------------------
 
     def publisher(
-        self, key: str, type_: Any = None, *, latched: bool = False, express: bool = False
+        self,
+        key: str,
+        type_: Any = None,
+        *,
+        latched: bool = False,
+        express: bool = False,
+        skip_unmatched: bool = False,
     ) -> Publisher[Any]:
-        """A JSON publisher on one key; ``latched`` answers ``get`` with the last value."""
-        return Publisher(self, key, type_, latched=latched, express=express)
+        """A JSON publisher on one key; ``latched`` answers ``get`` with the last value;
+        ``skip_unmatched`` (streams only) puts nothing while no subscriber matches."""
+        if skip_unmatched and latched:
+            raise ValueError(f"{key}: a latched value is put whether or not anyone listens")
+        return Publisher(self, key, type_, latched=latched, express=express,
+                         skip_unmatched=skip_unmatched)  # fmt: skip
 
     def latched_table(self, keyexpr: str) -> LatchedTable:
         """Latched values for a family of keys under ``keyexpr`` (one queryable for all)."""
@@ -496,7 +506,10 @@ class Latest(_Watchable, Generic[T]):
         self.last_error: Received[T] | None = None
         self.fetched = asyncio.Event()
         self._live: set[str] = set()
-        self._sub = bus.subscribe(keyexpr, type_, self._on_live, skip=skip)
+        self._skip = skip
+        self._sub: zenoh.Subscriber[Any] | None = bus.subscribe(
+            keyexpr, type_, self._on_live, skip=skip
+        )
         if fetch:
             self._fetch()
         else:
@@ -549,8 +562,23 @@ class Latest(_Watchable, Generic[T]):
     def values(self) -> dict[str, T]:
         return {k: v.value for k, v in self.items.items() if v.value is not None}
 
+    @property
+    def paused(self) -> bool:
+        return self._sub is None
+
+    def pause(self) -> None:
+        """Undeclares the subscription (the values stay): nothing is delivered, and
+        publishers that skip unmatched puts stop putting. :meth:`resume` declares it again."""
+        if self._sub is not None:
+            sub, self._sub = self._sub, None
+            self.bus._forget(sub)
+
+    def resume(self) -> None:
+        if self._sub is None:
+            self._sub = self.bus.subscribe(self.keyexpr, self.type, self._on_live, skip=self._skip)
+
     def close(self) -> None:
-        self.bus._forget(self._sub)
+        self.pause()
 
 
 class Inbox(_Watchable, Generic[T]):
@@ -724,9 +752,20 @@ class Publisher(Generic[T]):
     """JSON publisher on one key. ``put(None)`` publishes JSON ``null``."""
 
     def __init__(
-        self, bus: Bus, key: str, type_: Any = None, *, latched: bool = False, express: bool = False
+        self,
+        bus: Bus,
+        key: str,
+        type_: Any = None,
+        *,
+        latched: bool = False,
+        express: bool = False,
+        skip_unmatched: bool = False,
     ) -> None:
         self.bus, self.key, self.type, self.latched = bus, key, type_, latched
+        # A put nobody subscribes to is skipped (zenoh's matching status, 0.5 us): in a busy
+        # process each put costs a hand-over of the interpreter lock.
+        self.skip_unmatched = skip_unmatched
+        self.skipped = 0
         congestion = zenoh.CongestionControl.BLOCK if latched else zenoh.CongestionControl.DROP
         self._pub = bus._track(
             bus.session.declare_publisher(
@@ -745,6 +784,9 @@ class Publisher(Generic[T]):
         self.put_raw(encode(msg), attachment=attachment)
 
     def put_raw(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        if self.skip_unmatched and not self._pub.matching_status.matching:
+            self.skipped += 1
+            return
         seal = self.bus.seal(self.key, payload)
         if seal is not None:
             if attachment is not None:

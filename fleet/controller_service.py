@@ -102,7 +102,8 @@ class ControllerService:
         self.poses = self.board.per_robot
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
-        self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand) for r in self.robots}
+        self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand, skip_unmatched=True)
+                        for r in self.robots}  # fmt: skip
         self.batch_pub = self.bus.publisher(k.controller_cmds(self.instance), CommandBatch)
         self.state_pub = {
             r: self.bus.publisher(k.robot_state(r), RobotState, latched=True) for r in self.robots

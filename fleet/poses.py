@@ -1,11 +1,13 @@
 """Every robot's latest pose, from the per-frame batches and the per-robot keys alike.
 
 Vision publishes each frame twice over: one ``PoseBatch`` on ``P/camera/<cam>/poses`` and
-one ``Pose`` per robot on ``P/robot/<rid>/pose``. A reader that wants the whole fleet (the
-controller, the dashboard) takes the batches, and the per-robot poses only of robots no
-batch brings (a vision that publishes no batches). Those of robots a batch brought lately
-are dropped on zenoh's thread before they are decoded: at 64 robots that spares the loop 64
-hops a frame.
+one ``Pose`` per robot on ``P/robot/<rid>/pose`` (only while someone subscribes to it). A
+reader that wants the whole fleet (the controller, the dashboard) takes the batches. While
+batches arrive it does not subscribe to the per-robot keys at all, so where nobody else
+reads them vision puts none (at 64 robots, 64 puts a frame it saves); when batches stop for
+``stale_s`` it subscribes again (a vision that publishes no batches). A deployment that
+mixes a batching vision with one that publishes per-robot poses only is not supported: the
+latter's robots are then not seen, and their controllers stop them.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ class PoseBoard:
                 self._batched[pose.rid] = (pose, item.t_recv)
             self.t_batch = max(self.t_batch, item.t_recv)
             new.append(batch)
+        if new and not self.per_robot.paused:
+            self.per_robot.pause()  # the batches bring them: vision's per-robot puts stop
         return new
 
     def batched(self) -> bool:
@@ -55,6 +59,8 @@ class PoseBoard:
     def latest(self) -> dict[int, tuple[Pose, float]]:
         """rid -> (pose, monotonic arrival) of every robot seen, the newer of its batched
         and per-robot poses."""
+        if self.per_robot.paused and not self.batched():
+            self.per_robot.resume()  # no batch lately: the per-robot keys are the source
         out: dict[int, tuple[Pose, float]] = {}
         for key, it in list(self.per_robot.items.items()):
             rid = self._rid_of.get(key, -1)

@@ -69,8 +69,8 @@ class RadioService:
         self._cmd_stale_s = spec("robot_cmd").stale_s or 0.25
         session = self.bus.session
         self.bus._track(session.declare_subscriber(k.controller_cmds("*"), self._on_batch))
-        for rid in sorted(self.rids):
-            self.bus._track(session.declare_subscriber(k.robot_cmd(rid), self._on_sample))
+        self._single: dict[int, object] = {}  # rid -> its per-robot subscriber, while needed
+        self._tend_singles()
         on_fleet_stop(self.bus, self.name, lambda _reason: self.gateway.on_operator_stop())
         self.bus.token("radio", self.radio)
         log.info(
@@ -137,6 +137,28 @@ class RadioService:
             return
         self.gateway.submit(cmd)
 
+    def _tend_singles(self) -> None:
+        """Loop: a robot's own key is subscribed to only while no batch brings its commands
+        (a controller that sends no batches); while batches do, the controller's per-robot
+        puts then find no subscriber here and are not made."""
+        now = time.monotonic()
+        for rid in sorted(self.rids):
+            seen = self._batched.get(rid)
+            batched = seen is not None and now - seen <= self._cmd_stale_s
+            sub = self._single.get(rid)
+            if batched and sub is not None:
+                del self._single[rid]
+                self.bus._forget(sub)
+            elif not batched and sub is None:
+                key = self.bus.keys.robot_cmd(rid)
+                self._single[rid] = self.bus._track(
+                    self.bus.session.declare_subscriber(key, self._on_sample))
+
+    async def _tend_loop(self) -> None:
+        while True:
+            await asyncio.sleep(0.05)
+            self._tend_singles()
+
     def _owned(self, rid: int) -> bool:
         """A controller is driving ``rid``: its state is fresh (the table's staleness)."""
         item = self.robot_states.items.get(self._state_key[rid])
@@ -144,10 +166,12 @@ class RadioService:
 
     async def run(self) -> None:
         monitor = asyncio.create_task(self._watch_session())
+        tend = asyncio.create_task(self._tend_loop())
         try:
             await self.gateway.run(self._stop)
         finally:
             monitor.cancel()
+            tend.cancel()
 
     async def shutdown(self) -> None:
         self._stop.set()

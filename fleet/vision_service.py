@@ -82,7 +82,8 @@ class VisionService:
         self.step.tracker = tracker_for(self.detector_kind, self.markers)
         k = self.bus.keys
         self.batch_pub = self.bus.publisher(k.camera_poses(self.cam), PoseBatch, express=True)
-        self.pose_pub = {r: self.bus.publisher(k.robot_pose(r), Pose) for r in self.rids}
+        self.pose_pub = {r: self.bus.publisher(k.robot_pose(r), Pose, skip_unmatched=True)
+                         for r in self.rids}  # fmt: skip
         self.info_pub = self.bus.publisher(k.camera_info(self.cam), CameraInfo, latched=True)
         self._publish_info()
         self.obstacle_pubs = {}

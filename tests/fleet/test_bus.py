@@ -197,3 +197,39 @@ async def test_publisher_refuses_the_wrong_type(pair):
     pub = a.publisher(a.keys.robot_pose(1), Pose)
     with pytest.raises(TypeError):
         pub.put(RobotState(rid=1, t=0.0, mode="idle"))
+
+
+async def test_an_unmatched_stream_is_not_put_and_a_paused_latest_stops_the_puts(pair):
+    """skip_unmatched: while nobody subscribes, nothing is sealed or put; a Latest that
+    pauses (undeclares) makes the puts stop again, and resuming brings the values back."""
+    a, b = pair
+    k = a.keys
+    pub = a.publisher(k.robot_pose(1), Pose, skip_unmatched=True)
+    for seq in range(5):
+        pub.put(pose(1, seq))
+    assert pub.skipped == 5 and pub.count == 0
+    poses = b.latest(k.robot_pose("*"), Pose)
+    for _ in range(200):  # the subscriber's declaration reaches the publisher's side
+        if pub._pub.matching_status.matching:
+            break
+        await asyncio.sleep(0.01)
+    pub.put(pose(1, 10))
+    await poses.wait_for(lambda: poses.get(k.robot_pose(1)) is not None, 3.0, "the pose")
+    assert poses.get(k.robot_pose(1)).seq == 10
+    poses.pause()
+    for _ in range(200):
+        if not pub._pub.matching_status.matching:
+            break
+        await asyncio.sleep(0.01)
+    skipped = pub.skipped
+    pub.put(pose(1, 11))
+    assert pub.skipped == skipped + 1 and poses.get(k.robot_pose(1)).seq == 10
+    poses.resume()
+    for _ in range(200):
+        if pub._pub.matching_status.matching:
+            break
+        await asyncio.sleep(0.01)
+    pub.put(pose(1, 12))
+    await poses.wait_for(lambda: poses.get(k.robot_pose(1)).seq == 12, 3.0, "after resume")
+    with pytest.raises(ValueError, match="latched"):
+        a.publisher(k.robot_state(1), RobotState, latched=True, skip_unmatched=True)
