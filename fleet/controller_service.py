@@ -120,13 +120,13 @@ class ControllerService:
             while True:
                 await self.poses.updated.wait()
                 self.poses.updated.clear()
-                if self._batched():
+                if self.board.batched():
                     continue  # the batches drive the steps; these poses only refresh
                 self._maybe_step()
                 if self._frame_pending():
                     with contextlib.suppress(WaitTimeout):
                         await self.poses.wait_for(self._frame_complete, 0.004, "frame burst")
-                    if not self._batched():
+                    if not self.board.batched():
                         self._maybe_step(force=True)
         finally:
             for t in tasks:
@@ -146,10 +146,6 @@ class ControllerService:
                     continue  # an old or unbelievable frame number
                 gate.stepped(batch.seq, self.clock())
                 self._step(batch.seq)
-
-    def _batched(self) -> bool:
-        """Batches are arriving (one within the pose staleness): they drive the steps."""
-        return self.board.batched()
 
     async def _watch_vision(self) -> None:
         """A vision process that (re)starts numbers its frames afresh: believe it at once."""

@@ -98,21 +98,10 @@ def _run(args: argparse.Namespace) -> int:
 
 def _default_listen() -> str:
     """tcp/127.0.0.1:7447 if free (``cellfleet status`` finds the demo there), else any port."""
-    import socket
-
-    from fleet.session import free_tcp_endpoint
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", 7447))
-        except OSError:
-            endpoint = free_tcp_endpoint()
-            print(f"cellfleet demo: port 7447 is taken, listening on {endpoint}", file=sys.stderr)
-            return endpoint
-    return "tcp/127.0.0.1:7447"
+    return f"tcp/127.0.0.1:{_free_port(7447, 'listening on tcp/127.0.0.1:')}"
 
 
-def _free_port(port: int) -> int:
+def _free_port(port: int, what: str = "the dashboard is on ") -> int:
     """``port`` on 127.0.0.1 if it is free, else one the system picks (said on stderr)."""
     import socket
 
@@ -123,7 +112,7 @@ def _free_port(port: int) -> int:
         except OSError:
             s.bind(("127.0.0.1", 0))
             free = s.getsockname()[1]
-    print(f"cellfleet demo: port {port} is taken, the dashboard is on {free}", file=sys.stderr)
+    print(f"cellfleet demo: port {port} is taken, {what}{free}", file=sys.stderr)
     return free
 
 

@@ -104,7 +104,6 @@ class Dashboard:
         self.params = params or ControllerParams()
         self.announce = announce
         self.pages: set[_Page] = set()
-        self.frame: bytes | None = None
         self.frame_meta: dict[str, Any] = {}
         self.frames_in = 0
         self.frames_out = 0
@@ -169,7 +168,6 @@ class Dashboard:
         if not item.ok or not item.payload:
             return
         self.frames_in += 1
-        self.frame = item.payload
         t, seq = frame_meta(item.attachment, time.time())
         self.frame_meta = {"t": t, "seq": seq}
         for page in self.pages:
