@@ -330,6 +330,7 @@ MAX_DEPTH = 32  # arrays/objects nested deeper than this are rejected before dec
 _STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
 _LEAF_PAIR = re.compile(rb"\[\]|\{\}")
 _NOT_BRACKETS = bytes(c for c in range(256) if c not in b"[]{}")
+_NOT_QUOTES_BRACKETS = bytes(c for c in range(256) if c not in b'"[]{}')
 
 
 def json_depth_exceeds(data: bytes | bytearray | memoryview | str, limit: int = MAX_DEPTH) -> bool:
@@ -338,12 +339,15 @@ def json_depth_exceeds(data: bytes | bytearray | memoryview | str, limit: int = 
 
     Why: msgspec (and ``json``) recurse per level, so 10^4 nested brackets raise
     RecursionError in the decoder, and a deep ``Any`` field costs stack per level. The
-    check runs at C speed: count brackets (the common case stops here), blank out strings,
+    check runs at C speed: count brackets (small messages stop here), blank out strings,
     keep only brackets, then peel innermost ``[]``/``{}`` pairs one level per pass."""
     raw = data.encode() if isinstance(data, str) else bytes(data)
     if raw.count(b"[") + raw.count(b"{") <= limit:
         return False
-    text = _STRING.sub(b"", raw).translate(None, _NOT_BRACKETS)
+    if b"\\" in raw:  # escaped quotes: the regex finds where each string ends
+        text = _STRING.sub(b"", raw).translate(None, _NOT_BRACKETS)
+    else:  # a string runs from one quote to the next: keep quotes and brackets, split there
+        text = b"".join(raw.translate(None, _NOT_QUOTES_BRACKETS).split(b'"')[::2])
     for _ in range(limit):
         text, n = _LEAF_PAIR.subn(b"", text)
         if not n:

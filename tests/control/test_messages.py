@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from control.messages import BadMessage, Pose, decode, encode
+from control.messages import BadMessage, Pose, decode, encode, json_depth_exceeds
 
 _BASE = b'{"rid": 1, "cam": "cam0", "seq": 0, "t": 1, "x": 0, "y": 0, "phi": 0, "size": 9'
 
@@ -59,3 +59,16 @@ def test_bad_shapes_are_rejected_naming_the_field(shape: bytes, field: str) -> N
 def test_a_non_definite_shape_cannot_be_built_either() -> None:
     with pytest.raises(ValueError, match="shape must be positive semi-definite"):
         Pose(rid=1, cam="cam0", seq=0, t=0.0, x=0.0, y=0.0, phi=0.0, shape=(1.0, 2.0, 1.0))
+
+
+@pytest.mark.parametrize("escaped", [False, True], ids=["plain-strings", "escaped-quote"])
+@pytest.mark.parametrize("depth", [31, 32])
+def test_json_depth_counts_structure_not_brackets_inside_strings(depth: int, escaped: bool):
+    """Both string paths of the depth check (split at quotes; the regex when a string holds
+    an escaped quote) agree: brackets inside strings never count, nesting always does."""
+    name = '"a\\"[[[[{{"' if escaped else '"a[[[[{{"'
+    text = "[" * (depth - 1) + "{" + f'"k": {name}, "v": ["]]]", "{{{{"]' + "}" + "]" * (depth - 1)
+    # the list under "v" is one level deeper than the object
+    assert json_depth_exceeds(text.encode()) == (depth + 1 > 32)
+    assert json_depth_exceeds(("[" * 40 + name + "]" * 40).encode())
+    assert not json_depth_exceeds(('{"k": [' + ", ".join([name] * 50) + "]}").encode())
