@@ -11,6 +11,7 @@ state, all become ``stop`` on the wire.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -178,7 +179,8 @@ def assign_addresses(
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
+    kind = type(value)  # the common cases first: a plain float or int
+    return kind is float or kind is int or (isinstance(value, int | float) and kind is not bool)
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,6 +197,7 @@ class Command:
 
 
 _FIELDS = ("rid", "seq", "t", "t_frame", "u_left", "u_right", "ttl_ms")
+_ATTRIBUTES = operator.attrgetter(*_FIELDS)
 
 
 def _get(obj: Any, name: str) -> Any:
@@ -206,6 +209,18 @@ def _get(obj: Any, name: str) -> Any:
         return getattr(obj, name)
     except AttributeError:
         raise CommandError(name, "missing") from None
+
+
+def _values(obj: Any) -> tuple[Any, ...]:
+    """The command's fields in ``_FIELDS`` order (one C-level getter for an object)."""
+    if isinstance(obj, Mapping):
+        return tuple(_get(obj, name) for name in _FIELDS)
+    try:
+        return _ATTRIBUTES(obj)
+    except AttributeError:
+        for name in _FIELDS:  # which one: CommandError names the first missing field
+            _get(obj, name)
+        raise
 
 
 def command_rid(obj: Any) -> int | None:
@@ -224,21 +239,19 @@ def parse_command(obj: Any) -> tuple[Command, bool]:
     not an error of the message shape: it comes back as u = 0 with ``False``, so the caller
     stops the robot and counts it, and the number never reaches the wire.
     """
-    values = {name: _get(obj, name) for name in _FIELDS}
-    rid, seq = values["rid"], values["seq"]
+    rid, seq, *numbers = values = _values(obj)
     if not isinstance(rid, int) or isinstance(rid, bool):
         raise CommandError("rid", f"must be an integer, got {rid!r}")
     if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
         raise CommandError("seq", f"must be an integer >= 0, got {seq!r}")
-    for name in ("t", "t_frame", "u_left", "u_right", "ttl_ms"):
-        if not _is_number(values[name]):
-            raise CommandError(name, f"must be a number, got {values[name]!r}")
-    t, t_frame, ttl_ms = float(values["t"]), float(values["t_frame"]), float(values["ttl_ms"])
+    for name, value in zip(_FIELDS[2:], numbers, strict=True):
+        if not _is_number(value):
+            raise CommandError(name, f"must be a number, got {value!r}")
+    t, t_frame, u_left, u_right, ttl_ms = map(float, values[2:])
     if not math.isfinite(t):
         raise CommandError("t", f"not finite ({t!r})")
     if not math.isfinite(ttl_ms) or ttl_ms <= 0:
         raise CommandError("ttl_ms", f"must be a positive finite number, got {ttl_ms!r}")
-    u_left, u_right = float(values["u_left"]), float(values["u_right"])
     finite = math.isfinite(u_left) and math.isfinite(u_right)
     if not finite:
         u_left = u_right = 0.0
