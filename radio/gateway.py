@@ -153,13 +153,8 @@ class RadioGateway:
         out_of_order. Never raises; thread-safe."""
         with self._lock:
             result = self.scheduler.submit(cmd, self._clock())
-        wake = self._wake
-        if result == "accepted" and wake is not None:
-            # Send it from this thread, now: no hop through the loop, whose turn may be
-            # taken by the very controller step that produced the command.
-            self._tick()
-            if self.fleet_frames:  # a step still incomplete goes at its bound: see _flush_loop
-                self._flush_wake.set()
+        if result == "accepted" and self._wake is not None:
+            self._send_on_arrival()
         return result
 
     def submit_many(self, cmds: list[Any]) -> list[str]:
@@ -168,12 +163,21 @@ class RadioGateway:
         with self._lock:
             now = self._clock()
             results = [self.scheduler.submit(cmd, now) for cmd in cmds]
-        wake = self._wake
-        if "accepted" in results and wake is not None:
-            self._tick()
-            if self.fleet_frames:
-                self._flush_wake.set()
+        if "accepted" in results and self._wake is not None:
+            self._send_on_arrival()
         return results
+
+    def _send_on_arrival(self) -> None:
+        """Sends what is due from this thread, now: no hop through the loop, whose turn may
+        be taken by the very controller step that produced the command. A step still
+        incomplete goes at its bound, so only then is the batch thread woken (a complete
+        step, the common case, costs no thread switch): see :meth:`_flush_loop`."""
+        self._tick()
+        if self.fleet_frames:
+            with self._lock:
+                waiting = self.scheduler.batch_deadline() is not None
+            if waiting:
+                self._flush_wake.set()
 
     def on_session_lost(self) -> None:
         """The zenoh session is gone, so no fresh command can arrive: stop-all now, and

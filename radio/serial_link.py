@@ -5,9 +5,12 @@ cheapest way not to poll. A supervisor thread opens the port (``serial.serial_fo
 device path, ``socket://``, ``hwgrep://``, ``spy://``, ...), reads it while it stays up and
 reopens it with exponential backoff when it disappears (a USB dongle pulled out, a socket
 dropped) or never opens; each outage is logged once when it starts (with the url, the reason
-and the retry period), again every ``LOG_EVERY_S`` while it lasts, and when it ends. A writer thread drains a bounded queue, so the asyncio loop never
-blocks on a full UART buffer. Nothing is queued while the port is down: a wheel command that
-could not be sent is stale by the time the port is back, so it is dropped and counted.
+and the retry period), again every ``LOG_EVERY_S`` while it lasts, and when it ends. A writer
+thread drains a bounded queue, so the asyncio loop never blocks on a full UART buffer; bytes
+sent while the port is idle go to the OS at once from the sender's thread (a non-blocking
+write on a device port), what it does not take goes to the writer. Nothing is queued while
+the port is down: a wheel command that could not be sent is stale by the time the port is
+back, so it is dropped and counted.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import os
 import sys
 import threading
 import time
@@ -22,6 +26,11 @@ from collections.abc import Callable
 from typing import Any
 
 import serial
+
+try:  # pyserial's port class for device paths on this platform (None elsewhere)
+    from serial.serialposix import Serial as _POSIX_SERIAL
+except ImportError:  # pragma: no cover - not a posix system
+    _POSIX_SERIAL = None
 
 OnBytes = Callable[[bytes, float], None]
 """Reader callback: (bytes just read, monotonic time); runs on the reader thread."""
@@ -163,9 +172,30 @@ class SerialLink:
             if len(self._queue) >= self._queue_limit:
                 self._stats["dropped_overflow"] += 1
                 return False
+            if not self._queue and not self._writing:
+                data = self._write_now(data)
+                if not data:
+                    return True
             self._queue.append(data)
             self._cond.notify_all()
             return True
+
+    def _write_now(self, data: bytes) -> bytes:
+        """Caller holds _cond and the port is idle: hands ``data`` to the OS from this
+        thread, without waking the writer (a thread switch, which waits for the GIL, per
+        control step). Only for a plain posix port, whose descriptor pyserial opens
+        non-blocking, so this never waits: what the OS does not take at once (a full UART
+        buffer, an error) is returned for the writer thread, which meets the error itself."""
+        port = self._port
+        if type(port) is not _POSIX_SERIAL:
+            return data
+        try:
+            written = os.write(port.fd, data)
+        except OSError:
+            return data
+        self._stats["writes"] += 1
+        self._stats["bytes_written"] += written
+        return data[written:]
 
     def replace(self, data: bytes) -> list[bytes] | None:
         """Drops everything still queued and queues ``data`` (a stop-all must go first, and

@@ -511,3 +511,29 @@ def test_a_missing_device_is_logged_with_its_path_retried_and_reported_down(tmp_
         link.close()
         if pty is not None:
             pty.close()
+
+
+def test_bytes_the_os_cannot_take_at_once_go_through_the_writer_in_order(raw_pty):
+    """Sent while the port is idle, bytes go to the OS from the sender's thread; once the
+    pty's buffer is full (nobody reads the far end) the rest queues for the writer thread.
+    Either way every byte arrives, in order, once the far end reads."""
+    from radio.serial_link import SerialLink
+
+    master, path = raw_pty
+    link = SerialLink(path, 115200, queue_limit=10_000)
+    with link:
+        assert link.wait_connected(3.0)
+        time.sleep(0.05)
+        read_all(master)  # the resync byte written on open
+        chunks = [bytes([k % 251]) * 97 for k in range(400)]  # ~39 KB: far past the buffer
+        assert all(link.send(c) for c in chunks)
+        assert link.stats()["queued"] > 0  # the OS stopped taking them: the writer holds some
+        got = b""
+        deadline = time.monotonic() + 10.0
+        while len(got) < sum(map(len, chunks)) and time.monotonic() < deadline:
+            got += read_all(master)
+            time.sleep(0.002)
+        assert got == b"".join(chunks)
+        assert link.flush(2.0)
+        stats = link.stats()
+    assert stats["bytes_written"] == 1 + len(got) and stats["write_errors"] == 0  # + resync
