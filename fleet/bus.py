@@ -781,12 +781,20 @@ class Publisher(Generic[T]):
     def put(self, msg: T | None, *, attachment: bytes | None = None) -> None:
         if self.type is not None and msg is not None and not isinstance(msg, self.type):
             raise TypeError(f"{self.key}: expected {self.type!r}, got {type(msg).__name__}")
-        self.put_raw(encode(msg), attachment=attachment)
+        if not self._unmatched():  # else not even encoded
+            self._put(encode(msg), attachment)
 
-    def put_raw(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+    def _unmatched(self) -> bool:
         if self.skip_unmatched and not self._pub.matching_status.matching:
             self.skipped += 1
-            return
+            return True
+        return False
+
+    def put_raw(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        if not self._unmatched():
+            self._put(payload, attachment)
+
+    def _put(self, payload: bytes, attachment: bytes | None) -> None:
         seal = self.bus.seal(self.key, payload)
         if seal is not None:
             if attachment is not None:
