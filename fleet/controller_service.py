@@ -88,6 +88,8 @@ class ControllerService:
         self.frame_latency_ms: list[float] = []
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
+        # frame numbers a camera's batches skipped (a step still running when newer came)
+        self.frames_skipped = 0
 
     @property
     def steps(self) -> int:
@@ -144,6 +146,8 @@ class ControllerService:
                 gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
                 if gate.newest((batch.seq,), self.clock()) is None:
                     continue  # an old or unbelievable frame number
+                if gate.last is not None:
+                    self.frames_skipped += max(batch.seq - gate.last - 1, 0)
                 gate.stepped(batch.seq, self.clock())
                 self._step(batch.seq)
 

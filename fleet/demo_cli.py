@@ -18,13 +18,21 @@ import time
 from pathlib import Path
 
 
-def demo_title(elapsed_s: float, duration_s: float, stopped: bool, p50_ms: float | None) -> str:
+def demo_title(
+    elapsed_s: float, duration_s: float, stopped: bool, p50_ms: float | None,
+    frames: dict[str, int] | None = None,
+) -> str:  # fmt: skip
     """The summary's title: the time the demo really ran (``elapsed_s``, measured), saying
-    so if it was stopped (Ctrl-C) before its ``--duration``."""
+    so if it was stopped (Ctrl-C) before its ``--duration``; with ``frames`` (the report's),
+    the camera's real rate and the frames vision or the controller let go."""
     if stopped and elapsed_s < duration_s:
         head = f"demo: stopped after {elapsed_s:.0f} s of {duration_s:.0f} s, in real time"
     else:
         head = f"demo: {elapsed_s:.0f} s in real time"
+    if frames is not None and elapsed_s > 0:
+        head += f", camera {frames['camera'] / elapsed_s:.1f} fps"
+        lost = frames["dropped_by_vision"] + frames["dropped_by_control"]
+        head += f" ({lost} frames not stepped)" if lost else " (every frame stepped)"
     p50 = "–" if p50_ms is None else f"{p50_ms:.1f}"
     return f"{head}, capture → command p50 {p50} ms"
 
@@ -171,6 +179,8 @@ async def _demo(args, settings) -> int:
         RunResult(scn, h, report, fleet.recorder.ids, obstacles, report["wall_s"]), args.out
     )
     lat = report.get("latency_ms") or {}
-    title = demo_title(elapsed, args.duration, service.should_exit.is_set(), lat.get("p50"))
+    title = demo_title(
+        elapsed, args.duration, service.should_exit.is_set(), lat.get("p50"), report["frames"]
+    )
     print_summary(report, args.out, title=title, settle_s=scn.settle)
     return code

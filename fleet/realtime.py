@@ -285,4 +285,24 @@ def realtime_report(scn: Scenario, fleet: Fleet, states: dict[str, MissionState]
         if len(lat) else None
     )  # fmt: skip
     report["vision"] = {"frames": fleet.vision.frames, "corrupt": fleet.vision.corrupt}
+    report["frames"] = frame_counts(
+        fleet.world.seq, fleet.vision.frames, fleet.controller.steps,
+        fleet.vision.frames_skipped, fleet.controller.frames_skipped,
+    )  # fmt: skip
     return report, h
+
+
+def frame_counts(
+    camera: int, vision: int, stepped: int, vision_skipped: int = 0, control_skipped: int = 0
+) -> dict[str, int]:
+    """Where frames were let go, if anywhere: the camera's frames that vision never tracked
+    (it takes the newest when it falls behind), and those it tracked but the controller
+    never stepped (it steps the newest batch). From the frame numbers each one skipped, so a
+    frame still in flight when the run ends is not counted as dropped."""
+    return {
+        "camera": camera,
+        "vision": vision,
+        "stepped": stepped,
+        "dropped_by_vision": vision_skipped,
+        "dropped_by_control": max(control_skipped - vision_skipped, 0),
+    }

@@ -63,6 +63,7 @@ class VisionService:
         self.clock = clock
         self.static_obstacles = dict(obstacles or {})  # oid -> (x, y, radius) px, from config
         self.frames = 0
+        self.frames_skipped = 0  # camera frames never tracked (newer ones came first)
         self.obstacles_restored = 0
         self.corrupt = 0
         self.mirrored = False
@@ -140,6 +141,8 @@ class VisionService:
             seq = last_seq + 1 if seq is None else seq
             if seq <= last_seq:
                 continue
+            if last_seq >= 0:
+                self.frames_skipped += seq - last_seq - 1
             last_seq = seq
             await self._process(item.value, t, seq, encoded=True)
 

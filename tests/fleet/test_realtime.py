@@ -17,7 +17,7 @@ from scenario_helpers import shipped
 from fleet.bus import Bus
 from fleet.demo_cli import demo_title
 from fleet.lifecycle import Service
-from fleet.realtime import MissionSubmitter, build_fleet, realtime_report
+from fleet.realtime import MissionSubmitter, build_fleet, frame_counts, realtime_report
 from fleet.session import ZenohSettings, free_tcp_endpoint, session
 from fleet.status_view import HEADLESS_LEGEND
 from sim.runner import run_scenario
@@ -55,6 +55,8 @@ def test_realtime_circle_tracks_within_1_5x_of_lockstep():
     stats = fleet.radio.gateway.stats()
     assert stats["frames_sent"] > 0.8 * 20 * scn.duration  # and really through the bytes
     assert report["robots"]["1"].keys() >= REPORT_KEYS
+    frames = report["frames"]  # every frame vision tracked was stepped (one step per batch)
+    assert frames["vision"] > 0.8 * 20 * scn.duration and frames["dropped_by_control"] <= 0.01 * frames["vision"]
 
 
 WIDE = {**os.environ, "COLUMNS": "200"}  # rich wraps the summary's title to its width
@@ -68,6 +70,14 @@ def test_demo_title_says_how_long_it_really_ran():
         "demo: stopped after 240 s of 900 s, in real time, capture → command p50 12.3 ms"
     )
     assert demo_title(3.0, 900.0, True, None).endswith("p50 – ms")
+    every = frame_counts(1200, 1199, 1198)  # the last frames still in flight at the end
+    assert demo_title(60.0, 60.0, False, 12.34, every) == (
+        "demo: 60 s in real time, camera 20.0 fps (every frame stepped), "
+        "capture → command p50 12.3 ms"
+    )
+    some = frame_counts(1200, 1197, 1193, vision_skipped=3, control_skipped=5)
+    assert some["dropped_by_control"] == 2  # the controller's gaps include vision's
+    assert "(5 frames not stepped)" in demo_title(60.0, 60.0, False, 1.0, some)
 
 
 def test_demo_help_explains_the_live_table_and_the_settle_window():
@@ -88,7 +98,10 @@ def test_demo_headless_exits_0_and_writes_its_report(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert HEADLESS_LEGEND in proc.stderr
-    assert "demo: 20 s in real time, capture → command p50" in proc.stderr, proc.stderr[-2000:]
+    text = " ".join(proc.stderr.split())  # the table's width wraps its title
+    title = re.search(r"demo: 20 s in real time, camera ([\d.]+) fps \((.+?)\), capture → command p50", text)
+    assert title, proc.stderr[-2000:]
+    assert 16.0 <= float(title[1]) <= 20.5 and title[2].endswith(("every frame stepped", "not stepped"))
     assert "image pixels, after the first 10 s (settle)" in proc.stderr  # min(20, 20 / 2)
     report = json.loads((out / "report.json").read_text())
     assert set(report["robots"]) == {"1", "2", "3", "4"}
