@@ -61,7 +61,12 @@ class RadioService:
         self._state_key = {r: k.robot_state(r) for r in self.rids}
         self._rid_of_key = {k.robot_cmd(r): r for r in self.rids}
         self._state_stale_s = spec("robot_state").stale_s or 1.0
-        self.robot_states = self.bus.latest(k.robot_state("*"), RobotState, fetch=True)
+        # Only its own robots' states matter here (who drives them): the rest of the fleet's
+        # are dropped on zenoh's thread, undecoded (several radios share one host).
+        mine = set(self._state_key.values())
+        self.robot_states = self.bus.latest(
+            k.robot_state("*"), RobotState, fetch=True, skip=lambda key: key not in mine
+        )
         # The controllers' batches: one delivery a step. And its own robots' keys, for a
         # controller that sends no batches: with several radios on one host each command
         # then reaches only the gateway that sends it.
