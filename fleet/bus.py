@@ -79,10 +79,28 @@ class Received(Generic[T]):
         return self.error is None and not self.deleted
 
 
+_last_decoded: tuple[Any, bytes, Any] | None = None  # see decode_shared
+
+
+def decode_shared(type_: Any, payload: bytes) -> Any:
+    """``decode(type_, payload)``, but the bytes the last call decoded are not decoded
+    again: zenoh hands one sample to every subscriber of this process in turn (the
+    controller's and the dashboard's pose boards, each radio gateway's batch, the mission
+    manager and the status table). Messages are frozen, so the readers share the value.
+    Thread-safe: the memo is one tuple, replaced whole."""
+    global _last_decoded
+    last = _last_decoded
+    if last is not None and last[0] is type_ and last[1] == payload:
+        return last[2]
+    value = decode(type_, payload)
+    _last_decoded = (type_, payload, value)
+    return value
+
+
 def _decode(type_: Any, payload: bytes) -> tuple[Any, BadMessage | None]:
     if type_ is bytes:
         return payload, None
-    value = decode(type_, payload)
+    value = decode_shared(type_, payload)
     if isinstance(value, BadMessage):
         return None, value
     return value, None
@@ -164,7 +182,6 @@ class Bus:
         self.dropped = 0  # samples dropped by full inboxes
         self.refused: dict[str, int] = {}  # samples not taken, by reason (wildcard, unsealed…)
         self._sealed_kinds: dict[str, bool] = {}
-        self._last_decoded: tuple[Any, bytes, Any] | None = None  # see decode_shared
 
     # -- plumbing -----------------------------------------------------------------------
 
@@ -209,18 +226,6 @@ class Bus:
         if not self.sealed(key):
             return None
         return self.sealer.seal(key, payload, deleted=deleted)
-
-    def decode_shared(self, type_: Any, payload: bytes) -> Any:
-        """``decode(type_, payload)``, but the bytes the last call decoded are not decoded
-        again: several readers in one process (a radio gateway per 16 robots) each take the
-        same controller batch. The value is shared, so its readers must not change it.
-        Thread-safe: the memo is one tuple, replaced whole."""
-        last = self._last_decoded
-        if last is not None and last[0] is type_ and last[1] == payload:
-            return last[2]
-        value = decode(type_, payload)
-        self._last_decoded = (type_, payload, value)
-        return value
 
     def refuse(self, key: str, reason: str) -> None:
         """Counts (and logs, sparingly) a sample that is not acted on."""

@@ -18,7 +18,7 @@ import zenoh
 
 from common.keys import spec
 from control.messages import CommandBatch, RadioState, RobotState, WheelCommand
-from fleet.bus import Bus, Received
+from fleet.bus import Bus, Received, decode_shared
 from fleet.stops import on_fleet_stop
 from radio.gateway import RadioGateway
 
@@ -96,7 +96,7 @@ class RadioService:
             item = Received(key, None, None, deleted, payload, attachment, 0.0)
             if deleted or not self.bus.screen(key, item, self._fresh):
                 return key, None
-            value = self.bus.decode_shared(type_, payload)
+            value = decode_shared(type_, payload)
         except Exception:  # pragma: no cover - decode never raises, belt and braces
             return "", None
         if not isinstance(value, type_):

@@ -9,7 +9,7 @@ import threading
 import pytest
 
 from control.messages import BadMessage, CameraInfo, Pose, RobotState, encode
-from fleet.bus import Bus, WaitTimeout, get_sync
+from fleet.bus import Bus, WaitTimeout, decode_shared, get_sync
 from fleet.session import free_tcp_endpoint, loopback, session
 
 SITE = "bustest"
@@ -192,17 +192,16 @@ def test_decode_never_raises_and_names_the_field():
     assert isinstance(decode(Pose, b"[]"), BadMessage)
 
 
-async def test_readers_of_the_same_bytes_share_one_decode_and_only_those(pair):
-    a, _ = pair
+def test_readers_of_the_same_bytes_share_one_decode_and_only_those():
     one, two = encode(pose(1, 1)), encode(pose(1, 2))
-    first = a.decode_shared(Pose, one)
-    assert first == pose(1, 1) and a.decode_shared(Pose, bytes(one)) is first  # equal bytes
-    assert a.decode_shared(Pose, two) == pose(1, 2)  # other bytes: decoded
-    assert a.decode_shared(RobotState, two) is not None  # another type: decoded as that type
-    assert isinstance(a.decode_shared(RobotState, two), BadMessage)
+    first = decode_shared(Pose, one)
+    assert first == pose(1, 1) and decode_shared(Pose, bytes(one)) is first  # equal bytes
+    assert decode_shared(Pose, two) == pose(1, 2)  # other bytes: decoded
+    assert decode_shared(RobotState, two) is not None  # another type: decoded as that type
+    assert isinstance(decode_shared(RobotState, two), BadMessage)
     bad = one.replace(b'"x":11.0', b'"x":NaN')
-    assert isinstance(a.decode_shared(Pose, bad), BadMessage)  # an error is no value to share
-    assert a.decode_shared(Pose, one) == pose(1, 1)
+    assert isinstance(decode_shared(Pose, bad), BadMessage)  # an error is no value to share
+    assert decode_shared(Pose, one) == pose(1, 1)
 
 
 async def test_publisher_refuses_the_wrong_type(pair):
