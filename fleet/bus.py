@@ -780,8 +780,9 @@ class Publisher(Generic[T]):
         skip_unmatched: bool = False,
     ) -> None:
         self.bus, self.key, self.type, self.latched = bus, key, type_, latched
-        # A put nobody subscribes to is skipped (zenoh's matching status, 0.5 us): in a busy
-        # process each put costs a hand-over of the interpreter lock.
+        # A put nobody subscribes to is skipped: in a busy process each put costs a hand-over
+        # of the interpreter lock. Whether anyone subscribes is kept up to date by zenoh's
+        # matching listener, so asking costs no call into zenoh (itself a hand-over).
         self.skip_unmatched = skip_unmatched
         self.skipped = 0
         congestion = zenoh.CongestionControl.BLOCK if latched else zenoh.CongestionControl.DROP
@@ -790,6 +791,10 @@ class Publisher(Generic[T]):
                 key, encoding=JSON, congestion_control=congestion, express=express
             )
         )
+        self._matching = True
+        if skip_unmatched:
+            bus._track(self._pub.declare_matching_listener(self._on_matching))
+            self._matching = self._pub.matching_status.matching  # now, after the listener
         self._latch: _Latch | None = None
         if latched:
             self._latch = _Latch()
@@ -802,8 +807,11 @@ class Publisher(Generic[T]):
         if not self._unmatched():  # else not even encoded
             self._put(encode(msg), attachment)
 
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._matching = status.matching  # zenoh's thread
+
     def _unmatched(self) -> bool:
-        if self.skip_unmatched and not self._pub.matching_status.matching:
+        if not self._matching:
             self.skipped += 1
             return True
         return False
