@@ -32,7 +32,8 @@ def demo_title(
     if frames is not None and elapsed_s > 0:
         head += f", camera {frames['camera'] / elapsed_s:.1f} fps"
         lost = frames["dropped_by_vision"] + frames["dropped_by_control"]
-        head += f" ({lost} frames not stepped)" if lost else " (every frame stepped)"
+        plural = "" if lost == 1 else "s"
+        head += f" ({lost} frame{plural} not stepped)" if lost else " (every frame stepped)"
     p50 = "–" if p50_ms is None else f"{p50_ms:.1f}"
     return f"{head}, capture → command p50 {p50} ms"
 

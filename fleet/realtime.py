@@ -115,9 +115,18 @@ class Fleet:
     closers: list = field(default_factory=list)  # things to close after the run (ptys)
     radios: list = field(default_factory=list)  # every RadioService, one per 16 robots
 
+    # the frame counters when the missions started (the start-up's are not the run's)
+    frames_at_start: tuple[int, ...] = (0, 0, 0, 0, 0)
+
     def close(self) -> None:
         for close in self.closers:
             close()
+
+    def frame_counters(self) -> tuple[int, ...]:
+        """Camera frames, vision frames, control steps, and the frames vision and the
+        controller skipped, so far (``frame_counts`` takes them)."""
+        v, c = self.vision, self.controller
+        return (self.world.seq, v.frames, c.steps, v.frames_skipped, c.frames_skipped)
 
 
 class FirmwareRadios:
@@ -261,6 +270,7 @@ class MissionSubmitter:
         finally:
             poses.close()
         self.fleet.recorder.t0 = t0 = time.time()
+        self.fleet.frames_at_start = self.fleet.frame_counters()
         self.accepted = await submit_missions(self.bus, self.scn, t0)
         self.started.set()
         await asyncio.Event().wait()
@@ -285,10 +295,8 @@ def realtime_report(scn: Scenario, fleet: Fleet, states: dict[str, MissionState]
         if len(lat) else None
     )  # fmt: skip
     report["vision"] = {"frames": fleet.vision.frames, "corrupt": fleet.vision.corrupt}
-    report["frames"] = frame_counts(
-        fleet.world.seq, fleet.vision.frames, fleet.controller.steps,
-        fleet.vision.frames_skipped, fleet.controller.frames_skipped,
-    )  # fmt: skip
+    counters = zip(fleet.frame_counters(), fleet.frames_at_start, strict=True)
+    report["frames"] = frame_counts(*(now - then for now, then in counters))
     return report, h
 
 
@@ -298,7 +306,8 @@ def frame_counts(
     """Where frames were let go, if anywhere: the camera's frames that vision never tracked
     (it takes the newest when it falls behind), and those it tracked but the controller
     never stepped (it steps the newest batch). From the frame numbers each one skipped, so a
-    frame still in flight when the run ends is not counted as dropped."""
+    frame still in flight when the run ends is not counted as dropped; the demo counts from
+    the missions' start."""
     return {
         "camera": camera,
         "vision": vision,
