@@ -137,7 +137,10 @@ async def _bench(
                 source=AttachedCamera(world, fps),
                 estimator=scn.tracking.config(1.0 / fps),
             )  # fmt: skip
-            service = Service([world_svc, more, vision], bus=bus, session=s, name="bench-camera")
+            service = Service(
+                [world_svc, more, vision], bus=bus, session=s, name="bench-camera",
+                settle_heap=True,
+            )  # fmt: skip
             serve = asyncio.ensure_future(service.serve())
             controller = _spawn_controller(
                 Path(tmp.name), site, endpoint, fps, ptys, radios, baud, fleet_frames

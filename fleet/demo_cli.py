@@ -151,7 +151,7 @@ async def _demo(args, settings) -> int:
         view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless, title=title)
         service = Service(
             [*fleet.components, submitter, *extra, view], bus=bus, session=s,
-            duration=args.duration, name="demo",
+            duration=args.duration, name="demo", settle_heap=True,
         )  # fmt: skip
         service.install_signal_handlers()
         try:

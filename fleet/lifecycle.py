@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -88,6 +89,16 @@ def watchdog_interval_s() -> float | None:
     return value / 2e6
 
 
+def settle_heap() -> None:
+    """Collects the start-up's garbage, then moves every object left (modules, numba's
+    compiler, zenoh, the components) out of the collector's reach. Why: a full collection
+    walks every tracked object while every thread waits, and the start-up's are most of
+    them: 59 ms median, 95 ms at worst in a 64-robot demo (measured), during which no pose,
+    command or step moves. Once per process, after its components started."""
+    gc.collect()
+    gc.freeze()
+
+
 class Service:
     """Runs ``components`` on the current loop with a bounded, signal-driven shutdown."""
 
@@ -100,10 +111,12 @@ class Service:
         grace_s: float = 3.0,
         duration: float | None = None,
         name: str = "cellfleet",
+        settle_heap: bool = False,
     ) -> None:
         self.components = list(components)
         self.bus, self.session = bus, session
         self.grace_s, self.duration, self.name = grace_s, duration, name
+        self.settle_heap = settle_heap  # a process's one service: see settle_heap()
         self.should_exit = asyncio.Event()
         self.force_exit = False
         self.exit_code = 0
@@ -307,6 +320,8 @@ class Service:
         self._start_watchdog()  # startup counts too: a hung startup is restarted as well
         try:
             if await self.startup() and not self.should_exit.is_set():
+                if self.settle_heap:
+                    settle_heap()
                 await self.main_loop()
         finally:
             await self.shutdown()
@@ -332,8 +347,9 @@ def run_components(
         with session(settings) as s:
             bus = Bus(s, settings.site, sealer=sealer)
             service = Service(
-                build(bus), bus=bus, session=s, grace_s=grace_s, duration=duration, name=name
-            )
+                build(bus), bus=bus, session=s, grace_s=grace_s, duration=duration, name=name,
+                settle_heap=True,
+            )  # fmt: skip
             service.install_signal_handlers()
             try:
                 return await service.serve()

@@ -261,3 +261,40 @@ def test_idle_process_exits_0_on_one_signal(sig):
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(sig)
         assert proc.wait(5.0) == 0
+
+
+def test_a_settled_heap_is_frozen_before_the_components_run_and_keeps_no_garbage():
+    """``settle_heap``: the start-up's garbage is collected, the survivors are frozen (full
+    collections later walk only what the run makes), and it happens before ``run``."""
+    code = textwrap.dedent(
+        """
+        import asyncio, gc, json, weakref
+        from fleet.lifecycle import Service
+
+        class Cycle:
+            pass
+
+        class Probe:
+            name = "probe"
+            async def startup(self):
+                junk = Cycle(); junk.me = junk  # start-up garbage: a cycle only gc frees
+                self.junk = weakref.ref(junk)
+            async def run(self):
+                self.seen = (gc.get_freeze_count(), self.junk() is None)
+            async def shutdown(self):
+                pass
+
+        probe = Probe()
+        asyncio.run(Service([probe], duration=0.2, settle_heap=True).serve())
+        plain = Probe()
+        gc.unfreeze()
+        asyncio.run(Service([plain], duration=0.2).serve())
+        print(json.dumps({"settled": probe.seen, "plain": plain.seen}))
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60, check=True)  # fmt: skip
+    seen = json.loads(out.stdout.strip().splitlines()[-1])
+    frozen, collected = seen["settled"]
+    assert frozen > 10_000 and collected  # modules and all: frozen; the cycle: freed first
+    assert seen["plain"][0] == 0  # without it nothing is frozen
