@@ -24,7 +24,7 @@ from fleet.bus import Bus
 from fleet.controller_service import ControllerService, StepRecord
 from fleet.mission_service import MissionService
 from fleet.vision_service import VisionService
-from fleet.world_service import WorldService
+from fleet.world_service import WheelsToWorld, WorldService
 from sim.scenario import Scenario
 from sim.world import SimWorld, Truth
 
@@ -147,13 +147,9 @@ class FirmwareRadios:
         from sim.firmware import SimFirmware
 
         for url, rids in self.radios:
-
-            def on_wheels(addr, left, right, now, rids=rids):  # firmware threads
-                rid = rids.get(addr)
-                if rid is not None:
-                    self.bus.post(self.world.command, rid, left, right)
-
-            fw = SimFirmware(url, addresses=list(rids), on_wheels=on_wheels, log_events=False)
+            wheels = WheelsToWorld(self.bus, self.world, rids)
+            fw = SimFirmware(url, addresses=list(rids), on_wheels=wheels.on_wheels,
+                             log_events=False)  # fmt: skip
             self.firmware.append(fw.start())
 
     async def run(self) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from collections.abc import Callable
 
@@ -23,6 +24,34 @@ from sim.world import SimWorld
 from vision.sources import frame_attachment
 
 log = logging.getLogger("cellfleet.world")
+
+
+class WheelsToWorld:
+    """The wheels simulated firmware drives, handed from its threads to the world on the
+    loop (``SimWorld`` is the loop's). A fleet frame sets 16 robots at once; one loop call
+    per batch of them is enough (latest wins per robot: the world does not move between),
+    where a call per robot was a wake-up of the loop each."""
+
+    def __init__(self, bus: Bus, world: SimWorld, rids: dict[int, int]) -> None:
+        self.bus, self.world, self.rids = bus, world, rids  # radio address -> rid
+        self._lock = threading.Lock()
+        self._pending: dict[int, tuple[float, float]] = {}
+
+    def on_wheels(self, addr: int, left: float, right: float, now: float) -> None:
+        """Firmware thread (SimFirmware's ``on_wheels``)."""
+        rid = self.rids.get(addr)
+        if rid is None:
+            return
+        with self._lock:
+            first = not self._pending
+            self._pending[rid] = (left, right)
+        if first:
+            self.bus.post(self._apply)
+
+    def _apply(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, {}
+        self.world.command_many((rid, left, right) for rid, (left, right) in pending.items())
 
 
 class WorldService:
@@ -66,7 +95,8 @@ class WorldService:
             from sim.firmware import SimFirmware
 
             self.firmware = SimFirmware(
-                self.radio_url, addresses=list(self.radio_addresses), on_wheels=self._on_wheels
+                self.radio_url, addresses=list(self.radio_addresses),
+                on_wheels=WheelsToWorld(self.bus, self.world, self.radio_addresses).on_wheels,
             ).start()
         self._pub = self.bus._track(
             self.bus.session.declare_publisher(
@@ -97,12 +127,6 @@ class WorldService:
         self.world.stop()
         if self.firmware is not None:
             await asyncio.to_thread(self.firmware.close)
-
-    def _on_wheels(self, addr: int, left: float, right: float, now: float) -> None:
-        """Firmware thread: the wheels a robot's firmware drives (stop on its timeout)."""
-        rid = self.radio_addresses.get(addr)
-        if rid is not None:
-            self.bus.post(self.world.command, rid, left, right)
 
     def _apply_commands(self, now_m: float) -> None:
         for rid in self.world.ids:

@@ -183,3 +183,38 @@ def test_the_recorder_stays_bounded_and_still_covers_the_whole_run():
     assert rec.stride == 16 and ts[0] == 1000.0 and ts[-1] > 1000.0 + 950 / 30
     gaps = {round((b - a) * 30) for a, b in itertools.pairwise(ts)}
     assert gaps == {16}  # evenly thinned
+
+
+async def test_firmware_wheels_reach_the_world_in_one_loop_call_latest_winning():
+    """Wheels set on firmware threads (16 robots of a fleet frame) are applied to the world
+    by one call on the loop; a robot set twice before it runs keeps its last setting."""
+    import threading
+
+    from fleet.world_service import WheelsToWorld
+    from sim.fleet_scenarios import demo_scenario
+    from sim.world import SimWorld
+
+    scn = demo_scenario(16, 10.0)
+    world = SimWorld.from_scenario(scn)
+    settings = ZenohSettings(mode="peer", listen=(free_tcp_endpoint(),), site="rt")
+    with session(settings) as s:
+        bus = Bus(s, settings.site)
+        calls = []
+        wheels = WheelsToWorld(bus, world, {addr: rid for addr, rid in enumerate(world.ids)})
+        apply = wheels._apply
+        wheels._apply = lambda: (calls.append(1), apply())  # count the loop calls
+
+        def frame():  # what SimFirmware does for a fleet frame, then a newer one for robot 1
+            for addr in range(16):
+                wheels.on_wheels(addr, 0.25, -0.5, 0.0)
+            wheels.on_wheels(0, 0.75, 0.75, 0.0)
+            wheels.on_wheels(99, 1.0, 1.0, 0.0)  # no robot at that address: ignored
+
+        thread = threading.Thread(target=frame)
+        thread.start()
+        thread.join()
+        await asyncio.sleep(0.05)
+        bus.close()
+    assert calls == [1]
+    assert world.u[world.slot[world.ids[0]]].tolist() == [0.75, 0.75]
+    assert all(world.u[world.slot[r]].tolist() == [0.25, -0.5] for r in world.ids[1:])
