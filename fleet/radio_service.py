@@ -61,12 +61,11 @@ class RadioService:
         self._state_key = {r: k.robot_state(r) for r in self.rids}
         self._rid_of_key = {k.robot_cmd(r): r for r in self.rids}
         self._state_stale_s = spec("robot_state").stale_s or 1.0
-        # Only its own robots' states matter here (who drives them): the rest of the fleet's
-        # are dropped on zenoh's thread, undecoded (several radios share one host).
-        mine = set(self._state_key.values())
-        self.robot_states = self.bus.latest(
-            k.robot_state("*"), RobotState, fetch=True, skip=lambda key: key not in mine
-        )
+        # Only its own robots' states matter here (who drives them), so it subscribes to
+        # their keys alone: several radios share a host, and a delivery costs even unread.
+        self.robot_states = {
+            r: self.bus.latest(key, RobotState, fetch=True) for r, key in self._state_key.items()
+        }
         # The controllers' batches: one delivery a step. And its own robots' keys, for a
         # controller that sends no batches: with several radios on one host each command
         # then reaches only the gateway that sends it.
@@ -166,7 +165,7 @@ class RadioService:
 
     def _owned(self, rid: int) -> bool:
         """A controller is driving ``rid``: its state is fresh (the table's staleness)."""
-        item = self.robot_states.items.get(self._state_key[rid])
+        item = self.robot_states[rid].items.get(self._state_key[rid])
         return item is not None and time.monotonic() - item.t_recv <= self._state_stale_s
 
     async def run(self) -> None:
