@@ -30,7 +30,7 @@ from control.passage import OneWayGates, find_gates
 from control.plan import build_references
 from control.safety import Bodies, widest
 from control.specs import GainOverrides
-from control.trajectory import HoldRef, Reference, RefSample
+from control.trajectory import BatchSampler, HoldRef, Reference, RefSample
 
 FRESH_QUALITY = 0.99  # a pose at least this good was measured this frame, not predicted
 
@@ -165,6 +165,7 @@ class FleetCore:
         self._assignment: list[Assignment | None] = [None] * n
         self._refs: list[Reference | None] = [None] * n
         self._mission_refs: dict[tuple[str, float], dict[int, Reference]] = {}
+        self._sampler = BatchSampler()  # the references of a frame, sampled together
         self._tau = np.full(n, np.nan)  # s, each robot's progress along its reference
         self._stalled = np.zeros(n)  # s without progress while its reference waits
         self._best_left = np.full(n, np.nan)  # px, closest it came to its reference's end
@@ -173,6 +174,7 @@ class FleetCore:
         self.lag_s = np.zeros(n)  # how long the robot has made its reference wait
         self.blocked = np.zeros(n, bool)
         self._key: list[tuple[str, float] | None] = [None] * n  # (mission id, t_start)
+        self._together_keys: list[tuple[str, float]] = []
         self._obstacles = np.zeros((0, 3))
         self._elsewhere: dict[int, tuple[float, float]] = {}
         self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
@@ -211,6 +213,7 @@ class FleetCore:
             {k for k, a in zip(self._key, self._assignment, strict=True)
              if k is not None and _together(a)}))}  # fmt: skip
         self.ctrl.safety.group = np.array([groups.get(k, -1) for k in self._key])
+        self._together_keys = list(groups)  # the missions whose robots share one progress
         overrides = None if assignment is None else assignment.mission.gains
         self.ctrl.set_gains(i, _gains(self.params.gains, overrides))
         return True
@@ -294,41 +297,17 @@ class FleetCore:
                 u,
             )
         )
-        # per robot below: Python floats taken from the arrays once, not element by element
-        errs = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1]).tolist()
-        u_l, t_l, ref_l, pos_l = u.tolist(), t_frame.tolist(), ref_p.tolist(), pos.tolist()
-        act_l, fin_l, avo_l = active.tolist(), finished.tolist(), cmd.avoiding.tolist()
         self._stopped[~lost] = False
+        ttl = s.ttl_ms
+        u_l, t_l = u.tolist(), t_frame.tolist()  # Python floats once, not element by element
         for i in seen:
-            rid = self.robots[i]
             self._seq += 1
-            out.commands.append(
-                WheelCommand(
-                    rid=rid,
-                    seq=self._seq,
-                    t=now,
-                    t_frame=t_l[i],
-                    u_left=u_l[i][0],
-                    u_right=u_l[i][1],
-                    ttl_ms=s.ttl_ms,
-                )
-            )
-            err = errs[i] if act_l[i] else None
-            done = bool(fin_l[i] and err is not None and err <= s.arrive_tol_px)
-            out.states.append(
-                self._state(
-                    i,
-                    now,
-                    self._mode(i, act_l[i], fin_l[i], avo_l[i]),
-                    err=err,
-                    ref=ref_l[i] if act_l[i] else None,
-                    pos=pos_l[i],
-                    u=u_l[i],
-                    pose_age_ms=(now - t_l[i]) * 1e3,
-                    latency_ms=(now - t_l[i]) * 1e3,
-                    done=done,
-                )
-            )
+            ul, ur = u_l[i]
+            out.commands.append(WheelCommand(rid=self.robots[i], seq=self._seq, t=now,
+                                             t_frame=t_l[i], u_left=ul, u_right=ur,
+                                             ttl_ms=ttl))  # fmt: skip
+        out.states = self._frame_states(seen, now, pos, ref_p, active, finished,
+                                        cmd.avoiding, u_l, t_frame)  # fmt: skip
         return out
 
     # -- safety ------------------------------------------------------------------------
@@ -456,34 +435,38 @@ class FleetCore:
                 # than wait_detour_rate; one held beyond its detour still stops it.
                 own, _, _ = self._wait_rate(here, pos[i] - self.ctrl.avoid.offset[i], usable[i])
                 rate[i] = max(rate[i], min(own, s.wait_detour_rate))
-        together = {k for i, k in enumerate(self._key) if k is not None and _together(
-                self._assignment[i])}  # fmt: skip
-        for key in together:
+        for key in self._together_keys:
             group = [i for i in range(n) if self._key[i] == key and refs[i] is not None]
             rate[group] = rate[group].min()
         # narrow gates: one way at a time, a queue on each side (control.passage)
         hold = self._gates.step(self._tau, pos, size, usable, self.ctrl.safety.rank, t)
         rate[hold] = 0.0
-        for i in range(n):
+        have = [i for i in range(n) if refs[i] is not None]
+        waiting_refs = [i for i in have if refs[i].waits]
+        for i in waiting_refs:
             ref, a = refs[i], self._assignment[i]
-            if ref is None:
-                continue
-            waits = ref.waits
-            if waits:
-                self._tau[i] += rate[i] * dt
-                self._path_px[i] += rate[i] * dt * speed_px[i]
-                self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
-                # how far along its path the robot itself is: where its reference is, less
-                # what it lags behind (a curved path's end can stay as far while it goes);
-                # waiting its turn at a gate (control.passage) is not being blocked
-                waiting = speed_px[i] <= 1e-6 or hold[i]
-                self._track_progress(i, ref, pos[i], t, usable[i], waiting,
-                                     self._path_px[i] - behind_px[i])  # fmt: skip
-            sample = ref.sample(self._tau[i])
-            k = rate[i] if waits else 1.0
-            ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
-            active[i] = True
-            finished[i] = ref.finished(self._tau[i])
+            self._tau[i] += rate[i] * dt
+            self._path_px[i] += rate[i] * dt * speed_px[i]
+            self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
+            # how far along its path the robot itself is: where its reference is, less
+            # what it lags behind (a curved path's end can stay as far while it goes);
+            # waiting its turn at a gate (control.passage) is not being blocked
+            waiting = speed_px[i] <= 1e-6 or hold[i]
+            self._track_progress(i, ref, pos[i], t, usable[i], waiting,
+                                 self._path_px[i] - behind_px[i])  # fmt: skip
+        if not have:
+            return ref_p, ref_v, ref_a, active, finished
+        # every reference sampled at its progress at once; a timed one runs at rate 1
+        live = [refs[i] for i in have]
+        tau = self._tau[have]
+        p, v, acc = self._sampler.sample(live, tau)
+        if waiting_refs:
+            k = np.ones(len(have))
+            k[[j for j, ref in enumerate(live) if ref.waits]] = rate[waiting_refs]
+            v, acc = k[:, None] * v, (k * k)[:, None] * acc
+        ref_p[have], ref_v[have], ref_a[have] = p, v, acc
+        active[have] = True
+        finished[have] = [ref.finished(x) for ref, x in zip(live, tau.tolist(), strict=True)]
         return ref_p, ref_v, ref_a, active, finished
 
     def _wait_rate(self, here: RefSample, pos: np.ndarray, seen: bool):
@@ -542,7 +525,8 @@ class FleetCore:
             here.update({rid: self._elsewhere[rid] for rid in a.mission.robots
                          if rid not in self.slot and rid in self._elsewhere})  # fmt: skip
             refs = self._mission_refs[key] = build_references(
-                a.mission, here, self._obstacles, self._gates.gates)
+                a.mission, here, self._obstacles, self._gates.gates
+            )
         self._refs[i] = refs.get(self.robots[i])
         if self._refs[i] is not None and self._refs[i].waits and not _together(a):
             self._gates.plan(i, self._refs[i])  # a formation or convoy keeps its own order
@@ -559,33 +543,63 @@ class FleetCore:
             return "holding"
         return "tracking"
 
+    def _frame_states(
+        self, seen: list[int], now: float, pos: np.ndarray, ref_p: np.ndarray,
+        active: np.ndarray, finished: np.ndarray, avoiding: np.ndarray, u: list,
+        t_frame: np.ndarray,
+    ) -> list[RobotState]:  # fmt: skip
+        """The states of a frame step's robots (``seen``), as :meth:`_state` gives them: the
+        numbers of every robot in one (N, 11) array, checked finite at once (a row with a
+        NaN or inf goes the per-value way) and taken to Python floats in one ``tolist``."""
+        c, s = self.ctrl, self.settings
+        err = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1])
+        cols = (err, ref_p[:, 0], ref_p[:, 1], c.jv, c.jw, (now - t_frame) * 1e3, pos[:, 0],
+                pos[:, 1], self.lag_s, c.avoid.psi, c.avoid.force)  # fmt: skip
+        table = np.empty((len(self.robots), len(cols)))
+        for j, col in enumerate(cols):
+            table[:, j] = col
+        finite = np.isfinite(table).all(axis=1).tolist()
+        rows = table.tolist()
+        act_l, fin_l, avo_l = active.tolist(), finished.tolist(), avoiding.tolist()
+        states = []
+        for i in seen:
+            row, act, key = rows[i], act_l[i], self._key[i]
+            raw_err = row[0] if act else None
+            done = bool(fin_l[i] and raw_err is not None and raw_err <= s.arrive_tol_px)
+            if not finite[i]:
+                row = [_finite(x) for x in row]
+            e, xd, yd, jv, jw, age, x, y, lag, psi, force = row
+            age = max(age, 0.0) if age is not None else None
+            mode = self._mode(i, act, fin_l[i], avo_l[i])
+            states.append(_robot_state(
+                self.robots[i], now, mode, key[0] if key else None, e if act else None,
+                xd if act else None, yd if act else None, jv, jw, u[i][0], u[i][1], age, age,
+                done, x, y, self._detail(i, mode), lag if key else None,
+                psi if key else None, force if key else None,
+            ))  # fmt: skip
+        return states
+
     def _state(
         self, i: int, now: float, mode: str, *, err=None, ref=None, pos=None, u=(0.0, 0.0),
         pose_age_ms=None, latency_ms=None, done: bool = False,
     ) -> RobotState:  # fmt: skip
+        """Robot ``i``'s state (a watchdog's, a stop's; :meth:`_frame_states` a frame's)."""
         key = self._key[i]
-        return RobotState(
-            rid=self.robots[i],
-            t=now,
-            mode=mode,
-            mission_id=key[0] if key else None,
-            err_px=_finite(err),
-            x_d=_finite(ref[0]) if ref is not None else None,
-            y_d=_finite(ref[1]) if ref is not None else None,
-            jv=_finite(self.ctrl.jv[i]),
-            jw=_finite(self.ctrl.jw[i]),
-            u_left=float(u[0]),
-            u_right=float(u[1]),
-            pose_age_ms=_finite(pose_age_ms, lo=0.0),
-            latency_ms=_finite(latency_ms, lo=0.0),
-            mission_done=done,
-            x=_finite(pos[0]) if pos is not None else None,
-            y=_finite(pos[1]) if pos is not None else None,
-            detail=self._detail(i, mode),
-            lag_s=_finite(self.lag_s[i]) if key else None,
-            psi=_finite(self.ctrl.avoid.psi[i]) if key else None,
-            force=_finite(self.ctrl.avoid.force[i]) if key else None,
-        )
+        c = self.ctrl
+        jv, jw, lag = c.jv[i], c.jw[i], self.lag_s[i]
+        psi, force = c.avoid.psi[i], c.avoid.force[i]
+        return _robot_state(
+            self.robots[i], now, mode, key[0] if key else None, _finite(err),
+            _finite(ref[0]) if ref is not None else None,
+            _finite(ref[1]) if ref is not None else None,
+            _finite(jv), _finite(jw), float(u[0]), float(u[1]),
+            _finite(pose_age_ms, lo=0.0), _finite(latency_ms, lo=0.0), done,
+            _finite(pos[0]) if pos is not None else None,
+            _finite(pos[1]) if pos is not None else None,
+            self._detail(i, mode),
+            _finite(lag) if key else None, _finite(psi) if key else None,
+            _finite(force) if key else None,
+        )  # fmt: skip
 
     def _detail(self, i: int, mode: str) -> str:
         if mode != "blocked":
@@ -626,9 +640,27 @@ def _gains(base: Gains, overrides: GainOverrides | None) -> Gains:
 
 
 def _finite(x, lo: float | None = None) -> float | None:
+    """``x`` as a float, None where it is not finite (msgspec's ranges reject NaN and inf),
+    at least ``lo``. A chained comparison: np.isfinite on one float costs ~1 us, and this
+    runs for a dozen fields of every robot state."""
     if x is None:
         return None
     x = float(x)
-    if not math.isfinite(x):  # (np.isfinite on one float costs ~1 us, for every field)
+    if not -math.inf < x < math.inf:
         return None
     return max(x, lo) if lo is not None else x
+
+
+_STATE_FIELDS = (
+    "rid", "t", "mode", "mission_id", "err_px", "x_d", "y_d", "jv", "jw", "u_left", "u_right",
+    "pose_age_ms", "latency_ms", "mission_done", "x", "y", "detail", "lag_s", "psi", "force",
+)  # fmt: skip
+if RobotState.__struct_fields__[: len(_STATE_FIELDS)] != _STATE_FIELDS:  # pragma: no cover
+    raise ImportError("control.messages.RobotState: fields moved; update _STATE_FIELDS")
+
+
+def _robot_state(*values) -> RobotState:
+    """A RobotState from the values of ``_STATE_FIELDS`` in order: msgspec matches keyword
+    arguments one by one (~1 us for twenty fields, positional ~0.15 us), and the core
+    builds one per robot per frame. The import-time check above keeps the order honest."""
+    return RobotState(*values)

@@ -14,6 +14,7 @@ reference, e.g. a rendezvous at a time).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,6 +106,71 @@ class CircleRef(Reference):
             return _ZERO
         th = self._phase + self._w * t
         return self._r * self._w**3 * np.array([np.sin(th), np.cos(th)])
+
+
+class CircleBatch:
+    """Several circles sampled in one numpy pass, element for element the arithmetic of
+    :meth:`CircleRef.sample` (the same values): a fleet's circles cost one call, not three
+    small arrays and two scalar trigonometric calls per robot and frame."""
+
+    def __init__(self, refs: Sequence[CircleRef]) -> None:
+        self.refs = list(refs)
+        self._c = np.array([r._c for r in refs], float).reshape(-1, 2)
+        self._r = np.array([r._r for r in refs], float)
+        self._w = np.array([r._w for r in refs], float)
+        self._phase = np.array([r._phase for r in refs], float)
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities and accelerations (K, 2) of circle ``k`` at ``t[k]``."""
+        w = np.where(t > 0.0, self._w, 0.0)
+        th = self._phase + self._w * np.maximum(t, 0.0)
+        c, s = np.cos(th), np.sin(th)
+        r, rw = self._r, self._r * w
+        p = self._c + r[:, None] * _columns(c, -s)
+        v = rw[:, None] * _columns(-s, -c)
+        a = (rw * w)[:, None] * _columns(-c, s)
+        return p, v, a
+
+
+def _columns(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(K, 2) rows (x, y) (as ``np.column_stack``, cheaper)."""
+    out = np.empty((len(x), 2))
+    out[:, 0], out[:, 1] = x, y
+    return out
+
+
+class BatchSampler:
+    """Samples many references at once: the plain circles in one :class:`CircleBatch`
+    (kept while the same circles come back, frame after frame), every other reference on
+    its own."""
+
+    def __init__(self) -> None:
+        self._circles: CircleBatch | None = None
+
+    def sample(
+        self, refs: Sequence[Reference], t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(p, v, a)`` (K, 2) of ``refs[k]`` sampled at ``t[k]``."""
+        k = len(refs)
+        ring = [j for j, r in enumerate(refs) if type(r) is CircleRef]
+        if len(ring) == k:  # only circles (a grid of them: the demo, the bench)
+            return self._batch(list(refs)).sample(t)
+        p, v, a = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+        if ring:
+            p[ring], v[ring], a[ring] = self._batch([refs[j] for j in ring]).sample(t[ring])
+        if len(ring) < k:
+            for j, r in enumerate(refs):
+                if type(r) is not CircleRef:
+                    smp = r.sample(t[j])
+                    p[j], v[j], a[j] = smp.p, smp.v, smp.a
+        return p, v, a
+
+    def _batch(self, circles: list[CircleRef]) -> CircleBatch:
+        kept = self._circles
+        if kept is None or len(kept.refs) != len(circles) or any(
+                x is not y for x, y in zip(kept.refs, circles, strict=True)):  # fmt: skip
+            kept = self._circles = CircleBatch(circles)
+        return kept
 
 
 class PolynomialRef(Reference):
