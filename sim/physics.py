@@ -9,10 +9,12 @@ Vectorised over robots; time is an argument, randomness is a seeded Generator.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import msgspec
 import numpy as np
+from numba import njit
 
 Pos = Annotated[float, msgspec.Meta(gt=0.0, le=1e3)]
 
@@ -48,6 +50,7 @@ class RobotPhysics:
         # Speed and turn rate in one (2, N) array (``v``, ``w`` are its rows): one numpy call
         # updates both lags.
         self.vw = np.zeros((2, len(poses)))
+        warm_up()  # the integrator's machine code loaded now, not in the first step
 
     @property
     def v(self) -> np.ndarray:
@@ -83,36 +86,62 @@ class RobotPhysics:
             ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
         target = np.stack([d.K_v * (ur + ul), d.K_w * (ur - ul)])  # (2, N): v, w
         h = dt / substeps
-        gain = np.array([[1.0 - np.exp(-h / d.T_v)], [1.0 - np.exp(-h / d.T_w)]])
-        # Wheel speed limit: v ± w D within ±wheel_max, turning kept first.
-        w_lim = d.wheel_max / d.half_track
-        # The same arithmetic as the textbook form, with in-place updates and minimum/maximum
-        # for clip: a lockstep run takes thousands of steps of a few dozen robots, where
-        # numpy's per-call cost, not the arithmetic, is what the physics costs.
-        vw, x, y, theta = self.vw, self.x, self.y, self.theta
-        v, w = vw[0], vw[1]
-        for _ in range(substeps):
-            vw += gain * (target - vw)
-            np.minimum(np.maximum(w, -w_lim, out=w), w_lim, out=w)
-            turn = np.abs(w)
-            v_lim = d.wheel_max - turn * d.half_track
-            np.minimum(np.maximum(v, -v_lim, out=v), v_lim, out=v)
-            # Exact arc over the substep.
-            dth = w * h
-            half = dth * 0.5
-            small = turn * abs(h) < 1e-9  # |dth|, exactly
-            if small.any():
-                sinc = np.where(small, 1.0, np.sin(half) / np.where(small, 0.5, half))
-            else:  # every robot turning: no guard needed
-                sinc = np.sin(half) / half
-            step = v * h * sinc
-            mid = theta + half
-            x += step * np.cos(mid)
-            y += step * np.sin(mid)
-            theta += dth
+        gain_v, gain_w = 1.0 - np.exp(-h / d.T_v), 1.0 - np.exp(-h / d.T_w)
+        _substeps(self.x, self.y, self.theta, self.vw, target, gain_v, gain_w, h, substeps,
+                  d.wheel_max / d.half_track, d.wheel_max, d.half_track)  # fmt: skip
 
     def poses(self) -> np.ndarray:
         """(N, 3) x, y, theta (a copy)."""
         out = np.empty((self.n, 3))
         out[:, 0], out[:, 1], out[:, 2] = self.x, self.y, self.theta
         return out
+
+
+@njit(cache=True)
+def _substeps(x, y, theta, vw, target, gain_v, gain_w, h, substeps, w_lim, wheel_max, half):
+    """``substeps`` steps of ``h`` s of every robot, in place: the lags towards ``target``
+    (2, N), the wheel speed limit (v ± w D within ±wheel_max, turning kept first), then the
+    exact arc. The arithmetic of the vectorised form it replaced, robot by robot (the same
+    values: a lockstep run takes thousands of steps, where numpy's per-call cost was what
+    the physics cost)."""
+    for i in range(x.shape[0]):
+        v, w, tv, tw = vw[0, i], vw[1, i], target[0, i], target[1, i]
+        xi, yi, th = x[i], y[i], theta[i]
+        for _ in range(substeps):
+            v += gain_v * (tv - v)
+            w += gain_w * (tw - w)
+            w = _clip(w, -w_lim, w_lim)
+            turn = abs(w)
+            v_lim = wheel_max - turn * half
+            v = _clip(v, -v_lim, v_lim)
+            dth = w * h
+            hd = dth * 0.5
+            sinc = 1.0 if turn * abs(h) < 1e-9 else math.sin(hd) / hd  # |dth| tiny: 1
+            step = v * h * sinc
+            mid = th + hd
+            xi += step * math.cos(mid)
+            yi += step * math.sin(mid)
+            th += dth
+        vw[0, i], vw[1, i], x[i], y[i], theta[i] = v, w, xi, yi, th
+
+
+@njit(cache=True, inline="always")
+def _clip(a, lo, hi):
+    """``np.minimum(np.maximum(a, lo), hi)`` of one float (NaN propagates, as numpy's)."""
+    if a != a:
+        return a
+    a = a if a >= lo else lo
+    return a if a <= hi else hi
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads (the first time on a machine: compiles) the integrator, once per process."""
+    global _warm
+    if not _warm:
+        one = np.zeros(1)
+        _substeps(one.copy(), one.copy(), one.copy(), np.zeros((2, 1)), np.zeros((2, 1)),
+                  0.5, 0.5, 0.01, 1, 8.0, 0.32, 0.04)  # fmt: skip
+        _warm = True
