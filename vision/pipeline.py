@@ -146,43 +146,55 @@ class VisionStep:
         )  # fmt: skip
         cam = self.cam
         return [
-            Pose(
-                rid=rid,
-                cam=cam,
-                seq=seq,
-                t=t,
-                x=p[0],
-                y=p[1],
-                phi=ph,
-                v=vv,
-                omega=om,
-                size=sz,
-                quality=q,
-                vx=vel[0],
-                vy=vel[1],
-                shape=sh,
-            )
+            _pose(rid, cam, seq, t, p[0], p[1], ph, vv, om, sz, q, vel[0], vel[1], sh)
             for rid, gone, p, ph, vv, om, sz, q, vel, sh in rows
             if not gone
         ]
+
+
+_POSE_FIELDS = ("rid", "cam", "seq", "t", "x", "y", "phi", "v", "omega", "size", "quality",
+                "vx", "vy", "shape")  # fmt: skip
+if Pose.__struct_fields__[: len(_POSE_FIELDS)] != _POSE_FIELDS:  # pragma: no cover
+    raise ImportError("control.messages.Pose: fields moved; update _POSE_FIELDS")
+
+
+def _pose(*values) -> Pose:
+    """A Pose from the values of ``_POSE_FIELDS`` in order: msgspec matches keyword
+    arguments one by one, a cost per field that a fleet's poses pay every frame; the
+    import-time check above keeps the order honest."""
+    return Pose(*values)
 
 
 def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | None]:
     """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
     measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
     rounded matrix stays positive semi-definite; None where unknown."""
-    known = np.isfinite(shape).all(axis=1).tolist()
-    # max(s, 0) of the diagonal in one numpy call (np.maximum keeps max()'s result, -0.0
-    # included); Python's round stays: it rounds to the nearest decimal exactly.
-    diag = np.maximum(shape[:, ::2], 0.0).tolist()
-    sxys = shape[:, 1].tolist()
-    sqrt = math.sqrt
-    out: list[tuple[float, float, float] | None] = []
-    for ok, (sxx, syy), sxy in zip(known, diag, sxys, strict=True):
-        if not ok:
-            out.append(None)
-            continue
-        sxx, syy = round(sxx, 2), round(syy, 2)
-        bound = sqrt(sxx * syy)
-        out.append((sxx, min(max(round(sxy, 2), -bound), bound), syy))
+    known = np.isfinite(shape).all(axis=1)
+    if not known.any():
+        return [None] * len(shape)
+    # max(s, 0) of the diagonal (np.maximum keeps max()'s result, -0.0 included)
+    sxx, syy = round2(np.maximum(shape[:, 0], 0.0)), round2(np.maximum(shape[:, 2], 0.0))
+    bound = np.sqrt(sxx * syy)
+    # min(max(sxy, -bound), bound) as Python gives it: of two equal values (0.0 and -0.0)
+    # the first, where np.minimum would give the second
+    sxy = round2(shape[:, 1])
+    sxy = np.where(-bound > sxy, -bound, sxy)
+    sxy = np.where(bound < sxy, bound, sxy)
+    rows = np.column_stack([sxx, sxy, syy]).tolist()
+    return [tuple(r) if ok else None for r, ok in zip(rows, known.tolist(), strict=True)]
+
+
+def round2(x: np.ndarray) -> np.ndarray:
+    """Python's ``round(v, 2)`` of every element, the same floats: ``rint(100 v) / 100`` is
+    the correctly rounded decimal wherever ``100 v`` is not within rounding of a half
+    (a tie, where the exact decimal value of ``v`` decides) nor huge; those few elements
+    (and non-finite ones) are rounded by Python."""
+    y = x * 100.0
+    out = np.rint(y) / 100.0
+    frac = np.abs(y - np.trunc(y))
+    odd = ~(np.abs(frac - 0.5) > 1e-6) | ~(np.abs(y) < 1e9)
+    if odd.any():
+        for i in np.flatnonzero(odd).tolist():
+            v = float(x[i])
+            out[i] = round(v, 2) if math.isfinite(v) else v
     return out
