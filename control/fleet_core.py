@@ -272,9 +272,9 @@ class FleetCore:
         )
         others = self._others(poses, lost, now)
         s = self.settings
-        frame_t = float(np.nanmax(t_frame)) if np.isfinite(t_frame).any() else now
+        frame_t = _newest(t_frame.tolist(), now)
         dt = s.dt_default_s if self._last_frame_t is None else frame_t - self._last_frame_t
-        dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
+        dt = min(max(dt, s.dt_min_s), s.dt_max_s)  # np.clip of one float, without its cost
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
         ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, ~lost, frame_t, dt)
@@ -607,6 +607,14 @@ class FleetCore:
         gap = self.ctrl.safety.min_gap[i]
         near = f"; closest gap {gap:.0f} px" if np.isfinite(gap) else ""
         return f"no progress for {self._stalled[i]:.0f} s{near}"
+
+
+def _newest(times: list[float], default: float) -> float:
+    """``float(np.nanmax(times))`` where a time is finite, else ``default`` (in Python: a
+    fleet's few capture times cost less than numpy's NaN-aware reduction)."""
+    if not any(-math.inf < x < math.inf for x in times):
+        return default
+    return max(x for x in times if x == x)
 
 
 def _shape_of(pose: Pose) -> tuple[float, float, float]:

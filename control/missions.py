@@ -108,6 +108,10 @@ class _Entry:
     state: MissionState
     order: int
     started_at: float | None = None  # `now` when it went underway
+    finite: bool = field(init=False)  # is_finite(mission): asked at every tick, fixed
+
+    def __post_init__(self) -> None:
+        self.finite = is_finite(self.mission)
 
 
 def _cut(mid: str) -> str:
@@ -726,8 +730,11 @@ class MissionManager:
 
     def _schedule(self, now: float) -> None:
         """Starts queued missions whose robots are free, in submission order per robot."""
+        opened = self._open()
+        if not any(e.state.status == "queued" for e in opened):
+            return  # nothing waits to start (the usual tick)
         busy: set[int] = set()
-        for entry in self._open():
+        for entry in opened:
             robots = set(entry.mission.robots)
             if entry.state.status == "queued" and not robots & busy:
                 start = entry.mission.start
@@ -779,7 +786,7 @@ class MissionManager:
         if mission.duration is not None and now >= entry.state.t_start + mission.duration:
             self._finish(entry, "completed", now, f"duration of {mission.duration:g} s elapsed")
             return
-        if is_finite(mission) and all(
+        if entry.finite and all(
             (s := self._last.get(r)) is not None and s.mission_id == mid and s.mission_done
             for r in mission.robots
         ):
