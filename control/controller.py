@@ -17,10 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import kernels
-from control.angles import heading_vector, wrap
+from control.angles import heading_vector
 from control.avoidance import ImpedanceAvoidance
 from control.jacobian import update_jacobian
-from control.mixing import saturate, to_wheels
 from control.observer import MatchedRate, VelocityObserver
 from control.params import ControllerParams, Gains
 from control.safety import Bodies, SafetyLayer
@@ -88,6 +87,7 @@ class FleetController:
         self._primed = np.zeros(n, bool)
         self.u_plus = np.zeros(n)
         self.u_minus = np.zeros(n)
+        self._law_prm: np.ndarray | None = None  # _law's constants, as the kernel takes them
 
     def set_gains(self, slot: int, gains: Gains) -> None:
         self.gains[slot] = _gain_row(gains)
@@ -116,8 +116,7 @@ class FleetController:
         """One step for every robot; ``others``: robots this controller does not drive;
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
         out (never the safety layer)."""
-        p = self.params
-        k1, k2, k3, k, a = self.gains.T
+        k, a = self.gains[:, 3], self.gains[:, 4]  # (k1, k2, k3: the heading and speed laws')
         usable = ~meas.lost
         go = usable & ref.active
         heading = heading_vector(meas.phi)
@@ -166,43 +165,47 @@ class FleetController:
         vx, vy = c * vx + s * vy, -s * vx + c * vy
         ax, ay = c * ax + s * ay, -s * ax + c * ay
         v_r = np.hypot(vx, vy)
-        moving = v_r > p.v_r_min
         phi_new = np.arctan2(-vy, vx)
-        phi_r = np.where(moving | np.isnan(self.phi_r), phi_new, self.phi_r)
-        phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
-        v2 = np.maximum(v_r * v_r, 1e-9)
-        phi_r_rate = np.where(moving, (vy * ax - vx * ay) / v2, 0.0)
-        phi_r_rate = np.minimum(np.maximum(phi_r_rate, -p.phi_r_rate_max), p.phi_r_rate_max)
-        v_r_rate = np.where(moving, (vx * ax + vy * ay) / np.maximum(v_r, 1e-9), 0.0)
         # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
-        fresh_start = ~self._primed
-        self.phi_r_rate_lp = np.where(fresh_start, phi_r_rate, self.phi_r_rate_lp)
-        self.phi_r_acc = (phi_r_rate - self.phi_r_rate_lp) / p.phi_dd_tau
-        self.phi_r_rate_lp += self.phi_r_acc * dt
-
         # Heading law (3.18) and speed law (3.25), inverse dynamics with Ĵ (K = 1).
-        m = p.model
-        phi_err = wrap(phi_r - meas.phi)
-        phi_err_rate = phi_r_rate - meas.omega
-        u_minus = (
-            m.T_w * (self.phi_r_acc + k2 * phi_err_rate + k3 * phi_err) + meas.omega
-        ) / self.jw
-        v_err = v_r - v_meas
-        u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / self.jv
-
+        phi_r, self.phi_r_rate_lp, self.phi_r_acc, u_plus, u_minus = self._law(
+            vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt)  # fmt: skip
         # The safety layer bounds the speed along the heading; turning stays free.
         u_plus = np.where(go, self.safety.apply(u_plus * self.jv) / self.jv, 0.0)
-        u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), m.u_max)
+        u_plus, u_minus, u_left, u_right = self._mix(u_plus, u_minus, go)
         self.u_plus, self.u_minus = u_plus, u_minus
         self.observer.advance(u_plus, u_minus, dt)
         self.phi_r = np.where(usable, phi_r, self.phi_r)
         self._primed = go.copy()  # a robot that stops restarts its filtered derivative
-        u_left, u_right = to_wheels(u_plus, u_minus)
         err = np.hypot(*(ref.p - meas.pos).T)
         off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
         avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
         return Command(u_left, u_right, err, avoiding & go)
 
+    def _law(self, vx, vy, ax, ay, v_r, phi_new, meas: Measurement, v_meas, dt: float):
+        """``(phi_r, phi_r_rate_lp, phi_r_acc, u_plus, u_minus)``: the reference heading
+        (held while the reference velocity is below ``v_r_min``), its rate's filtered
+        derivative (restarted for a robot that was stopped) and the inverse-dynamics
+        heading and speed laws (3.18, 3.25) with the estimated Jacobians, unsaturated."""
+        p = self.params
+        if self._law_prm is None:
+            m = p.model
+            self._law_prm = np.array([p.v_r_min, p.phi_r_rate_max, p.phi_dd_tau, m.T_w, m.T_v])
+        f64 = kernels.f64
+        return kernels.heading_speed_law(
+            f64(vx), f64(vy), f64(ax), f64(ay), f64(v_r), f64(phi_new), f64(self.phi_r),
+            f64(meas.phi), f64(meas.omega), f64(v_meas), kernels.flags(self._primed),
+            f64(self.phi_r_rate_lp), f64(self.jv), f64(self.jw), f64(self.gains),
+            self._law_prm, float(dt),
+        )  # fmt: skip
+
+    def _mix(self, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
+        """``(u_plus, u_minus, u_left, u_right)``: saturated with heading priority
+        (``control.mixing.saturate``, ``u_minus`` zero where the robot does not go) and
+        mixed to the wheels (``to_wheels``)."""
+        return kernels.wheel_commands(
+            kernels.f64(u_plus), kernels.f64(u_minus), kernels.flags(go), self.params.model.u_max
+        )
 
     def _detour_probes(self, v_cr: np.ndarray):
         """``(speed, probes)`` of the desired velocities: the directions the detour

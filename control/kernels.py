@@ -331,6 +331,62 @@ def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, d
     return out
 
 
+# -- the tracking law --------------------------------------------------------------------
+
+
+@njit(cache=True)
+def heading_speed_law(vx, vy, ax, ay, v_r, phi_new, phi_r, phi, omega, v_meas, primed,
+                      rate_lp, jv, jw, gains, prm, dt):  # fmt: skip
+    """The heading law (3.18) and speed law (3.25) of ``FleetController.step`` for every
+    robot, from the (detoured) reference velocity ``(vx, vy)``, its acceleration, its
+    module ``v_r`` and heading ``phi_new`` (numpy's arctan2, worked out by the caller).
+    ``gains`` (N, 5): k1 k2 k3 k a; ``prm``: v_r_min, phi_r_rate_max, phi_dd_tau, T_w, T_v.
+    Returns the reference heading, the filtered rate's new state and derivative, and the
+    unsaturated ``(u_plus, u_minus)``."""
+    n = len(vx)
+    v_r_min, rate_max, tau, t_w, t_v = prm[0], prm[1], prm[2], prm[3], prm[4]
+    out_phi, out_lp, out_acc = np.empty(n), np.empty(n), np.empty(n)
+    u_plus, u_minus = np.empty(n), np.empty(n)
+    for i in range(n):
+        moving = v_r[i] > v_r_min
+        ref = phi_new[i] if moving or phi_r[i] != phi_r[i] else phi_r[i]
+        ref = phi[i] if ref != ref else ref
+        v2 = _max(v_r[i] * v_r[i], 1e-9)
+        rate = (vy[i] * ax[i] - vx[i] * ay[i]) / v2 if moving else 0.0
+        rate = _min(_max(rate, -rate_max), rate_max)
+        v_r_rate = (vx[i] * ax[i] + vy[i] * ay[i]) / _max(v_r[i], 1e-9) if moving else 0.0
+        lp = rate if not primed[i] else rate_lp[i]
+        acc = (rate - lp) / tau
+        out_phi[i], out_lp[i], out_acc[i] = ref, lp + acc * dt, acc
+        phi_err = math.pi - ((math.pi - (ref - phi[i])) % (2.0 * math.pi))  # wrap
+        k1, k2, k3 = gains[i, 0], gains[i, 1], gains[i, 2]
+        u_minus[i] = (t_w * (acc + k2 * (rate - omega[i]) + k3 * phi_err) + omega[i]) / jw[i]
+        v_err = v_r[i] - v_meas[i]
+        u_plus[i] = (t_v * (v_r_rate + k1 * v_err * math.cos(phi_err)) + v_meas[i]) / jv[i]
+    return out_phi, out_lp, out_acc, u_plus, u_minus
+
+
+@njit(cache=True)
+def wheel_commands(u_plus, u_minus, go, u_max):
+    """``mixing.saturate`` then ``mixing.to_wheels`` of every robot (``u_minus`` zero where
+    it does not ``go``): ``(u_plus, u_minus, u_left, u_right)``."""
+    n = len(u_plus)
+    up, um = np.empty(n), np.empty(n)
+    left, right = np.empty(n), np.empty(n)
+    lim = 2.0 * u_max
+    for i in range(n):
+        p = u_plus[i]
+        m = u_minus[i] if go[i] else 0.0
+        p = p if abs(p) < math.inf else 0.0  # non-finite: zero (never sent)
+        m = m if abs(m) < math.inf else 0.0
+        m = _min(_max(m, -lim), lim)
+        room = lim - abs(m)
+        p = _min(_max(p, -room), room)
+        up[i], um[i] = p, m
+        left[i], right[i] = 0.5 * (p - m), 0.5 * (p + m)
+    return up, um, left, right
+
+
 # -- the impedance ------------------------------------------------------------------------
 
 
@@ -471,4 +527,7 @@ def warm_up() -> None:
     speed = detour_probes(z2, z1 + 0.5, z1)[0]
     detour_choice(speed, np.zeros((1, 3)), one, z1, z1 + 0.5, 0.3, 3.0, 0.5, 0.05)
     forces(z1, z1, z1 + 1.0, 1.0, 2.0)
+    heading_speed_law(z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, one, z1, z1 + 1.0, z1 + 1.0,
+                      np.ones((1, 5)), np.ones(5), 0.05)  # fmt: skip
+    wheel_commands(z1, z1, one, 1.0)
     _warm = True

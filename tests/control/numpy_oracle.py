@@ -1,13 +1,14 @@
-"""The test oracle: the safety layer, the impedance and the controller's detour as
-vectorised numpy, as they were before their loops were compiled (control.kernels). Kept
-here only, to check the kernels against on random crowds (test_kernels.py); not used by
-the code."""
+"""The test oracle: the safety layer, the impedance, the controller's detour and its
+heading and speed laws as vectorised numpy, as they were before their loops were compiled
+(control.kernels). Kept here only, to check the kernels against on random crowds
+(test_kernels.py); not used by the code."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from control.angles import heading_vector, rotate_image
+from control.angles import heading_vector, rotate_image, wrap
+from control.mixing import saturate, to_wheels
 from control.params import Avoidance, Safety
 from control.safety import Bodies, isotropic, widest
 
@@ -515,3 +516,30 @@ def detour(ctrl, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: flo
     cur_ok = ok[:, -1]
     target = np.where(cur_ok & turning, np.maximum(cur - sp.detour_decay * dt, first), first)
     return np.where(go & (speed > 1e-6), target, 0.0)
+
+
+def law(ctrl, vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt: float):
+    """``FleetController._law`` of controller ``ctrl``, as numpy (the vectorised heading
+    and speed laws the kernel replaced)."""
+    p, m = ctrl.params, ctrl.params.model
+    k1, k2, k3 = ctrl.gains[:, 0], ctrl.gains[:, 1], ctrl.gains[:, 2]
+    moving = v_r > p.v_r_min
+    phi_r = np.where(moving | np.isnan(ctrl.phi_r), phi_new, ctrl.phi_r)
+    phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
+    v2 = np.maximum(v_r * v_r, 1e-9)
+    phi_r_rate = np.where(moving, (vy * ax - vx * ay) / v2, 0.0)
+    phi_r_rate = np.minimum(np.maximum(phi_r_rate, -p.phi_r_rate_max), p.phi_r_rate_max)
+    v_r_rate = np.where(moving, (vx * ax + vy * ay) / np.maximum(v_r, 1e-9), 0.0)
+    rate_lp = np.where(~ctrl._primed, phi_r_rate, ctrl.phi_r_rate_lp)
+    acc = (phi_r_rate - rate_lp) / p.phi_dd_tau
+    phi_err = wrap(phi_r - meas.phi)
+    u_minus = (m.T_w * (acc + k2 * (phi_r_rate - meas.omega) + k3 * phi_err) + meas.omega) / ctrl.jw
+    v_err = v_r - v_meas
+    u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / ctrl.jv
+    return phi_r, rate_lp + acc * dt, acc, u_plus, u_minus
+
+
+def mix(ctrl, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
+    """``FleetController._mix`` of controller ``ctrl``, as numpy."""
+    u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), ctrl.params.model.u_max)
+    return (u_plus, u_minus, *to_wheels(u_plus, u_minus))

@@ -121,6 +121,8 @@ def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
     ref_ctrl.safety = NumpySafetyLayer(n, ref_ctrl.params.safety)
     ref_ctrl._detour_probes = types.MethodType(numpy_oracle.detour_probes, ref_ctrl)
     ref_ctrl._detour = types.MethodType(numpy_oracle.detour, ref_ctrl)
+    ref_ctrl._law = types.MethodType(numpy_oracle.law, ref_ctrl)
+    ref_ctrl._mix = types.MethodType(numpy_oracle.mix, ref_ctrl)
     for c in ctrls:
         c.safety.image = (440.0, 340.0)
     goal = rng.uniform([20.0, 20.0], [420.0, 320.0], (n, 2))
@@ -167,5 +169,36 @@ def test_after_warm_up_no_step_compiles_anything():
 
 def _dispatchers():
     names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
-             "detour_probes", "detour_choice")
+             "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands")
     return [(name, getattr(kernels, name)) for name in names]
+
+
+def test_the_heading_and_speed_laws_and_the_mixing_give_numpys_floats_exactly():
+    """The law and mixing kernels do numpy's arithmetic in numpy's order (cos and the
+    angle wrap included): the same floats, not only close ones, also for a held or NaN
+    reference heading, robots that restart their filter, and commands beyond the limits."""
+    rng = np.random.default_rng(11)
+    n = 400
+    ctrl = FleetController(n, ControllerParams())
+    ctrl.gains = ctrl.gains * rng.uniform(0.5, 2.0, (n, 5))
+    ctrl.jv, ctrl.jw = rng.uniform(50, 500, n), rng.uniform(0.5, 2.0, n)
+    ctrl.phi_r = np.where(rng.random(n) < 0.2, np.nan, rng.uniform(-40, 40, n))
+    ctrl.phi_r_rate_lp = rng.normal(0, 1, n)
+    ctrl._primed = rng.random(n) < 0.7
+    vx, vy, ax, ay = (rng.normal(0, s, n) for s in (30, 30, 5, 5))
+    vx[rng.random(n) < 0.1] = 0.0
+    v_r, phi_new = np.hypot(vx, vy), np.arctan2(-vy, vx)
+    meas = Measurement(rng.normal(0, 100, (n, 2)), rng.normal(0, 10, (n, 2)),
+                       rng.uniform(-40, 40, n), rng.normal(0, 1, n), np.full(n, 15.0),
+                       np.ones(n, bool), np.zeros(n, bool))  # fmt: skip
+    v_meas = rng.normal(0, 20, n)
+    got = ctrl._law(vx, vy, ax, ay, v_r, phi_new, meas, v_meas, 0.05)
+    want = numpy_oracle.law(ctrl, vx, vy, ax, ay, v_r, phi_new, meas, v_meas, 0.05)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    go = rng.random(n) < 0.8
+    u_plus, u_minus = rng.normal(0, 2, n), rng.normal(0, 2, n)
+    u_plus[:3], u_minus[3:6] = (np.nan, np.inf, -np.inf), (np.nan, np.inf, -np.inf)
+    for a, b in zip(ctrl._mix(u_plus, u_minus, go), numpy_oracle.mix(ctrl, u_plus, u_minus, go),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
