@@ -120,7 +120,8 @@ class FleetController:
         usable = ~meas.lost
         go = usable & ref.active
         heading = heading_vector(meas.phi)
-        v_meas = np.einsum("ij,ij->i", meas.vel, heading)  # signed along the heading
+        vel = meas.vel  # signed along the heading (einsum's floats, by components)
+        v_meas = vel[:, 0] * heading[:, 0] + vel[:, 1] * heading[:, 1]
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh

@@ -262,12 +262,14 @@ class FleetCore:
                          p.t, fresh_i))  # fmt: skip
         if seen:
             a = np.array(rows, float)
-            pos[seen], vel[seen], phi[seen], omega[seen] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
-            size[seen], shape[seen], t_frame[seen] = a[:, 6], a[:, 7:10], a[:, 10]
-            fresh[seen], lost[seen] = a[:, 11] > 0.5, False
-        self._seen_pos[~lost], self._seen_shape[~lost], self._seen_t[~lost] = (
-            pos[~lost],
-            shape[~lost],
+            at = slice(None) if len(seen) == n else seen  # every robot seen: no gather
+            pos[at], vel[at], phi[at], omega[at] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
+            size[at], shape[at], t_frame[at] = a[:, 6], a[:, 7:10], a[:, 10]
+            fresh[at], lost[at] = a[:, 11] > 0.5, False
+        here = ~lost
+        self._seen_pos[here], self._seen_shape[here], self._seen_t[here] = (
+            pos[here],
+            shape[here],
             now,
         )
         others = self._others(poses, lost, now)
@@ -277,7 +279,7 @@ class FleetCore:
         dt = min(max(dt, s.dt_min_s), s.dt_max_s)  # np.clip of one float, without its cost
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
-        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, ~lost, frame_t, dt)
+        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, here, frame_t, dt)
         meas = Measurement(pos, vel, phi, omega, size, fresh, lost, shape)
         cmd = self.ctrl.step(
             meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others,
@@ -297,7 +299,7 @@ class FleetCore:
                 u,
             )
         )
-        self._stopped[~lost] = False
+        self._stopped[here] = False
         ttl = s.ttl_ms
         u_l, t_l = u.tolist(), t_frame.tolist()  # Python floats once, not element by element
         for i in seen:

@@ -172,15 +172,15 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     known = np.isfinite(shape).all(axis=1)
     if not known.any():
         return [None] * len(shape)
-    # max(s, 0) of the diagonal (np.maximum keeps max()'s result, -0.0 included)
-    sxx, syy = round2(np.maximum(shape[:, 0], 0.0)), round2(np.maximum(shape[:, 2], 0.0))
-    bound = np.sqrt(sxx * syy)
+    out = np.array(shape, float)  # max(s, 0) of the diagonal (np.maximum keeps max()'s
+    out[:, ::2] = np.maximum(out[:, ::2], 0.0)  # result, -0.0 included), all rounded at once
+    out = round2(out)
+    sxy, bound = out[:, 1], np.sqrt(out[:, 0] * out[:, 2])
     # min(max(sxy, -bound), bound) as Python gives it: of two equal values (0.0 and -0.0)
     # the first, where np.minimum would give the second
-    sxy = round2(shape[:, 1])
     sxy = np.where(-bound > sxy, -bound, sxy)
-    sxy = np.where(bound < sxy, bound, sxy)
-    rows = np.column_stack([sxx, sxy, syy]).tolist()
+    out[:, 1] = np.where(bound < sxy, bound, sxy)
+    rows = out.tolist()
     return [tuple(r) if ok else None for r, ok in zip(rows, known.tolist(), strict=True)]
 
 
@@ -194,7 +194,8 @@ def round2(x: np.ndarray) -> np.ndarray:
     frac = np.abs(y - np.trunc(y))
     odd = ~(np.abs(frac - 0.5) > 1e-6) | ~(np.abs(y) < 1e9)
     if odd.any():
+        flat, src = out.reshape(-1), x.reshape(-1)
         for i in np.flatnonzero(odd).tolist():
-            v = float(x[i])
-            out[i] = round(v, 2) if math.isfinite(v) else v
+            v = float(src[i])
+            flat[i] = round(v, 2) if math.isfinite(v) else v
     return out
