@@ -9,11 +9,13 @@ is ``lost`` and its controller must stop. Vectorised over robots; time is an arg
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated
 
 import msgspec
 import numpy as np
+from numba import njit
 
 
 def kalata_gains(sigma_w: float, sigma_n: float, dt: float) -> tuple[float, float]:
@@ -81,7 +83,9 @@ class Tracking(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 class PoseEstimator:
     """Alpha-beta filters on x, y and unwrapped phi for N robots."""
 
-    def __init__(self, n: int, cfg: EstimatorConfig | None = None) -> None:
+    def __init__(self, n: int, cfg: EstimatorConfig | None = None, *, warm: bool = True) -> None:
+        if warm:
+            warm_up()  # the filters' machine code loaded now, not in the first frame
         self.cfg = c = cfg or EstimatorConfig()
         (self.a_p, self.b_p), (self.a_h, self.b_h) = c.gains()
         self.pos = np.zeros((n, 2))
@@ -129,46 +133,121 @@ class PoseEstimator:
         """One frame at time ``t``: ``detected`` (N,) marks the robots with a measurement.
         ``size`` (N,) and ``shape`` (N, 3) are smoothed like each other (0.8 old, 0.2 new): a
         marker's apparent size changes slowly, its measurement jitters."""
-        detected = detected & np.isfinite(pos).all(axis=1) & np.isfinite(phi)
-        self.measured = detected
-        dt = np.maximum(self._elapsed(t), 1e-6)
-        pred_pos = self.pos + self.vel * dt[:, None]
-        pred_phi = self.phi + self.omega * dt
-        # Measurement heading unwrapped next to the prediction.
+        n = len(self.t)
+        pos, phi = _f64(pos).reshape(n, 2), _f64(phi).reshape(n)
+        no_size, no_shape = size is None, shape is None
+        size = _NONE1 if no_size else _f64(size).reshape(n)
+        shape = _NONE3 if no_shape else _f64(shape).reshape(n, 3)
+        detected, dt, pred_pos, pred_phi = _predict(
+            np.ascontiguousarray(detected, np.bool_), pos, phi, self.initialised, self.t,
+            self.pos, self.vel, self.phi, self.omega, float(t))  # fmt: skip
+        # Measurement heading unwrapped next to the prediction (numpy's exp and arctan2:
+        # the compiled ones differ from them in the last bits).
         turn = np.exp(1j * (phi - pred_phi))
         z_phi = pred_phi + np.arctan2(turn.imag, turn.real)  # np.angle, without its wrapper
-        r_pos = pos - pred_pos
-        r_phi = z_phi - pred_phi
-        upd = detected & self.initialised
-        new = detected & ~self.initialised
-        pos_c, vel_c = pred_pos + self.a_p * r_pos, self.vel + (self.b_p / dt)[:, None] * r_pos
-        phi_c, omega_c = pred_phi + self.a_h * r_phi, self.omega + self.b_h / dt * r_phi
-        if upd.all():  # the usual frame: every robot corrected, no selection needed
-            self.pos, self.vel, self.phi, self.omega = pos_c, vel_c, phi_c, omega_c
-        else:
-            self.pos = np.where(upd[:, None], pos_c, pred_pos)
-            self.vel = np.where(upd[:, None], vel_c, self.vel)
-            self.phi = np.where(upd, phi_c, pred_phi)
-            self.omega = np.where(upd, omega_c, self.omega)
-        # A first detection (or a reacquired lost track) restarts the filter at the measurement.
-        restart = new | (detected & self.lost)
-        if restart.any():  # rare: skip four array passes on the usual frame
-            self.pos = np.where(restart[:, None], pos, self.pos)
-            self.vel = np.where(restart[:, None], 0.0, self.vel)
-            self.phi = np.where(restart, phi, self.phi)
-            self.omega = np.where(restart, 0.0, self.omega)
-        if size is not None:
-            ok = detected & np.isfinite(size)
-            self.size = np.where(
-                ok, np.where(self.size > 0, 0.8 * self.size + 0.2 * size, size), self.size
-            )
-        if shape is not None:
-            shape = np.asarray(shape, float).reshape(-1, 3)
-            ok = (detected & np.isfinite(shape).all(axis=1))[:, None]
-            known = np.isfinite(self.shape).all(axis=1)[:, None]
-            smoothed = np.where(known, 0.8 * self.shape + 0.2 * shape, shape)
-            self.shape = np.where(ok, smoothed, self.shape)
-        self.initialised |= detected
-        self.t_seen = np.where(detected, t, self.t_seen)
-        self.t = np.full(len(self.t), t, dtype=float)
-        self.fresh = detected & ~restart
+        self.measured = detected
+        (self.pos, self.vel, self.phi, self.omega, self.size, self.shape, self.initialised,
+         self.t_seen, self.t, self.fresh) = _correct(
+            detected, dt, pred_pos, pred_phi, z_phi, pos, phi, size, no_size, shape,
+            no_shape, self.pos, self.vel, self.omega, self.size, self.shape, self.initialised,
+            self.t, self.t_seen, float(t), self.a_p, self.b_p, self.a_h, self.b_h,
+            self.cfg.lost_after_s)  # fmt: skip
+
+
+_NONE1, _NONE3 = np.zeros(0), np.zeros((0, 3))
+
+
+def _f64(x) -> np.ndarray:
+    """C-contiguous float64 (the one layout the kernels are compiled for)."""
+    return np.ascontiguousarray(x, np.float64)
+
+
+@njit(cache=True)
+def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t):
+    """The usable detections (finite position and heading), the time since each filter's
+    state (1 us at least; 0 where never initialised or without a time), and the
+    predictions there: ``(detected, dt, pred_pos, pred_phi)``."""
+    n = len(t_state)
+    ok, dt = np.empty(n, np.bool_), np.empty(n)
+    pred_pos, pred_phi = np.empty((n, 2)), np.empty(n)
+    for i in range(n):
+        finite = abs(pos[i, 0]) < math.inf and abs(pos[i, 1]) < math.inf
+        ok[i] = detected[i] and finite and abs(phi[i]) < math.inf
+        known = initialised[i] and t_state[i] == t_state[i]
+        d = t - t_state[i] if known else 0.0
+        d = d if d >= 1e-6 or d != d else 1e-6  # np.maximum(d, 1e-6)
+        dt[i] = d
+        pred_pos[i, 0] = x[i, 0] + vel[i, 0] * d
+        pred_pos[i, 1] = x[i, 1] + vel[i, 1] * d
+        pred_phi[i] = heading[i] + omega[i] * d
+    return ok, dt, pred_pos, pred_phi
+
+
+@njit(cache=True)
+def _correct(detected, dt, pred_pos, pred_phi, z_phi, pos, phi, size, no_size, shape,
+             no_shape, x, vel, omega, size_old, shape_old, initialised, t_state, t_seen, t,
+             a_p, b_p, a_h, b_h, lost_after):  # fmt: skip
+    """The alpha-beta correction of every filter with its prediction (``PoseEstimator``:
+    a first detection, or a lost track's, restarts it at the measurement), the size and
+    shape smoothing and the bookkeeping, as new arrays: ``(pos, vel, phi, omega, size,
+    shape, initialised, t_seen, t, fresh)``."""
+    n = len(dt)
+    o_pos, o_vel, o_phi, o_omega = np.empty((n, 2)), np.empty((n, 2)), np.empty(n), np.empty(n)
+    o_size, o_shape = size_old.copy(), shape_old.copy()
+    o_init, o_seen, o_t, fresh = (
+        np.empty(n, np.bool_),
+        np.empty(n),
+        np.full(n, t),
+        np.empty(n, np.bool_),
+    )
+    for i in range(n):
+        det, init = detected[i], initialised[i]
+        lost = (not init) or (t_state[i] - t_seen[i]) > lost_after
+        if det and init:  # corrected
+            for c in range(2):
+                r = pos[i, c] - pred_pos[i, c]
+                o_pos[i, c] = pred_pos[i, c] + a_p * r
+                o_vel[i, c] = vel[i, c] + (b_p / dt[i]) * r
+            r_phi = z_phi[i] - pred_phi[i]
+            o_phi[i] = pred_phi[i] + a_h * r_phi
+            o_omega[i] = omega[i] + b_h / dt[i] * r_phi
+        else:  # predicted
+            o_pos[i, 0], o_pos[i, 1] = pred_pos[i, 0], pred_pos[i, 1]
+            o_vel[i, 0], o_vel[i, 1] = vel[i, 0], vel[i, 1]
+            o_phi[i], o_omega[i] = pred_phi[i], omega[i]
+        restart = det and ((not init) or lost)
+        if restart:
+            o_pos[i, 0], o_pos[i, 1] = pos[i, 0], pos[i, 1]
+            o_vel[i, 0], o_vel[i, 1] = 0.0, 0.0
+            o_phi[i], o_omega[i] = phi[i], 0.0
+        if not no_size and det and abs(size[i]) < math.inf:
+            o_size[i] = 0.8 * size_old[i] + 0.2 * size[i] if size_old[i] > 0 else size[i]
+        if not no_shape and det:
+            new_ok = True
+            old_ok = True
+            for c in range(3):
+                new_ok = new_ok and abs(shape[i, c]) < math.inf
+                old_ok = old_ok and abs(shape_old[i, c]) < math.inf
+            if new_ok:
+                for c in range(3):
+                    s_new = shape[i, c]
+                    o_shape[i, c] = 0.8 * shape_old[i, c] + 0.2 * s_new if old_ok else s_new
+        o_init[i] = init or det
+        o_seen[i] = t if det else t_seen[i]
+        fresh[i] = det and not restart
+    return o_pos, o_vel, o_phi, o_omega, o_size, o_shape, o_init, o_seen, o_t, fresh
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads (the first time on a machine: compiles) the filter kernels, once per process."""
+    global _warm
+    if not _warm:
+        est = PoseEstimator(1, warm=False)
+        est.update(
+            0.0, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1), np.ones(1), np.ones((1, 3))
+        )
+        est.update(0.05, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1))
+        _warm = True
