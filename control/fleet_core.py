@@ -466,9 +466,12 @@ class FleetCore:
             k = np.ones(len(have))
             k[[j for j, ref in enumerate(live) if ref.waits]] = rate[waiting_refs]
             v, acc = k[:, None] * v, (k * k)[:, None] * acc
-        ref_p[have], ref_v[have], ref_a[have] = p, v, acc
-        active[have] = True
-        finished[have] = [ref.finished(x) for ref, x in zip(live, tau.tolist(), strict=True)]
+        at = slice(None) if len(have) == n else have  # every robot has one: no scatter
+        ref_p[at], ref_v[at], ref_a[at] = p, v, acc
+        active[at] = True
+        # (a reference without an end never finishes: its finished() need not be asked)
+        finished[at] = [ref.end_time is not None and ref.finished(x)
+                        for ref, x in zip(live, tau.tolist(), strict=True)]  # fmt: skip
         return ref_p, ref_v, ref_a, active, finished
 
     def _wait_rate(self, here: RefSample, pos: np.ndarray, seen: bool):

@@ -331,6 +331,28 @@ def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, d
     return out
 
 
+# -- references ---------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def circle_samples(centre, radius, omega, phase, t):
+    """``(p, v, a)`` (K, 2) of K circles at their times ``t`` (``trajectory.CircleBatch``:
+    ``CircleRef.sample``'s arithmetic, circle by circle)."""
+    k = len(t)
+    p, v, a = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+    for i in range(k):
+        w = omega[i] if t[i] > 0.0 else 0.0
+        th = phase[i] + omega[i] * _max(t[i], 0.0)
+        c, s = math.cos(th), math.sin(th)
+        r = radius[i]
+        rw = r * w
+        rww = rw * w
+        p[i, 0], p[i, 1] = centre[i, 0] + r * c, centre[i, 1] + r * -s
+        v[i, 0], v[i, 1] = rw * -s, rw * -c
+        a[i, 0], a[i, 1] = rww * -c, rww * s
+    return p, v, a
+
+
 # -- the tracking law --------------------------------------------------------------------
 
 
@@ -530,4 +552,5 @@ def warm_up() -> None:
     heading_speed_law(z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, one, z1, z1 + 1.0, z1 + 1.0,
                       np.ones((1, 5)), np.ones(5), 0.05)  # fmt: skip
     wheel_commands(z1, z1, one, 1.0)
+    circle_samples(z2, z1, z1, z1, z1)
     _warm = True

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control import kernels
 from control.specs import (
     CircleSpec,
     HoldSpec,
@@ -109,9 +110,10 @@ class CircleRef(Reference):
 
 
 class CircleBatch:
-    """Several circles sampled in one numpy pass, element for element the arithmetic of
-    :meth:`CircleRef.sample` (the same values): a fleet's circles cost one call, not three
-    small arrays and two scalar trigonometric calls per robot and frame."""
+    """Several circles sampled in one pass (``kernels.circle_samples``), circle by circle
+    the arithmetic of :meth:`CircleRef.sample` (the same values): a fleet's circles cost
+    one call, not three small arrays and two scalar trigonometric calls per robot and
+    frame."""
 
     def __init__(self, refs: Sequence[CircleRef]) -> None:
         self.refs = list(refs)
@@ -122,21 +124,7 @@ class CircleBatch:
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions, velocities and accelerations (K, 2) of circle ``k`` at ``t[k]``."""
-        w = np.where(t > 0.0, self._w, 0.0)
-        th = self._phase + self._w * np.maximum(t, 0.0)
-        c, s = np.cos(th), np.sin(th)
-        r, rw = self._r, self._r * w
-        p = self._c + r[:, None] * _columns(c, -s)
-        v = rw[:, None] * _columns(-s, -c)
-        a = (rw * w)[:, None] * _columns(-c, s)
-        return p, v, a
-
-
-def _columns(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """(K, 2) rows (x, y) (as ``np.column_stack``, cheaper)."""
-    out = np.empty((len(x), 2))
-    out[:, 0], out[:, 1] = x, y
-    return out
+        return kernels.circle_samples(self._c, self._r, self._w, self._phase, kernels.f64(t))
 
 
 class BatchSampler:

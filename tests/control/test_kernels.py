@@ -169,7 +169,8 @@ def test_after_warm_up_no_step_compiles_anything():
 
 def _dispatchers():
     names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
-             "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands")
+             "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands",
+             "circle_samples")
     return [(name, getattr(kernels, name)) for name in names]
 
 

@@ -5,7 +5,7 @@ import pytest
 from reference_helpers import FD_STEP_S, probe_times
 
 from control.specs import CircleSpec, HoldSpec, LineSpec, PolynomialSpec, WaypointsSpec
-from control.trajectory import make_reference
+from control.trajectory import BatchSampler, CircleRef, make_reference
 
 SPECS = [
     LineSpec(start=(100.0, 600.0), velocity=(13.0, -16.05)),
@@ -62,3 +62,23 @@ def test_waypoints_and_hold():
     hold = make_reference(HoldSpec(point=(5.0, 6.0)))
     assert hold.end_time is None and np.all(hold.sample(3).v == 0)
     np.testing.assert_allclose(hold.sample(3).p, [5, 6])
+
+
+def test_a_batch_samples_each_reference_as_it_samples_itself():
+    """BatchSampler (the fleet core's one call per frame): every reference, the circles
+    among them sampled together, gives the floats its own sample() gives, before its start
+    (t <= 0) too; a changed set of circles is not served from the kept batch."""
+    rng = np.random.default_rng(4)
+    refs = [make_reference(SPECS[i % len(SPECS)]) for i in range(14)]
+    sampler = BatchSampler()
+    for step in range(3):
+        t = rng.uniform(-2.0, 40.0, len(refs))
+        t[:2] = 0.0, -0.0
+        p, v, a = sampler.sample(refs, t)
+        for k, ref in enumerate(refs):
+            s = ref.sample(t[k])
+            for got, want in ((p[k], s.p), (v[k], s.v), (a[k], s.a)):
+                np.testing.assert_array_equal(got, want)
+        if step == 1:  # other circles, fewer of them
+            refs = [r for r in refs if not isinstance(r, CircleRef)] + [
+                make_reference(CircleSpec(center=(10.0, 20.0), radius=5.0, omega=1.0))]
