@@ -177,6 +177,7 @@ class FleetCore:
         self._together_keys: list[tuple[str, float]] = []
         self._obstacles = np.zeros((0, 3))
         self._elsewhere: dict[int, tuple[float, float]] = {}
+        self._no_others = Bodies.none()  # (the kernels only read it: not rebuilt per step)
         self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
@@ -375,7 +376,7 @@ class FleetCore:
             sh = self._seen_shape[i]
             rows.append((x, y, 0.0, 0.0, widest(sh[None])[0], False, self.robots[i], *sh))
         if not rows:
-            return Bodies.none()
+            return self._no_others
         a = np.array(rows, float)
         return Bodies(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5] > 0.5, a[:, 6], a[:, 7:10])
 
@@ -537,17 +538,6 @@ class FleetCore:
             self._gates.plan(i, self._refs[i])  # a formation or convoy keeps its own order
         return self._refs[i]
 
-    def _mode(self, i: int, active: bool, finished: bool, avoiding: bool) -> str:
-        if not active:
-            return "stopped" if self.halted[i] else "idle"
-        if self.blocked[i]:
-            return "blocked"
-        if avoiding:
-            return "avoiding"
-        if finished or isinstance(self._refs[i], HoldRef):
-            return "holding"
-        return "tracking"
-
     def _frame_states(
         self, seen: list[int], now: float, pos: np.ndarray, ref_p: np.ndarray,
         active: np.ndarray, finished: np.ndarray, avoiding: np.ndarray, u: list,
@@ -566,6 +556,7 @@ class FleetCore:
         finite = np.isfinite(table).all(axis=1).tolist()
         rows = table.tolist()
         act_l, fin_l, avo_l = active.tolist(), finished.tolist(), avoiding.tolist()
+        halted_l, blocked_l = self.halted.tolist(), self.blocked.tolist()
         states = []
         for i in seen:
             row, act, key = rows[i], act_l[i], self._key[i]
@@ -575,11 +566,12 @@ class FleetCore:
                 row = [_finite(x) for x in row]
             e, xd, yd, jv, jw, age, x, y, lag, psi, force = row
             age = max(age, 0.0) if age is not None else None
-            mode = self._mode(i, act, fin_l[i], avo_l[i])
+            mode = _mode(act, halted_l[i], blocked_l[i], avo_l[i],
+                         fin_l[i] or isinstance(self._refs[i], HoldRef))  # fmt: skip
             states.append(_robot_state(
                 self.robots[i], now, mode, key[0] if key else None, e if act else None,
                 xd if act else None, yd if act else None, jv, jw, u[i][0], u[i][1], age, age,
-                done, x, y, self._detail(i, mode), lag if key else None,
+                done, x, y, self._detail(i, mode) if blocked_l[i] else "", lag if key else None,
                 psi if key else None, force if key else None,
             ))  # fmt: skip
         return states
@@ -612,6 +604,19 @@ class FleetCore:
         gap = self.ctrl.safety.min_gap[i]
         near = f"; closest gap {gap:.0f} px" if np.isfinite(gap) else ""
         return f"no progress for {self._stalled[i]:.0f} s{near}"
+
+
+def _mode(active: bool, halted: bool, blocked: bool, avoiding: bool, holding: bool) -> str:
+    """A robot's mode from its flags (``holding``: its reference finished, or a hold)."""
+    if not active:
+        return "stopped" if halted else "idle"
+    if blocked:
+        return "blocked"
+    if avoiding:
+        return "avoiding"
+    if holding:
+        return "holding"
+    return "tracking"
 
 
 def _newest(times: list[float], default: float) -> float:
