@@ -19,7 +19,6 @@ import numpy as np
 from control import kernels
 from control.angles import heading_vector
 from control.avoidance import ImpedanceAvoidance
-from control.jacobian import update_jacobian
 from control.observer import MatchedRate, VelocityObserver
 from control.params import ControllerParams, Gains
 from control.safety import Bodies, SafetyLayer
@@ -88,6 +87,9 @@ class FleetController:
         self.u_plus = np.zeros(n)
         self.u_minus = np.zeros(n)
         self._law_prm: np.ndarray | None = None  # _law's constants, as the kernel takes them
+        self._est_prm: np.ndarray | None = None  # and _estimate's
+        self._no_matched = np.zeros((2, n))  # (no matched filter: the kernel's unused state)
+        self._no_matched_gains = self._matched_gains = np.ones((2, 2))
 
     def set_gains(self, slot: int, gains: Gains) -> None:
         self.gains[slot] = _gain_row(gains)
@@ -103,6 +105,7 @@ class FleetController:
         """Tells the estimator which alpha-beta gains filtered the measured rates."""
         (a_v, b_v), (a_w, b_w) = pos_gains, heading_gains
         self.matched = MatchedRate((2, self.n), _column(a_v, a_w), _column(b_v, b_w))
+        self._matched_gains = np.hstack([_column(a_v, a_w), _column(b_v, b_w)])
 
     def step(
         self,
@@ -125,17 +128,7 @@ class FleetController:
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh
-        # both estimates in one update: rows (v, omega), each with its own constants
-        n = self.n
-        model = np.concatenate((self.observer.v_w, self.observer.w_w)).reshape(2, n)
-        if self.matched is not None:
-            model = self.matched.update(model, dt)
-        j = update_jacobian(
-            np.concatenate((self.jv, self.jw)).reshape(2, n),
-            np.concatenate((v_meas, meas.omega)).reshape(2, n),
-            model, *self._estimator_rows, learn,
-        )  # fmt: skip
-        self.jv, self.jw = j[0], j[1]
+        self.jv, self.jw = self._estimate(v_meas, meas.omega, learn, dt)
 
         # The barrier's constraints first: its distances serve the impedance too.
         self.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
@@ -182,6 +175,23 @@ class FleetController:
         off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
         avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
         return Command(u_left, u_right, err, avoiding & go)
+
+    def _estimate(self, v_meas: np.ndarray, omega: np.ndarray, learn: np.ndarray, dt: float):
+        """The new ``(jv, jw)``: both estimates in one update (``jacobian.update_jacobian``,
+        rows v and omega, each with its own constants), the observer's rates seen through
+        the measurement's filter first where it is known (``observer.MatchedRate``)."""
+        f64, m = kernels.f64, self.matched
+        if self._est_prm is None:
+            alpha, eps, excite, (lo, hi) = self._estimator_rows
+            self._est_prm = np.hstack([alpha, eps, excite, lo, hi]).astype(float)
+        if m is None:
+            state = (False, *(self._no_matched,) * 4, self._no_matched_gains)
+        else:  # the kernel updates the filter's arrays in place
+            state = (True, *m.arrays(), self._matched_gains)
+        return kernels.jacobian_update(
+            f64(self.jv), f64(self.jw), f64(v_meas), f64(omega), f64(self.observer.v_w),
+            f64(self.observer.w_w), kernels.flags(learn), self._est_prm, *state, float(dt),
+        )  # fmt: skip
 
     def _law(self, vx, vy, ax, ay, v_r, phi_new, meas: Measurement, v_meas, dt: float):
         """``(phi_r, phi_r_rate_lp, phi_r_acc, u_plus, u_minus)``: the reference heading

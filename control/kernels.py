@@ -353,6 +353,39 @@ def circle_samples(centre, radius, omega, phase, t):
     return p, v, a
 
 
+# -- Jacobian estimation -----------------------------------------------------------------
+
+
+@njit(cache=True)
+def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integral, last,
+                    level, rate, m_gains, dt):  # fmt: skip
+    """Both Jacobian estimates of every robot (``FleetController.step``): the model's
+    rates ``(v_w, w_w)`` through ``observer.MatchedRate.update`` when ``matched`` (its
+    arrays (2, N) updated in place), then ``jacobian.update_jacobian``; rows (v, omega) of
+    ``est`` (2, 5): alpha, eps, excite, lower and upper bound, of ``m_gains`` (2, 2): the
+    filter's alpha and beta. Returns the new ``(jv, jw)``."""
+    n = len(jv)
+    out = np.empty((2, n))
+    for r in range(2):
+        alpha, eps, excite, lo, hi = est[r, 0], est[r, 1], est[r, 2], est[r, 3], est[r, 4]
+        for i in range(n):
+            model = v_w[i] if r == 0 else w_w[i]
+            if matched:
+                integral[r, i] += 0.5 * (model + last[r, i]) * dt
+                last[r, i] = model
+                pred = level[r, i] + rate[r, i] * dt
+                resid = integral[r, i] - pred
+                level[r, i] = pred + m_gains[r, 0] * resid
+                rate[r, i] = rate[r, i] + (m_gains[r, 1] / dt) * resid
+                model = rate[r, i]
+            j = jv[i] if r == 0 else jw[i]
+            meas = v_meas[i] if r == 0 else omega[i]
+            if learn[i] and abs(model) > excite and abs(meas) < math.inf:
+                j = j + alpha * model * (meas - model * j) / (eps + model * model)
+            out[r, i] = _min(_max(j, lo), hi)
+    return out[0], out[1]
+
+
 # -- the tracking law --------------------------------------------------------------------
 
 
@@ -553,4 +586,7 @@ def warm_up() -> None:
                       np.ones((1, 5)), np.ones(5), 0.05)  # fmt: skip
     wheel_commands(z1, z1, one, 1.0)
     circle_samples(z2, z1, z1, z1, z1)
+    m2 = np.zeros((2, 1))
+    jacobian_update(z1, z1, z1, z1, z1, z1, one, np.ones((2, 5)), True, m2, m2.copy(),
+                    m2.copy(), m2.copy(), np.ones((2, 2)), 0.05)  # fmt: skip
     _warm = True

@@ -60,6 +60,11 @@ class MatchedRate:
         self.rate = self.rate + (self.beta / dt) * resid
         return self.rate
 
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(integral, last, level, rate)``: the state :meth:`update` steps, for a caller
+        that steps it in place with the same arithmetic (``kernels.jacobian_update``)."""
+        return self.integral, self._last, self.level, self.rate
+
     def reset(self, mask: np.ndarray) -> None:
         for arr in (self.integral, self.level, self.rate, self._last):
             arr[..., mask] = 0.0

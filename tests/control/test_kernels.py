@@ -15,6 +15,8 @@ from numpy_oracle import NumpyImpedance, NumpySafetyLayer
 from control import kernels
 from control.avoidance import ImpedanceAvoidance
 from control.controller import FleetController, Measurement, Targets
+from control.jacobian import update_jacobian
+from control.observer import MatchedRate
 from control.params import Avoidance, ControllerParams, Safety
 from control.safety import Bodies, SafetyLayer
 
@@ -170,7 +172,7 @@ def test_after_warm_up_no_step_compiles_anything():
 def _dispatchers():
     names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
              "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands",
-             "circle_samples")
+             "circle_samples", "jacobian_update")
     return [(name, getattr(kernels, name)) for name in names]
 
 
@@ -203,3 +205,32 @@ def test_the_heading_and_speed_laws_and_the_mixing_give_numpys_floats_exactly():
     for a, b in zip(ctrl._mix(u_plus, u_minus, go), numpy_oracle.mix(ctrl, u_plus, u_minus, go),
                     strict=True):  # fmt: skip
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("matched", [False, True])
+def test_the_jacobian_kernel_gives_the_numpy_estimates_exactly(matched):
+    """kernels.jacobian_update: MatchedRate.update then update_jacobian of both rows, the
+    same floats over many steps (learning gated by freshness, excitation and finite
+    measurements; estimates projected onto their bounds)."""
+    rng = np.random.default_rng(21)
+    n = 300
+    ctrl = FleetController(n, ControllerParams())
+    if matched:
+        ctrl.match_measurement_filter((0.5, 0.2), (0.6, 0.3))
+    ref = MatchedRate((2, n), ctrl.matched.alpha, ctrl.matched.beta) if matched else None
+    j = np.stack([ctrl.jv, ctrl.jw])
+    for _ in range(30):
+        ctrl.observer.v_w, ctrl.observer.w_w = rng.normal(0, 0.5, n), rng.normal(0, 0.5, n)
+        v_meas, omega = rng.normal(0, 60, n), rng.normal(0, 1, n)
+        v_meas[rng.random(n) < 0.05] = np.nan
+        learn = rng.random(n) < 0.8
+        dt = float(rng.choice([0.05, 0.1]))
+        model = np.stack([ctrl.observer.v_w, ctrl.observer.w_w])
+        if matched:
+            model = ref.update(model, dt)
+        j = update_jacobian(j, np.stack([v_meas, omega]), model, *ctrl._estimator_rows, learn)
+        ctrl.jv, ctrl.jw = ctrl._estimate(v_meas, omega, learn, dt)
+        np.testing.assert_array_equal(ctrl.jv, j[0])
+        np.testing.assert_array_equal(ctrl.jw, j[1])
+    m = ctrl.params.model
+    assert (j[0] != m.jv0).any() and (j[1] != m.jw0).any()  # they learned
