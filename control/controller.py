@@ -119,7 +119,6 @@ class FleetController:
         """One step for every robot; ``others``: robots this controller does not drive;
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
         out (never the safety layer)."""
-        k, a = self.gains[:, 3], self.gains[:, 4]  # (k1, k2, k3: the heading and speed laws')
         usable = ~meas.lost
         go = usable & ref.active
         heading = heading_vector(meas.phi)
@@ -138,15 +137,12 @@ class FleetController:
             meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
             heading, self.safety.near,
         )  # fmt: skip
-        p_ref = ref.p + offset
-        v_ref = ref.v + offset_rate
-
-        # Kinematic law (3.1–3.2) and its exact time derivative.
-        x_err = p_ref - meas.pos
-        denom = a[:, None] + np.abs(x_err)
-        v_cr = v_ref + k[:, None] * x_err / denom
-        x_err_rate = v_ref - meas.vel
-        a_cr = ref.a + (k * a)[:, None] * x_err_rate / (denom * denom)
+        # Kinematic law (3.1–3.2) and its exact time derivative, towards the shifted reference.
+        f64 = kernels.f64
+        v_cr, a_cr = kernels.reference_velocity(
+            f64(ref.p), f64(ref.v), f64(ref.a), f64(offset), f64(offset_rate), f64(meas.pos),
+            f64(meas.vel), f64(self.gains),
+        )  # fmt: skip
         # Where the barrier would hold a robot back along the way it wants to go, it takes
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
@@ -154,11 +150,7 @@ class FleetController:
         self.safety.judge(heading, probes)
         self.detour = self._detour(speed, self.safety.probed, go, dt)
         # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
-        c, s = np.cos(-self.detour), np.sin(-self.detour)
-        vx, vy, ax, ay = v_cr[:, 0], v_cr[:, 1], a_cr[:, 0], a_cr[:, 1]
-        vx, vy = c * vx + s * vy, -s * vx + c * vy
-        ax, ay = c * ax + s * ay, -s * ax + c * ay
-        v_r = np.hypot(vx, vy)
+        vx, vy, ax, ay, v_r = kernels.turn_right(v_cr, a_cr, f64(self.detour))
         phi_new = np.arctan2(-vy, vx)
         # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
         # Heading law (3.18) and speed law (3.25), inverse dynamics with Ĵ (K = 1).

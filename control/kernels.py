@@ -390,6 +390,41 @@ def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integr
 
 
 @njit(cache=True)
+def reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains):
+    """The kinematic law (3.1–3.2) and its exact time derivative for every robot
+    (``FleetController.step``): the desired velocity ``v_cr`` and its rate ``a_cr`` (N, 2)
+    towards the reference shifted by the avoidance's offset; ``gains`` (N, 5): k1 k2 k3 k
+    a."""
+    n = len(pos)
+    v_cr, a_cr = np.empty((n, 2)), np.empty((n, 2))
+    for i in range(n):
+        k, a = gains[i, 3], gains[i, 4]
+        for c in range(2):
+            v_ref = ref_v[i, c] + offset_rate[i, c]
+            x_err = ref_p[i, c] + offset[i, c] - pos[i, c]
+            denom = a + abs(x_err)
+            v_cr[i, c] = v_ref + k * x_err / denom
+            a_cr[i, c] = ref_a[i, c] + (k * a) * (v_ref - vel[i, c]) / (denom * denom)
+    return v_cr, a_cr
+
+
+@njit(cache=True)
+def turn_right(v_cr, a_cr, detour):
+    """``rotate_image(v_cr, -detour)`` and the same of ``a_cr`` by components, and the
+    rotated velocity's module: ``(vx, vy, ax, ay, v_r)``."""
+    n = len(detour)
+    vx, vy, ax, ay, v_r = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        c, s = math.cos(-detour[i]), math.sin(-detour[i])
+        x, y = v_cr[i, 0], v_cr[i, 1]
+        vx[i], vy[i] = c * x + s * y, -s * x + c * y
+        x, y = a_cr[i, 0], a_cr[i, 1]
+        ax[i], ay[i] = c * x + s * y, -s * x + c * y
+        v_r[i] = math.hypot(vx[i], vy[i])
+    return vx, vy, ax, ay, v_r
+
+
+@njit(cache=True)
 def heading_speed_law(vx, vy, ax, ay, v_r, phi_new, phi_r, phi, omega, v_meas, primed,
                       rate_lp, jv, jw, gains, prm, dt):  # fmt: skip
     """The heading law (3.18) and speed law (3.25) of ``FleetController.step`` for every
@@ -586,6 +621,8 @@ def warm_up() -> None:
                       np.ones((1, 5)), np.ones(5), 0.05)  # fmt: skip
     wheel_commands(z1, z1, one, 1.0)
     circle_samples(z2, z1, z1, z1, z1)
+    v_cr, a_cr = reference_velocity(z2, z2, z2, z2, z2, z2, z2, np.ones((1, 5)))
+    turn_right(v_cr, a_cr, z1)
     m2 = np.zeros((2, 1))
     jacobian_update(z1, z1, z1, z1, z1, z1, one, np.ones((2, 5)), True, m2, m2.copy(),
                     m2.copy(), m2.copy(), np.ones((2, 2)), 0.05)  # fmt: skip

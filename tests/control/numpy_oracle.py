@@ -543,3 +543,23 @@ def mix(ctrl, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
     """``FleetController._mix`` of controller ``ctrl``, as numpy."""
     u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), ctrl.params.model.u_max)
     return (u_plus, u_minus, *to_wheels(u_plus, u_minus))
+
+
+def reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains):
+    """``kernels.reference_velocity``, as numpy (the kinematic law 3.1–3.2)."""
+    k, a = gains[:, 3], gains[:, 4]
+    v_ref = ref_v + offset_rate
+    x_err = ref_p + offset - pos
+    denom = a[:, None] + np.abs(x_err)
+    v_cr = v_ref + k[:, None] * x_err / denom
+    a_cr = ref_a + (k * a)[:, None] * (v_ref - vel) / (denom * denom)
+    return v_cr, a_cr
+
+
+def turn_right(v_cr, a_cr, detour):
+    """``kernels.turn_right``, as numpy."""
+    c, s = np.cos(-detour), np.sin(-detour)
+    vx, vy, ax, ay = v_cr[:, 0], v_cr[:, 1], a_cr[:, 0], a_cr[:, 1]
+    vx, vy = c * vx + s * vy, -s * vx + c * vy
+    ax, ay = c * ax + s * ay, -s * ax + c * ay
+    return vx, vy, ax, ay, np.hypot(vx, vy)

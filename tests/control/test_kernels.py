@@ -172,7 +172,7 @@ def test_after_warm_up_no_step_compiles_anything():
 def _dispatchers():
     names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
              "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands",
-             "circle_samples", "jacobian_update")
+             "circle_samples", "jacobian_update", "reference_velocity", "turn_right")
     return [(name, getattr(kernels, name)) for name in names]
 
 
@@ -234,3 +234,17 @@ def test_the_jacobian_kernel_gives_the_numpy_estimates_exactly(matched):
         np.testing.assert_array_equal(ctrl.jw, j[1])
     m = ctrl.params.model
     assert (j[0] != m.jv0).any() and (j[1] != m.jw0).any()  # they learned
+
+
+def test_the_kinematic_law_and_the_detour_turn_give_numpys_floats_exactly():
+    rng = np.random.default_rng(31)
+    n = 500
+    args = [rng.normal(0, s, (n, 2)) for s in (300, 20, 3, 10, 5, 300, 20)]
+    args.append(rng.uniform(0.5, 30.0, (n, 5)))
+    got, want = kernels.reference_velocity(*args), numpy_oracle.reference_velocity(*args)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    detour = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 2, n))
+    got, want = kernels.turn_right(*want, detour), numpy_oracle.turn_right(*want, detour)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
