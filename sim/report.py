@@ -210,9 +210,9 @@ def _fleet(h, scn: Scenario, obstacles=()) -> dict:
                  "min_pair_distance_m": None, "min_pair_distance_px": None,
                  "min_obstacle_clearance_m": None}  # fmt: skip
     if n >= 2:
-        iu = np.triu_indices(n, 1)
-        dm = np.linalg.norm(xy[:, :, None, :] - xy[:, None, :, :], axis=3)[:, iu[0], iu[1]]
-        dp = np.linalg.norm(px[:, :, None, :] - px[:, None, :, :], axis=3)[:, iu[0], iu[1]]
+        i, j = np.triu_indices(n, 1)  # each pair once: no (T, N, N) matrices to halve
+        dm = np.linalg.norm(xy[:, i] - xy[:, j], axis=2)
+        dp = np.linalg.norm(px[:, i] - px[:, j], axis=2)
         out["robot_collisions"] = _onsets(dm < 2.0 * scn.dynamics.body_radius)
         out["min_pair_distance_m"] = round(float(dm.min()), 4)
         out["min_pair_distance_px"] = round(float(dp.min()), 2)
