@@ -169,8 +169,10 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
     measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
     rounded matrix stays positive semi-definite; None where unknown."""
-    known = np.isfinite(shape).all(axis=1)
-    if not known.any():
+    finite = np.isfinite(shape)
+    every = bool(finite.all())  # the usual frame: every shape known
+    known = None if every else finite.all(axis=1)
+    if known is not None and not known.any():
         return [None] * len(shape)
     out = np.array(shape, float)  # max(s, 0) of the diagonal (np.maximum keeps max()'s
     out[:, ::2] = np.maximum(out[:, ::2], 0.0)  # result, -0.0 included), all rounded at once
@@ -181,6 +183,8 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     sxy = np.where(-bound > sxy, -bound, sxy)
     out[:, 1] = np.where(bound < sxy, bound, sxy)
     rows = out.tolist()
+    if every:
+        return list(map(tuple, rows))
     return [tuple(r) if ok else None for r, ok in zip(rows, known.tolist(), strict=True)]
 
 
@@ -192,7 +196,7 @@ def round2(x: np.ndarray) -> np.ndarray:
     y = x * 100.0
     out = np.rint(y) / 100.0
     frac = np.abs(y - np.trunc(y))
-    odd = ~(np.abs(frac - 0.5) > 1e-6) | ~(np.abs(y) < 1e9)
+    odd = ~((np.abs(frac - 0.5) > 1e-6) & (np.abs(y) < 1e9))
     if odd.any():
         flat, src = out.reshape(-1), x.reshape(-1)
         for i in np.flatnonzero(odd).tolist():
