@@ -174,8 +174,10 @@ def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | No
     known = None if every else finite.all(axis=1)
     if known is not None and not known.any():
         return [None] * len(shape)
-    out = np.array(shape, float)  # max(s, 0) of the diagonal (np.maximum keeps max()'s
-    out[:, ::2] = np.maximum(out[:, ::2], 0.0)  # result, -0.0 included), all rounded at once
+    out = np.where(finite, shape, 0.0)  # (unknown rows: None below, rounded as zeros)
+    # max(s, 0) of the diagonal (np.maximum keeps max()'s result, -0.0 included), then all
+    # rounded at once
+    out[:, ::2] = np.maximum(out[:, ::2], 0.0)
     out = round2(out)
     sxy, bound = out[:, 1], np.sqrt(out[:, 0] * out[:, 2])
     # min(max(sxy, -bound), bound) as Python gives it: of two equal values (0.0 and -0.0)
