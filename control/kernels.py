@@ -336,10 +336,11 @@ def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, d
 
 @njit(cache=True)
 def circle_samples(centre, radius, omega, phase, t):
-    """``(p, v, a)`` (K, 2) of K circles at their times ``t`` (``trajectory.CircleBatch``:
+    """``(p, v, a)`` (3, K, 2) of K circles at their times ``t`` (``trajectory.CircleBatch``:
     ``CircleRef.sample``'s arithmetic, circle by circle)."""
     k = len(t)
-    p, v, a = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+    out = np.empty((3, k, 2))  # one array: numba boxes each array it returns at a cost
+    p, v, a = out[0], out[1], out[2]
     for i in range(k):
         w = omega[i] if t[i] > 0.0 else 0.0
         th = phase[i] + omega[i] * _max(t[i], 0.0)
@@ -350,7 +351,7 @@ def circle_samples(centre, radius, omega, phase, t):
         p[i, 0], p[i, 1] = centre[i, 0] + r * c, centre[i, 1] + r * -s
         v[i, 0], v[i, 1] = rw * -s, rw * -c
         a[i, 0], a[i, 1] = rww * -c, rww * s
-    return p, v, a
+    return out
 
 
 # -- Jacobian estimation -----------------------------------------------------------------
@@ -363,7 +364,7 @@ def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integr
     rates ``(v_w, w_w)`` through ``observer.MatchedRate.update`` when ``matched`` (its
     arrays (2, N) updated in place), then ``jacobian.update_jacobian``; rows (v, omega) of
     ``est`` (2, 5): alpha, eps, excite, lower and upper bound, of ``m_gains`` (2, 2): the
-    filter's alpha and beta. Returns the new ``(jv, jw)``."""
+    filter's alpha and beta. Returns the new ``(jv, jw)`` as the rows of one array."""
     n = len(jv)
     out = np.empty((2, n))
     for r in range(2):
@@ -383,7 +384,7 @@ def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integr
             if learn[i] and abs(model) > excite and abs(meas) < math.inf:
                 j = j + alpha * model * (meas - model * j) / (eps + model * model)
             out[r, i] = _min(_max(j, lo), hi)
-    return out[0], out[1]
+    return out
 
 
 # -- the tracking law --------------------------------------------------------------------
@@ -393,10 +394,11 @@ def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integr
 def reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains):
     """The kinematic law (3.1–3.2) and its exact time derivative for every robot
     (``FleetController.step``): the desired velocity ``v_cr`` and its rate ``a_cr`` (N, 2)
-    towards the reference shifted by the avoidance's offset; ``gains`` (N, 5): k1 k2 k3 k
-    a."""
+    towards the reference shifted by the avoidance's offset (one (2, N, 2) array);
+    ``gains`` (N, 5): k1 k2 k3 k a."""
     n = len(pos)
-    v_cr, a_cr = np.empty((n, 2)), np.empty((n, 2))
+    out = np.empty((2, n, 2))
+    v_cr, a_cr = out[0], out[1]
     for i in range(n):
         k, a = gains[i, 3], gains[i, 4]
         for c in range(2):
@@ -405,15 +407,16 @@ def reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains
             denom = a + abs(x_err)
             v_cr[i, c] = v_ref + k * x_err / denom
             a_cr[i, c] = ref_a[i, c] + (k * a) * (v_ref - vel[i, c]) / (denom * denom)
-    return v_cr, a_cr
+    return out
 
 
 @njit(cache=True)
 def turn_right(v_cr, a_cr, detour):
     """``rotate_image(v_cr, -detour)`` and the same of ``a_cr`` by components, and the
-    rotated velocity's module: ``(vx, vy, ax, ay, v_r)``."""
+    rotated velocity's module: ``(vx, vy, ax, ay, v_r)``, the rows of one array."""
     n = len(detour)
-    vx, vy, ax, ay, v_r = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    out = np.empty((5, n))
+    vx, vy, ax, ay, v_r = out[0], out[1], out[2], out[3], out[4]
     for i in range(n):
         c, s = math.cos(-detour[i]), math.sin(-detour[i])
         x, y = v_cr[i, 0], v_cr[i, 1]
@@ -421,7 +424,7 @@ def turn_right(v_cr, a_cr, detour):
         x, y = a_cr[i, 0], a_cr[i, 1]
         ax[i], ay[i] = c * x + s * y, -s * x + c * y
         v_r[i] = math.hypot(vx[i], vy[i])
-    return vx, vy, ax, ay, v_r
+    return out
 
 
 @njit(cache=True)
@@ -432,11 +435,11 @@ def heading_speed_law(vx, vy, ax, ay, v_r, phi_new, phi_r, phi, omega, v_meas, p
     module ``v_r`` and heading ``phi_new`` (numpy's arctan2, worked out by the caller).
     ``gains`` (N, 5): k1 k2 k3 k a; ``prm``: v_r_min, phi_r_rate_max, phi_dd_tau, T_w, T_v.
     Returns the reference heading, the filtered rate's new state and derivative, and the
-    unsaturated ``(u_plus, u_minus)``."""
+    unsaturated ``(u_plus, u_minus)``: the rows of one array."""
     n = len(vx)
     v_r_min, rate_max, tau, t_w, t_v = prm[0], prm[1], prm[2], prm[3], prm[4]
-    out_phi, out_lp, out_acc = np.empty(n), np.empty(n), np.empty(n)
-    u_plus, u_minus = np.empty(n), np.empty(n)
+    out = np.empty((5, n))
+    out_phi, out_lp, out_acc, u_plus, u_minus = out[0], out[1], out[2], out[3], out[4]
     for i in range(n):
         moving = v_r[i] > v_r_min
         ref = phi_new[i] if moving or phi_r[i] != phi_r[i] else phi_r[i]
@@ -453,16 +456,16 @@ def heading_speed_law(vx, vy, ax, ay, v_r, phi_new, phi_r, phi, omega, v_meas, p
         u_minus[i] = (t_w * (acc + k2 * (rate - omega[i]) + k3 * phi_err) + omega[i]) / jw[i]
         v_err = v_r[i] - v_meas[i]
         u_plus[i] = (t_v * (v_r_rate + k1 * v_err * math.cos(phi_err)) + v_meas[i]) / jv[i]
-    return out_phi, out_lp, out_acc, u_plus, u_minus
+    return out
 
 
 @njit(cache=True)
 def wheel_commands(u_plus, u_minus, go, u_max):
     """``mixing.saturate`` then ``mixing.to_wheels`` of every robot (``u_minus`` zero where
-    it does not ``go``): ``(u_plus, u_minus, u_left, u_right)``."""
+    it does not ``go``): ``(u_plus, u_minus, u_left, u_right)``, the rows of one array."""
     n = len(u_plus)
-    up, um = np.empty(n), np.empty(n)
-    left, right = np.empty(n), np.empty(n)
+    out = np.empty((4, n))
+    up, um, left, right = out[0], out[1], out[2], out[3]
     lim = 2.0 * u_max
     for i in range(n):
         p = u_plus[i]
@@ -474,7 +477,7 @@ def wheel_commands(u_plus, u_minus, go, u_max):
         p = _min(_max(p, -room), room)
         up[i], um[i] = p, m
         left[i], right[i] = 0.5 * (p - m), 0.5 * (p + m)
-    return up, um, left, right
+    return out
 
 
 # -- the impedance ------------------------------------------------------------------------

@@ -138,20 +138,24 @@ class PoseEstimator:
         no_size, no_shape = size is None, shape is None
         size = _NONE1 if no_size else _f64(size).reshape(n)
         shape = _NONE3 if no_shape else _f64(shape).reshape(n, 3)
-        detected, dt, pred_pos, pred_phi = _predict(
+        detected, pred = _predict(
             np.ascontiguousarray(detected, np.bool_), pos, phi, self.initialised, self.t,
-            self.pos, self.vel, self.phi, self.omega, float(t))  # fmt: skip
+            self.pos, self.vel, self.phi, self.omega, float(t),
+        )  # fmt: skip
         # Measurement heading unwrapped next to the prediction (numpy's exp and arctan2:
         # the compiled ones differ from them in the last bits).
+        pred_phi = pred[3]
         turn = np.exp(1j * (phi - pred_phi))
         z_phi = pred_phi + np.arctan2(turn.imag, turn.real)  # np.angle, without its wrapper
         self.measured = detected
-        (self.pos, self.vel, self.phi, self.omega, self.size, self.shape, self.initialised,
-         self.t_seen, self.t, self.fresh) = _correct(
-            detected, dt, pred_pos, pred_phi, z_phi, pos, phi, size, no_size, shape,
-            no_shape, self.pos, self.vel, self.omega, self.size, self.shape, self.initialised,
-            self.t, self.t_seen, float(t), self.a_p, self.b_p, self.a_h, self.b_h,
-            self.cfg.lost_after_s)  # fmt: skip
+        motion, rest, self.shape, flags = _correct(
+            detected, pred, z_phi, pos, phi, size, no_size, shape, no_shape, self.vel,
+            self.omega, self.size, self.shape, self.initialised, self.t, self.t_seen, float(t),
+            self.a_p, self.b_p, self.a_h, self.b_h, self.cfg.lost_after_s,
+        )  # fmt: skip
+        self.pos, self.vel = motion[0], motion[1]
+        self.phi, self.omega, self.size, self.t_seen, self.t = rest
+        self.initialised, self.fresh = flags[0], flags[1]
 
 
 _NONE1, _NONE3 = np.zeros(0), np.zeros((0, 3))
@@ -164,62 +168,59 @@ def _f64(x) -> np.ndarray:
 
 @njit(cache=True)
 def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t):
-    """The usable detections (finite position and heading), the time since each filter's
-    state (1 us at least; 0 where never initialised or without a time), and the
-    predictions there: ``(detected, dt, pred_pos, pred_phi)``."""
+    """The usable detections (finite position and heading), and (4, N) rows: the time
+    since each filter's state (1 us at least; 0 where never initialised or without a
+    time), and the predictions there, x, y and heading. (Few arrays out: numba boxes each
+    one it returns at a cost.)"""
     n = len(t_state)
-    ok, dt = np.empty(n, np.bool_), np.empty(n)
-    pred_pos, pred_phi = np.empty((n, 2)), np.empty(n)
+    ok, pred = np.empty(n, np.bool_), np.empty((4, n))
     for i in range(n):
         finite = abs(pos[i, 0]) < math.inf and abs(pos[i, 1]) < math.inf
         ok[i] = detected[i] and finite and abs(phi[i]) < math.inf
         known = initialised[i] and t_state[i] == t_state[i]
         d = t - t_state[i] if known else 0.0
         d = d if d >= 1e-6 or d != d else 1e-6  # np.maximum(d, 1e-6)
-        dt[i] = d
-        pred_pos[i, 0] = x[i, 0] + vel[i, 0] * d
-        pred_pos[i, 1] = x[i, 1] + vel[i, 1] * d
-        pred_phi[i] = heading[i] + omega[i] * d
-    return ok, dt, pred_pos, pred_phi
+        pred[0, i] = d
+        pred[1, i] = x[i, 0] + vel[i, 0] * d
+        pred[2, i] = x[i, 1] + vel[i, 1] * d
+        pred[3, i] = heading[i] + omega[i] * d
+    return ok, pred
 
 
 @njit(cache=True)
-def _correct(detected, dt, pred_pos, pred_phi, z_phi, pos, phi, size, no_size, shape,
-             no_shape, x, vel, omega, size_old, shape_old, initialised, t_state, t_seen, t,
-             a_p, b_p, a_h, b_h, lost_after):  # fmt: skip
+def _correct(detected, pred, z_phi, pos, phi, size, no_size, shape, no_shape, vel, omega,
+             size_old, shape_old, initialised, t_state, t_seen, t, a_p, b_p, a_h, b_h,
+             lost_after):  # fmt: skip
     """The alpha-beta correction of every filter with its prediction (``PoseEstimator``:
     a first detection, or a lost track's, restarts it at the measurement), the size and
-    shape smoothing and the bookkeeping, as new arrays: ``(pos, vel, phi, omega, size,
-    shape, initialised, t_seen, t, fresh)``."""
-    n = len(dt)
-    o_pos, o_vel, o_phi, o_omega = np.empty((n, 2)), np.empty((n, 2)), np.empty(n), np.empty(n)
-    o_size, o_shape = size_old.copy(), shape_old.copy()
-    o_init, o_seen, o_t, fresh = (
-        np.empty(n, np.bool_),
-        np.empty(n),
-        np.full(n, t),
-        np.empty(n, np.bool_),
-    )
+    shape smoothing and the bookkeeping, as new arrays: ``(pos, vel)`` (2, N, 2), ``(phi,
+    omega, size, t_seen, t)`` (5, N), the shapes (N, 3), ``(initialised, fresh)`` (2, N)."""
+    n = len(t_state)
+    motion, rest = np.empty((2, n, 2)), np.empty((5, n))
+    o_pos, o_vel = motion[0], motion[1]
+    o_phi, o_omega, o_size, o_seen, o_t = rest[0], rest[1], rest[2], rest[3], rest[4]
+    o_shape, flags = shape_old.copy(), np.empty((2, n), np.bool_)
     for i in range(n):
-        det, init = detected[i], initialised[i]
+        det, init, dt = detected[i], initialised[i], pred[0, i]
         lost = (not init) or (t_state[i] - t_seen[i]) > lost_after
         if det and init:  # corrected
             for c in range(2):
-                r = pos[i, c] - pred_pos[i, c]
-                o_pos[i, c] = pred_pos[i, c] + a_p * r
-                o_vel[i, c] = vel[i, c] + (b_p / dt[i]) * r
-            r_phi = z_phi[i] - pred_phi[i]
-            o_phi[i] = pred_phi[i] + a_h * r_phi
-            o_omega[i] = omega[i] + b_h / dt[i] * r_phi
+                r = pos[i, c] - pred[1 + c, i]
+                o_pos[i, c] = pred[1 + c, i] + a_p * r
+                o_vel[i, c] = vel[i, c] + (b_p / dt) * r
+            r_phi = z_phi[i] - pred[3, i]
+            o_phi[i] = pred[3, i] + a_h * r_phi
+            o_omega[i] = omega[i] + b_h / dt * r_phi
         else:  # predicted
-            o_pos[i, 0], o_pos[i, 1] = pred_pos[i, 0], pred_pos[i, 1]
+            o_pos[i, 0], o_pos[i, 1] = pred[1, i], pred[2, i]
             o_vel[i, 0], o_vel[i, 1] = vel[i, 0], vel[i, 1]
-            o_phi[i], o_omega[i] = pred_phi[i], omega[i]
+            o_phi[i], o_omega[i] = pred[3, i], omega[i]
         restart = det and ((not init) or lost)
         if restart:
             o_pos[i, 0], o_pos[i, 1] = pos[i, 0], pos[i, 1]
             o_vel[i, 0], o_vel[i, 1] = 0.0, 0.0
             o_phi[i], o_omega[i] = phi[i], 0.0
+        o_size[i] = size_old[i]
         if not no_size and det and abs(size[i]) < math.inf:
             o_size[i] = 0.8 * size_old[i] + 0.2 * size[i] if size_old[i] > 0 else size[i]
         if not no_shape and det:
@@ -232,10 +233,11 @@ def _correct(detected, dt, pred_pos, pred_phi, z_phi, pos, phi, size, no_size, s
                 for c in range(3):
                     s_new = shape[i, c]
                     o_shape[i, c] = 0.8 * shape_old[i, c] + 0.2 * s_new if old_ok else s_new
-        o_init[i] = init or det
         o_seen[i] = t if det else t_seen[i]
-        fresh[i] = det and not restart
-    return o_pos, o_vel, o_phi, o_omega, o_size, o_shape, o_init, o_seen, o_t, fresh
+        o_t[i] = t
+        flags[0, i] = init or det
+        flags[1, i] = det and not restart
+    return motion, rest, o_shape, flags
 
 
 _warm = False
