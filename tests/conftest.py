@@ -2,9 +2,14 @@
 
 
 def pytest_sessionstart(session) -> None:
-    """Compiles (or loads from numba's on-disk cache) the control kernels once, before any
-    test spawns a process: on a fresh checkout the first compile takes 10-20 s, and a
-    subprocess that had to do it would eat into its test's time bounds."""
+    """Compiles (or loads from numba's on-disk cache) the compiled kernels once, before
+    any test spawns a process: the control step's, the physics' integrator and the vision
+    filters'. On a fresh checkout the first compile takes 10-20 s, and a subprocess that
+    had to do it would eat into its test's time bounds."""
     from control.kernels import warm_up
+    from sim.physics import warm_up as warm_up_physics
+    from vision.estimation import warm_up as warm_up_filters
 
     warm_up()
+    warm_up_physics()
+    warm_up_filters()
