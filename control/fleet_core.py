@@ -248,11 +248,9 @@ class FleetCore:
         lost = np.ones(n, bool)
         t_frame = np.full(n, np.nan)
         seen, rows = [], []  # one row per usable pose, into the arrays at once
-        for i, rid in enumerate(self.robots):
-            rp = poses.get(rid)
-            if not self._usable(rid, rp, now):
+        for i, p in enumerate(self._usable_poses(poses, now)):
+            if p is None:
                 continue
-            p = rp.pose
             if p.vx is not None and p.vy is not None:
                 vx, vy = p.vx, p.vy
             else:  # a unicycle moves along its image heading
@@ -319,8 +317,8 @@ class FleetCore:
         """Stop (repeated every ``stop_resend_s``) and ``lost`` for every robot whose pose is
         missing, stale or unusable; call it between frames, so a silent camera stops all."""
         out = Output()
-        for i, rid in enumerate(self.robots):
-            if self._usable(rid, poses.get(rid), now):
+        for i, p in enumerate(self._usable_poses(poses, now)):
+            if p is not None:
                 continue
             if self._stopped[i] and now - self._last_stop[i] < self.settings.stop_resend_s:
                 continue
@@ -379,6 +377,22 @@ class FleetCore:
             return self._no_others
         a = np.array(rows, float)
         return Bodies(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5] > 0.5, a[:, 6], a[:, 7:10])
+
+    def _usable_poses(self, poses: Mapping[int, ReceivedPose], now: float) -> list[Pose | None]:
+        """Each robot's pose where :meth:`_usable` takes it, else None, in slot order: one
+        pass over the fleet with the settings read once (every frame, for every robot)."""
+        s = self.settings
+        stale_s, latest = s.pose_stale_s, now + s.max_ahead_s
+        out: list[Pose | None] = []
+        for rid in self.robots:
+            rp = poses.get(rid)
+            p = None if rp is None else rp.pose
+            if p is not None and not (
+                p.rid == rid and now - rp.t_recv <= stale_s and p.t <= latest and p.quality > 0.0
+            ):
+                p = None
+            out.append(p)
+        return out
 
     def _usable(self, rid: int, rp: ReceivedPose | None, now: float) -> bool:
         """A pose that counts: this robot's, recent on arrival, not from the future, with a
