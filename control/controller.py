@@ -17,10 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import kernels
-from control.angles import heading_vector, wrap
+from control.angles import heading_vector
 from control.avoidance import ImpedanceAvoidance
-from control.jacobian import update_jacobian
-from control.mixing import saturate, to_wheels
 from control.observer import MatchedRate, VelocityObserver
 from control.params import ControllerParams, Gains
 from control.safety import Bodies, SafetyLayer
@@ -88,6 +86,10 @@ class FleetController:
         self._primed = np.zeros(n, bool)
         self.u_plus = np.zeros(n)
         self.u_minus = np.zeros(n)
+        self._law_prm: np.ndarray | None = None  # _law's constants, as the kernel takes them
+        self._est_prm: np.ndarray | None = None  # and _estimate's
+        self._no_matched = np.zeros((2, n))  # (no matched filter: the kernel's unused state)
+        self._no_matched_gains = self._matched_gains = np.ones((2, 2))
 
     def set_gains(self, slot: int, gains: Gains) -> None:
         self.gains[slot] = _gain_row(gains)
@@ -103,6 +105,7 @@ class FleetController:
         """Tells the estimator which alpha-beta gains filtered the measured rates."""
         (a_v, b_v), (a_w, b_w) = pos_gains, heading_gains
         self.matched = MatchedRate((2, self.n), _column(a_v, a_w), _column(b_v, b_w))
+        self._matched_gains = np.hstack([_column(a_v, a_w), _column(b_v, b_w)])
 
     def step(
         self,
@@ -116,26 +119,15 @@ class FleetController:
         """One step for every robot; ``others``: robots this controller does not drive;
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
         out (never the safety layer)."""
-        p = self.params
-        k1, k2, k3, k, a = self.gains.T
         usable = ~meas.lost
         go = usable & ref.active
         heading = heading_vector(meas.phi)
-        v_meas = np.einsum("ij,ij->i", meas.vel, heading)  # signed along the heading
+        vel = meas.vel  # signed along the heading (einsum's floats, by components)
+        v_meas = vel[:, 0] * heading[:, 0] + vel[:, 1] * heading[:, 1]
 
         # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
         learn = self.adapt & usable & meas.fresh
-        # both estimates in one update: rows (v, omega), each with its own constants
-        n = self.n
-        model = np.concatenate((self.observer.v_w, self.observer.w_w)).reshape(2, n)
-        if self.matched is not None:
-            model = self.matched.update(model, dt)
-        j = update_jacobian(
-            np.concatenate((self.jv, self.jw)).reshape(2, n),
-            np.concatenate((v_meas, meas.omega)).reshape(2, n),
-            model, *self._estimator_rows, learn,
-        )  # fmt: skip
-        self.jv, self.jw = j[0], j[1]
+        self.jv, self.jw = self._estimate(v_meas, meas.omega, learn, dt)
 
         # The barrier's constraints first: its distances serve the impedance too.
         self.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
@@ -145,15 +137,12 @@ class FleetController:
             meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
             heading, self.safety.near,
         )  # fmt: skip
-        p_ref = ref.p + offset
-        v_ref = ref.v + offset_rate
-
-        # Kinematic law (3.1–3.2) and its exact time derivative.
-        x_err = p_ref - meas.pos
-        denom = a[:, None] + np.abs(x_err)
-        v_cr = v_ref + k[:, None] * x_err / denom
-        x_err_rate = v_ref - meas.vel
-        a_cr = ref.a + (k * a)[:, None] * x_err_rate / (denom * denom)
+        # Kinematic law (3.1–3.2) and its exact time derivative, towards the shifted reference.
+        f64 = kernels.f64
+        v_cr, a_cr = kernels.reference_velocity(
+            f64(ref.p), f64(ref.v), f64(ref.a), f64(offset), f64(offset_rate), f64(meas.pos),
+            f64(meas.vel), f64(self.gains),
+        )  # fmt: skip
         # Where the barrier would hold a robot back along the way it wants to go, it takes
         # the first way to its right that is open: one passing side for everyone, so a jam
         # unwinds as a roundabout instead of a standstill.
@@ -161,48 +150,65 @@ class FleetController:
         self.safety.judge(heading, probes)
         self.detour = self._detour(speed, self.safety.probed, go, dt)
         # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
-        c, s = np.cos(-self.detour), np.sin(-self.detour)
-        vx, vy, ax, ay = v_cr[:, 0], v_cr[:, 1], a_cr[:, 0], a_cr[:, 1]
-        vx, vy = c * vx + s * vy, -s * vx + c * vy
-        ax, ay = c * ax + s * ay, -s * ax + c * ay
-        v_r = np.hypot(vx, vy)
-        moving = v_r > p.v_r_min
+        vx, vy, ax, ay, v_r = kernels.turn_right(v_cr, a_cr, f64(self.detour))
         phi_new = np.arctan2(-vy, vx)
-        phi_r = np.where(moving | np.isnan(self.phi_r), phi_new, self.phi_r)
-        phi_r = np.where(np.isnan(phi_r), meas.phi, phi_r)
-        v2 = np.maximum(v_r * v_r, 1e-9)
-        phi_r_rate = np.where(moving, (vy * ax - vx * ay) / v2, 0.0)
-        phi_r_rate = np.minimum(np.maximum(phi_r_rate, -p.phi_r_rate_max), p.phi_r_rate_max)
-        v_r_rate = np.where(moving, (vx * ax + vy * ay) / np.maximum(v_r, 1e-9), 0.0)
         # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
-        fresh_start = ~self._primed
-        self.phi_r_rate_lp = np.where(fresh_start, phi_r_rate, self.phi_r_rate_lp)
-        self.phi_r_acc = (phi_r_rate - self.phi_r_rate_lp) / p.phi_dd_tau
-        self.phi_r_rate_lp += self.phi_r_acc * dt
-
         # Heading law (3.18) and speed law (3.25), inverse dynamics with Ĵ (K = 1).
-        m = p.model
-        phi_err = wrap(phi_r - meas.phi)
-        phi_err_rate = phi_r_rate - meas.omega
-        u_minus = (
-            m.T_w * (self.phi_r_acc + k2 * phi_err_rate + k3 * phi_err) + meas.omega
-        ) / self.jw
-        v_err = v_r - v_meas
-        u_plus = (m.T_v * (v_r_rate + k1 * v_err * np.cos(phi_err)) + v_meas) / self.jv
-
+        phi_r, self.phi_r_rate_lp, self.phi_r_acc, u_plus, u_minus = self._law(
+            vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt)  # fmt: skip
         # The safety layer bounds the speed along the heading; turning stays free.
         u_plus = np.where(go, self.safety.apply(u_plus * self.jv) / self.jv, 0.0)
-        u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), m.u_max)
+        u_plus, u_minus, u_left, u_right = self._mix(u_plus, u_minus, go)
         self.u_plus, self.u_minus = u_plus, u_minus
         self.observer.advance(u_plus, u_minus, dt)
         self.phi_r = np.where(usable, phi_r, self.phi_r)
         self._primed = go.copy()  # a robot that stops restarts its filtered derivative
-        u_left, u_right = to_wheels(u_plus, u_minus)
         err = np.hypot(*(ref.p - meas.pos).T)
         off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
         avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
         return Command(u_left, u_right, err, avoiding & go)
 
+    def _estimate(self, v_meas: np.ndarray, omega: np.ndarray, learn: np.ndarray, dt: float):
+        """The new ``(jv, jw)``: both estimates in one update (``jacobian.update_jacobian``,
+        rows v and omega, each with its own constants), the observer's rates seen through
+        the measurement's filter first where it is known (``observer.MatchedRate``)."""
+        f64, m = kernels.f64, self.matched
+        if self._est_prm is None:
+            alpha, eps, excite, (lo, hi) = self._estimator_rows
+            self._est_prm = np.hstack([alpha, eps, excite, lo, hi]).astype(float)
+        if m is None:
+            state = (False, *(self._no_matched,) * 4, self._no_matched_gains)
+        else:  # the kernel updates the filter's arrays in place
+            state = (True, *m.arrays(), self._matched_gains)
+        return kernels.jacobian_update(
+            f64(self.jv), f64(self.jw), f64(v_meas), f64(omega), f64(self.observer.v_w),
+            f64(self.observer.w_w), kernels.flags(learn), self._est_prm, *state, float(dt),
+        )  # fmt: skip
+
+    def _law(self, vx, vy, ax, ay, v_r, phi_new, meas: Measurement, v_meas, dt: float):
+        """``(phi_r, phi_r_rate_lp, phi_r_acc, u_plus, u_minus)``: the reference heading
+        (held while the reference velocity is below ``v_r_min``), its rate's filtered
+        derivative (restarted for a robot that was stopped) and the inverse-dynamics
+        heading and speed laws (3.18, 3.25) with the estimated Jacobians, unsaturated."""
+        p = self.params
+        if self._law_prm is None:
+            m = p.model
+            self._law_prm = np.array([p.v_r_min, p.phi_r_rate_max, p.phi_dd_tau, m.T_w, m.T_v])
+        f64 = kernels.f64
+        return kernels.heading_speed_law(
+            f64(vx), f64(vy), f64(ax), f64(ay), f64(v_r), f64(phi_new), f64(self.phi_r),
+            f64(meas.phi), f64(meas.omega), f64(v_meas), kernels.flags(self._primed),
+            f64(self.phi_r_rate_lp), f64(self.jv), f64(self.jw), f64(self.gains),
+            self._law_prm, float(dt),
+        )  # fmt: skip
+
+    def _mix(self, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
+        """``(u_plus, u_minus, u_left, u_right)``: saturated with heading priority
+        (``control.mixing.saturate``, ``u_minus`` zero where the robot does not go) and
+        mixed to the wheels (``to_wheels``)."""
+        return kernels.wheel_commands(
+            kernels.f64(u_plus), kernels.f64(u_minus), kernels.flags(go), self.params.model.u_max
+        )
 
     def _detour_probes(self, v_cr: np.ndarray):
         """``(speed, probes)`` of the desired velocities: the directions the detour

@@ -30,7 +30,7 @@ from control.passage import OneWayGates, find_gates
 from control.plan import build_references
 from control.safety import Bodies, widest
 from control.specs import GainOverrides
-from control.trajectory import HoldRef, Reference, RefSample
+from control.trajectory import BatchSampler, HoldRef, Reference, RefSample
 
 FRESH_QUALITY = 0.99  # a pose at least this good was measured this frame, not predicted
 
@@ -165,6 +165,7 @@ class FleetCore:
         self._assignment: list[Assignment | None] = [None] * n
         self._refs: list[Reference | None] = [None] * n
         self._mission_refs: dict[tuple[str, float], dict[int, Reference]] = {}
+        self._sampler = BatchSampler()  # the references of a frame, sampled together
         self._tau = np.full(n, np.nan)  # s, each robot's progress along its reference
         self._stalled = np.zeros(n)  # s without progress while its reference waits
         self._best_left = np.full(n, np.nan)  # px, closest it came to its reference's end
@@ -173,8 +174,10 @@ class FleetCore:
         self.lag_s = np.zeros(n)  # how long the robot has made its reference wait
         self.blocked = np.zeros(n, bool)
         self._key: list[tuple[str, float] | None] = [None] * n  # (mission id, t_start)
+        self._together_keys: list[tuple[str, float]] = []
         self._obstacles = np.zeros((0, 3))
         self._elsewhere: dict[int, tuple[float, float]] = {}
+        self._no_others = Bodies.none()  # (the kernels only read it: not rebuilt per step)
         self._gates = OneWayGates()  # narrow gaps between obstacles: keep right, one way
         self._stopped = np.zeros(n, bool)  # the stale-pose stop is in force
         self._last_stop = np.full(n, -np.inf)
@@ -211,6 +214,7 @@ class FleetCore:
             {k for k, a in zip(self._key, self._assignment, strict=True)
              if k is not None and _together(a)}))}  # fmt: skip
         self.ctrl.safety.group = np.array([groups.get(k, -1) for k in self._key])
+        self._together_keys = list(groups)  # the missions whose robots share one progress
         overrides = None if assignment is None else assignment.mission.gains
         self.ctrl.set_gains(i, _gains(self.params.gains, overrides))
         return True
@@ -244,11 +248,9 @@ class FleetCore:
         lost = np.ones(n, bool)
         t_frame = np.full(n, np.nan)
         seen, rows = [], []  # one row per usable pose, into the arrays at once
-        for i, rid in enumerate(self.robots):
-            rp = poses.get(rid)
-            if not self._usable(rid, rp, now):
+        for i, p in enumerate(self._usable_poses(poses, now)):
+            if p is None:
                 continue
-            p = rp.pose
             if p.vx is not None and p.vy is not None:
                 vx, vy = p.vx, p.vy
             else:  # a unicycle moves along its image heading
@@ -259,22 +261,24 @@ class FleetCore:
                          p.t, fresh_i))  # fmt: skip
         if seen:
             a = np.array(rows, float)
-            pos[seen], vel[seen], phi[seen], omega[seen] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
-            size[seen], shape[seen], t_frame[seen] = a[:, 6], a[:, 7:10], a[:, 10]
-            fresh[seen], lost[seen] = a[:, 11] > 0.5, False
-        self._seen_pos[~lost], self._seen_shape[~lost], self._seen_t[~lost] = (
-            pos[~lost],
-            shape[~lost],
+            at = slice(None) if len(seen) == n else seen  # every robot seen: no gather
+            pos[at], vel[at], phi[at], omega[at] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
+            size[at], shape[at], t_frame[at] = a[:, 6], a[:, 7:10], a[:, 10]
+            fresh[at], lost[at] = a[:, 11] > 0.5, False
+        here = ~lost
+        self._seen_pos[here], self._seen_shape[here], self._seen_t[here] = (
+            pos[here],
+            shape[here],
             now,
         )
         others = self._others(poses, lost, now)
         s = self.settings
-        frame_t = float(np.nanmax(t_frame)) if np.isfinite(t_frame).any() else now
+        frame_t = _newest(t_frame.tolist(), now)
         dt = s.dt_default_s if self._last_frame_t is None else frame_t - self._last_frame_t
-        dt = float(np.clip(dt, s.dt_min_s, s.dt_max_s))
+        dt = min(max(dt, s.dt_min_s), s.dt_max_s)  # np.clip of one float, without its cost
         self._last_frame_t = frame_t
         # The reference is sampled at the capture time: error and measurement must agree.
-        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, ~lost, frame_t, dt)
+        ref_p, ref_v, ref_a, active, finished = self._references(pos, vel, size, here, frame_t, dt)
         meas = Measurement(pos, vel, phi, omega, size, fresh, lost, shape)
         cmd = self.ctrl.step(
             meas, Targets(ref_p, ref_v, ref_a, active), self._obstacles, dt, others,
@@ -294,41 +298,17 @@ class FleetCore:
                 u,
             )
         )
-        # per robot below: Python floats taken from the arrays once, not element by element
-        errs = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1]).tolist()
-        u_l, t_l, ref_l, pos_l = u.tolist(), t_frame.tolist(), ref_p.tolist(), pos.tolist()
-        act_l, fin_l, avo_l = active.tolist(), finished.tolist(), cmd.avoiding.tolist()
-        self._stopped[~lost] = False
+        self._stopped[here] = False
+        ttl = s.ttl_ms
+        u_l, t_l = u.tolist(), t_frame.tolist()  # Python floats once, not element by element
         for i in seen:
-            rid = self.robots[i]
             self._seq += 1
-            out.commands.append(
-                WheelCommand(
-                    rid=rid,
-                    seq=self._seq,
-                    t=now,
-                    t_frame=t_l[i],
-                    u_left=u_l[i][0],
-                    u_right=u_l[i][1],
-                    ttl_ms=s.ttl_ms,
-                )
-            )
-            err = errs[i] if act_l[i] else None
-            done = bool(fin_l[i] and err is not None and err <= s.arrive_tol_px)
-            out.states.append(
-                self._state(
-                    i,
-                    now,
-                    self._mode(i, act_l[i], fin_l[i], avo_l[i]),
-                    err=err,
-                    ref=ref_l[i] if act_l[i] else None,
-                    pos=pos_l[i],
-                    u=u_l[i],
-                    pose_age_ms=(now - t_l[i]) * 1e3,
-                    latency_ms=(now - t_l[i]) * 1e3,
-                    done=done,
-                )
-            )
+            ul, ur = u_l[i]
+            out.commands.append(WheelCommand(rid=self.robots[i], seq=self._seq, t=now,
+                                             t_frame=t_l[i], u_left=ul, u_right=ur,
+                                             ttl_ms=ttl))  # fmt: skip
+        out.states = self._frame_states(seen, now, pos, ref_p, active, finished,
+                                        cmd.avoiding, u_l, t_frame)  # fmt: skip
         return out
 
     # -- safety ------------------------------------------------------------------------
@@ -337,8 +317,8 @@ class FleetCore:
         """Stop (repeated every ``stop_resend_s``) and ``lost`` for every robot whose pose is
         missing, stale or unusable; call it between frames, so a silent camera stops all."""
         out = Output()
-        for i, rid in enumerate(self.robots):
-            if self._usable(rid, poses.get(rid), now):
+        for i, p in enumerate(self._usable_poses(poses, now)):
+            if p is not None:
                 continue
             if self._stopped[i] and now - self._last_stop[i] < self.settings.stop_resend_s:
                 continue
@@ -394,9 +374,25 @@ class FleetCore:
             sh = self._seen_shape[i]
             rows.append((x, y, 0.0, 0.0, widest(sh[None])[0], False, self.robots[i], *sh))
         if not rows:
-            return Bodies.none()
+            return self._no_others
         a = np.array(rows, float)
         return Bodies(a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5] > 0.5, a[:, 6], a[:, 7:10])
+
+    def _usable_poses(self, poses: Mapping[int, ReceivedPose], now: float) -> list[Pose | None]:
+        """Each robot's pose where :meth:`_usable` takes it, else None, in slot order: one
+        pass over the fleet with the settings read once (every frame, for every robot)."""
+        s = self.settings
+        stale_s, latest = s.pose_stale_s, now + s.max_ahead_s
+        out: list[Pose | None] = []
+        for rid in self.robots:
+            rp = poses.get(rid)
+            p = None if rp is None else rp.pose
+            if p is not None and not (
+                p.rid == rid and now - rp.t_recv <= stale_s and p.t <= latest and p.quality > 0.0
+            ):
+                p = None
+            out.append(p)
+        return out
 
     def _usable(self, rid: int, rp: ReceivedPose | None, now: float) -> bool:
         """A pose that counts: this robot's, recent on arrival, not from the future, with a
@@ -456,34 +452,41 @@ class FleetCore:
                 # than wait_detour_rate; one held beyond its detour still stops it.
                 own, _, _ = self._wait_rate(here, pos[i] - self.ctrl.avoid.offset[i], usable[i])
                 rate[i] = max(rate[i], min(own, s.wait_detour_rate))
-        together = {k for i, k in enumerate(self._key) if k is not None and _together(
-                self._assignment[i])}  # fmt: skip
-        for key in together:
+        for key in self._together_keys:
             group = [i for i in range(n) if self._key[i] == key and refs[i] is not None]
             rate[group] = rate[group].min()
         # narrow gates: one way at a time, a queue on each side (control.passage)
         hold = self._gates.step(self._tau, pos, size, usable, self.ctrl.safety.rank, t)
         rate[hold] = 0.0
-        for i in range(n):
+        have = [i for i in range(n) if refs[i] is not None]
+        waiting_refs = [i for i in have if refs[i].waits]
+        for i in waiting_refs:
             ref, a = refs[i], self._assignment[i]
-            if ref is None:
-                continue
-            waits = ref.waits
-            if waits:
-                self._tau[i] += rate[i] * dt
-                self._path_px[i] += rate[i] * dt * speed_px[i]
-                self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
-                # how far along its path the robot itself is: where its reference is, less
-                # what it lags behind (a curved path's end can stay as far while it goes);
-                # waiting its turn at a gate (control.passage) is not being blocked
-                waiting = speed_px[i] <= 1e-6 or hold[i]
-                self._track_progress(i, ref, pos[i], t, usable[i], waiting,
-                                     self._path_px[i] - behind_px[i])  # fmt: skip
-            sample = ref.sample(self._tau[i])
-            k = rate[i] if waits else 1.0
-            ref_p[i], ref_v[i], ref_a[i] = sample.p, k * sample.v, k * k * sample.a
-            active[i] = True
-            finished[i] = ref.finished(self._tau[i])
+            self._tau[i] += rate[i] * dt
+            self._path_px[i] += rate[i] * dt * speed_px[i]
+            self.lag_s[i] = max(t - a.t_start - self._tau[i], 0.0)
+            # how far along its path the robot itself is: where its reference is, less
+            # what it lags behind (a curved path's end can stay as far while it goes);
+            # waiting its turn at a gate (control.passage) is not being blocked
+            waiting = speed_px[i] <= 1e-6 or hold[i]
+            self._track_progress(i, ref, pos[i], t, usable[i], waiting,
+                                 self._path_px[i] - behind_px[i])  # fmt: skip
+        if not have:
+            return ref_p, ref_v, ref_a, active, finished
+        # every reference sampled at its progress at once; a timed one runs at rate 1
+        live = [refs[i] for i in have]
+        tau = self._tau[have]
+        p, v, acc = self._sampler.sample(live, tau)
+        if waiting_refs:
+            k = np.ones(len(have))
+            k[[j for j, ref in enumerate(live) if ref.waits]] = rate[waiting_refs]
+            v, acc = k[:, None] * v, (k * k)[:, None] * acc
+        at = slice(None) if len(have) == n else have  # every robot has one: no scatter
+        ref_p[at], ref_v[at], ref_a[at] = p, v, acc
+        active[at] = True
+        # (a reference without an end never finishes: its finished() need not be asked)
+        finished[at] = [ref.end_time is not None and ref.finished(x)
+                        for ref, x in zip(live, tau.tolist(), strict=True)]  # fmt: skip
         return ref_p, ref_v, ref_a, active, finished
 
     def _wait_rate(self, here: RefSample, pos: np.ndarray, seen: bool):
@@ -542,50 +545,72 @@ class FleetCore:
             here.update({rid: self._elsewhere[rid] for rid in a.mission.robots
                          if rid not in self.slot and rid in self._elsewhere})  # fmt: skip
             refs = self._mission_refs[key] = build_references(
-                a.mission, here, self._obstacles, self._gates.gates)
+                a.mission, here, self._obstacles, self._gates.gates
+            )
         self._refs[i] = refs.get(self.robots[i])
         if self._refs[i] is not None and self._refs[i].waits and not _together(a):
             self._gates.plan(i, self._refs[i])  # a formation or convoy keeps its own order
         return self._refs[i]
 
-    def _mode(self, i: int, active: bool, finished: bool, avoiding: bool) -> str:
-        if not active:
-            return "stopped" if self.halted[i] else "idle"
-        if self.blocked[i]:
-            return "blocked"
-        if avoiding:
-            return "avoiding"
-        if finished or isinstance(self._refs[i], HoldRef):
-            return "holding"
-        return "tracking"
+    def _frame_states(
+        self, seen: list[int], now: float, pos: np.ndarray, ref_p: np.ndarray,
+        active: np.ndarray, finished: np.ndarray, avoiding: np.ndarray, u: list,
+        t_frame: np.ndarray,
+    ) -> list[RobotState]:  # fmt: skip
+        """The states of a frame step's robots (``seen``), as :meth:`_state` gives them: the
+        numbers of every robot in one (N, 11) array, checked finite at once (a row with a
+        NaN or inf goes the per-value way) and taken to Python floats in one ``tolist``."""
+        c, s = self.ctrl, self.settings
+        err = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1])
+        cols = (err, ref_p[:, 0], ref_p[:, 1], c.jv, c.jw, (now - t_frame) * 1e3, pos[:, 0],
+                pos[:, 1], self.lag_s, c.avoid.psi, c.avoid.force)  # fmt: skip
+        table = np.empty((len(self.robots), len(cols)))
+        for j, col in enumerate(cols):
+            table[:, j] = col
+        finite = np.isfinite(table).all(axis=1).tolist()
+        rows = table.tolist()
+        act_l, fin_l, avo_l = active.tolist(), finished.tolist(), avoiding.tolist()
+        halted_l, blocked_l = self.halted.tolist(), self.blocked.tolist()
+        states = []
+        for i in seen:
+            row, act, key = rows[i], act_l[i], self._key[i]
+            raw_err = row[0] if act else None
+            done = bool(fin_l[i] and raw_err is not None and raw_err <= s.arrive_tol_px)
+            if not finite[i]:
+                row = [_finite(x) for x in row]
+            e, xd, yd, jv, jw, age, x, y, lag, psi, force = row
+            age = max(age, 0.0) if age is not None else None
+            mode = _mode(act, halted_l[i], blocked_l[i], avo_l[i],
+                         fin_l[i] or isinstance(self._refs[i], HoldRef))  # fmt: skip
+            states.append(_robot_state(
+                self.robots[i], now, mode, key[0] if key else None, e if act else None,
+                xd if act else None, yd if act else None, jv, jw, u[i][0], u[i][1], age, age,
+                done, x, y, self._detail(i, mode) if blocked_l[i] else "", lag if key else None,
+                psi if key else None, force if key else None,
+            ))  # fmt: skip
+        return states
 
     def _state(
         self, i: int, now: float, mode: str, *, err=None, ref=None, pos=None, u=(0.0, 0.0),
         pose_age_ms=None, latency_ms=None, done: bool = False,
     ) -> RobotState:  # fmt: skip
+        """Robot ``i``'s state (a watchdog's, a stop's; :meth:`_frame_states` a frame's)."""
         key = self._key[i]
-        return RobotState(
-            rid=self.robots[i],
-            t=now,
-            mode=mode,
-            mission_id=key[0] if key else None,
-            err_px=_finite(err),
-            x_d=_finite(ref[0]) if ref is not None else None,
-            y_d=_finite(ref[1]) if ref is not None else None,
-            jv=_finite(self.ctrl.jv[i]),
-            jw=_finite(self.ctrl.jw[i]),
-            u_left=float(u[0]),
-            u_right=float(u[1]),
-            pose_age_ms=_finite(pose_age_ms, lo=0.0),
-            latency_ms=_finite(latency_ms, lo=0.0),
-            mission_done=done,
-            x=_finite(pos[0]) if pos is not None else None,
-            y=_finite(pos[1]) if pos is not None else None,
-            detail=self._detail(i, mode),
-            lag_s=_finite(self.lag_s[i]) if key else None,
-            psi=_finite(self.ctrl.avoid.psi[i]) if key else None,
-            force=_finite(self.ctrl.avoid.force[i]) if key else None,
-        )
+        c = self.ctrl
+        jv, jw, lag = c.jv[i], c.jw[i], self.lag_s[i]
+        psi, force = c.avoid.psi[i], c.avoid.force[i]
+        return _robot_state(
+            self.robots[i], now, mode, key[0] if key else None, _finite(err),
+            _finite(ref[0]) if ref is not None else None,
+            _finite(ref[1]) if ref is not None else None,
+            _finite(jv), _finite(jw), float(u[0]), float(u[1]),
+            _finite(pose_age_ms, lo=0.0), _finite(latency_ms, lo=0.0), done,
+            _finite(pos[0]) if pos is not None else None,
+            _finite(pos[1]) if pos is not None else None,
+            self._detail(i, mode),
+            _finite(lag) if key else None, _finite(psi) if key else None,
+            _finite(force) if key else None,
+        )  # fmt: skip
 
     def _detail(self, i: int, mode: str) -> str:
         if mode != "blocked":
@@ -593,6 +618,27 @@ class FleetCore:
         gap = self.ctrl.safety.min_gap[i]
         near = f"; closest gap {gap:.0f} px" if np.isfinite(gap) else ""
         return f"no progress for {self._stalled[i]:.0f} s{near}"
+
+
+def _mode(active: bool, halted: bool, blocked: bool, avoiding: bool, holding: bool) -> str:
+    """A robot's mode from its flags (``holding``: its reference finished, or a hold)."""
+    if not active:
+        return "stopped" if halted else "idle"
+    if blocked:
+        return "blocked"
+    if avoiding:
+        return "avoiding"
+    if holding:
+        return "holding"
+    return "tracking"
+
+
+def _newest(times: list[float], default: float) -> float:
+    """``float(np.nanmax(times))`` where a time is finite, else ``default`` (in Python: a
+    fleet's few capture times cost less than numpy's NaN-aware reduction)."""
+    if not any(-math.inf < x < math.inf for x in times):
+        return default
+    return max(x for x in times if x == x)
 
 
 def _shape_of(pose: Pose) -> tuple[float, float, float]:
@@ -626,9 +672,27 @@ def _gains(base: Gains, overrides: GainOverrides | None) -> Gains:
 
 
 def _finite(x, lo: float | None = None) -> float | None:
+    """``x`` as a float, None where it is not finite (msgspec's ranges reject NaN and inf),
+    at least ``lo``. A chained comparison: np.isfinite on one float costs ~1 us, and this
+    runs for a dozen fields of every robot state."""
     if x is None:
         return None
     x = float(x)
-    if not math.isfinite(x):  # (np.isfinite on one float costs ~1 us, for every field)
+    if not -math.inf < x < math.inf:
         return None
     return max(x, lo) if lo is not None else x
+
+
+_STATE_FIELDS = (
+    "rid", "t", "mode", "mission_id", "err_px", "x_d", "y_d", "jv", "jw", "u_left", "u_right",
+    "pose_age_ms", "latency_ms", "mission_done", "x", "y", "detail", "lag_s", "psi", "force",
+)  # fmt: skip
+if RobotState.__struct_fields__[: len(_STATE_FIELDS)] != _STATE_FIELDS:  # pragma: no cover
+    raise ImportError("control.messages.RobotState: fields moved; update _STATE_FIELDS")
+
+
+def _robot_state(*values) -> RobotState:
+    """A RobotState from the values of ``_STATE_FIELDS`` in order: msgspec matches keyword
+    arguments one by one (~1 us for twenty fields, positional ~0.15 us), and the core
+    builds one per robot per frame. The import-time check above keeps the order honest."""
+    return RobotState(*values)

@@ -331,6 +331,155 @@ def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, d
     return out
 
 
+# -- references ---------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def circle_samples(centre, radius, omega, phase, t):
+    """``(p, v, a)`` (3, K, 2) of K circles at their times ``t`` (``trajectory.CircleBatch``:
+    ``CircleRef.sample``'s arithmetic, circle by circle)."""
+    k = len(t)
+    out = np.empty((3, k, 2))  # one array: numba boxes each array it returns at a cost
+    p, v, a = out[0], out[1], out[2]
+    for i in range(k):
+        w = omega[i] if t[i] > 0.0 else 0.0
+        th = phase[i] + omega[i] * _max(t[i], 0.0)
+        c, s = math.cos(th), math.sin(th)
+        r = radius[i]
+        rw = r * w
+        rww = rw * w
+        p[i, 0], p[i, 1] = centre[i, 0] + r * c, centre[i, 1] + r * -s
+        v[i, 0], v[i, 1] = rw * -s, rw * -c
+        a[i, 0], a[i, 1] = rww * -c, rww * s
+    return out
+
+
+# -- Jacobian estimation -----------------------------------------------------------------
+
+
+@njit(cache=True)
+def jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est, matched, integral, last,
+                    level, rate, m_gains, dt):  # fmt: skip
+    """Both Jacobian estimates of every robot (``FleetController.step``): the model's
+    rates ``(v_w, w_w)`` through ``observer.MatchedRate.update`` when ``matched`` (its
+    arrays (2, N) updated in place), then ``jacobian.update_jacobian``; rows (v, omega) of
+    ``est`` (2, 5): alpha, eps, excite, lower and upper bound, of ``m_gains`` (2, 2): the
+    filter's alpha and beta. Returns the new ``(jv, jw)`` as the rows of one array."""
+    n = len(jv)
+    out = np.empty((2, n))
+    for r in range(2):
+        alpha, eps, excite, lo, hi = est[r, 0], est[r, 1], est[r, 2], est[r, 3], est[r, 4]
+        for i in range(n):
+            model = v_w[i] if r == 0 else w_w[i]
+            if matched:
+                integral[r, i] += 0.5 * (model + last[r, i]) * dt
+                last[r, i] = model
+                pred = level[r, i] + rate[r, i] * dt
+                resid = integral[r, i] - pred
+                level[r, i] = pred + m_gains[r, 0] * resid
+                rate[r, i] = rate[r, i] + (m_gains[r, 1] / dt) * resid
+                model = rate[r, i]
+            j = jv[i] if r == 0 else jw[i]
+            meas = v_meas[i] if r == 0 else omega[i]
+            if learn[i] and abs(model) > excite and abs(meas) < math.inf:
+                j = j + alpha * model * (meas - model * j) / (eps + model * model)
+            out[r, i] = _min(_max(j, lo), hi)
+    return out
+
+
+# -- the tracking law --------------------------------------------------------------------
+
+
+@njit(cache=True)
+def reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains):
+    """The kinematic law (3.1–3.2) and its exact time derivative for every robot
+    (``FleetController.step``): the desired velocity ``v_cr`` and its rate ``a_cr`` (N, 2)
+    towards the reference shifted by the avoidance's offset (one (2, N, 2) array);
+    ``gains`` (N, 5): k1 k2 k3 k a."""
+    n = len(pos)
+    out = np.empty((2, n, 2))
+    v_cr, a_cr = out[0], out[1]
+    for i in range(n):
+        k, a = gains[i, 3], gains[i, 4]
+        for c in range(2):
+            v_ref = ref_v[i, c] + offset_rate[i, c]
+            x_err = ref_p[i, c] + offset[i, c] - pos[i, c]
+            denom = a + abs(x_err)
+            v_cr[i, c] = v_ref + k * x_err / denom
+            a_cr[i, c] = ref_a[i, c] + (k * a) * (v_ref - vel[i, c]) / (denom * denom)
+    return out
+
+
+@njit(cache=True)
+def turn_right(v_cr, a_cr, detour):
+    """``rotate_image(v_cr, -detour)`` and the same of ``a_cr`` by components, and the
+    rotated velocity's module: ``(vx, vy, ax, ay, v_r)``, the rows of one array."""
+    n = len(detour)
+    out = np.empty((5, n))
+    vx, vy, ax, ay, v_r = out[0], out[1], out[2], out[3], out[4]
+    for i in range(n):
+        c, s = math.cos(-detour[i]), math.sin(-detour[i])
+        x, y = v_cr[i, 0], v_cr[i, 1]
+        vx[i], vy[i] = c * x + s * y, -s * x + c * y
+        x, y = a_cr[i, 0], a_cr[i, 1]
+        ax[i], ay[i] = c * x + s * y, -s * x + c * y
+        v_r[i] = math.hypot(vx[i], vy[i])
+    return out
+
+
+@njit(cache=True)
+def heading_speed_law(vx, vy, ax, ay, v_r, phi_new, phi_r, phi, omega, v_meas, primed,
+                      rate_lp, jv, jw, gains, prm, dt):  # fmt: skip
+    """The heading law (3.18) and speed law (3.25) of ``FleetController.step`` for every
+    robot, from the (detoured) reference velocity ``(vx, vy)``, its acceleration, its
+    module ``v_r`` and heading ``phi_new`` (numpy's arctan2, worked out by the caller).
+    ``gains`` (N, 5): k1 k2 k3 k a; ``prm``: v_r_min, phi_r_rate_max, phi_dd_tau, T_w, T_v.
+    Returns the reference heading, the filtered rate's new state and derivative, and the
+    unsaturated ``(u_plus, u_minus)``: the rows of one array."""
+    n = len(vx)
+    v_r_min, rate_max, tau, t_w, t_v = prm[0], prm[1], prm[2], prm[3], prm[4]
+    out = np.empty((5, n))
+    out_phi, out_lp, out_acc, u_plus, u_minus = out[0], out[1], out[2], out[3], out[4]
+    for i in range(n):
+        moving = v_r[i] > v_r_min
+        ref = phi_new[i] if moving or phi_r[i] != phi_r[i] else phi_r[i]
+        ref = phi[i] if ref != ref else ref
+        v2 = _max(v_r[i] * v_r[i], 1e-9)
+        rate = (vy[i] * ax[i] - vx[i] * ay[i]) / v2 if moving else 0.0
+        rate = _min(_max(rate, -rate_max), rate_max)
+        v_r_rate = (vx[i] * ax[i] + vy[i] * ay[i]) / _max(v_r[i], 1e-9) if moving else 0.0
+        lp = rate if not primed[i] else rate_lp[i]
+        acc = (rate - lp) / tau
+        out_phi[i], out_lp[i], out_acc[i] = ref, lp + acc * dt, acc
+        phi_err = math.pi - ((math.pi - (ref - phi[i])) % (2.0 * math.pi))  # wrap
+        k1, k2, k3 = gains[i, 0], gains[i, 1], gains[i, 2]
+        u_minus[i] = (t_w * (acc + k2 * (rate - omega[i]) + k3 * phi_err) + omega[i]) / jw[i]
+        v_err = v_r[i] - v_meas[i]
+        u_plus[i] = (t_v * (v_r_rate + k1 * v_err * math.cos(phi_err)) + v_meas[i]) / jv[i]
+    return out
+
+
+@njit(cache=True)
+def wheel_commands(u_plus, u_minus, go, u_max):
+    """``mixing.saturate`` then ``mixing.to_wheels`` of every robot (``u_minus`` zero where
+    it does not ``go``): ``(u_plus, u_minus, u_left, u_right)``, the rows of one array."""
+    n = len(u_plus)
+    out = np.empty((4, n))
+    up, um, left, right = out[0], out[1], out[2], out[3]
+    lim = 2.0 * u_max
+    for i in range(n):
+        p = u_plus[i]
+        m = u_minus[i] if go[i] else 0.0
+        p = p if abs(p) < math.inf else 0.0  # non-finite: zero (never sent)
+        m = m if abs(m) < math.inf else 0.0
+        m = _min(_max(m, -lim), lim)
+        room = lim - abs(m)
+        p = _min(_max(p, -room), room)
+        up[i], um[i] = p, m
+        left[i], right[i] = 0.5 * (p - m), 0.5 * (p + m)
+    return out
+
+
 # -- the impedance ------------------------------------------------------------------------
 
 
@@ -471,4 +620,13 @@ def warm_up() -> None:
     speed = detour_probes(z2, z1 + 0.5, z1)[0]
     detour_choice(speed, np.zeros((1, 3)), one, z1, z1 + 0.5, 0.3, 3.0, 0.5, 0.05)
     forces(z1, z1, z1 + 1.0, 1.0, 2.0)
+    heading_speed_law(z1, z1, z1, z1, z1, z1, z1, z1, z1, z1, one, z1, z1 + 1.0, z1 + 1.0,
+                      np.ones((1, 5)), np.ones(5), 0.05)  # fmt: skip
+    wheel_commands(z1, z1, one, 1.0)
+    circle_samples(z2, z1, z1, z1, z1)
+    v_cr, a_cr = reference_velocity(z2, z2, z2, z2, z2, z2, z2, np.ones((1, 5)))
+    turn_right(v_cr, a_cr, z1)
+    m2 = np.zeros((2, 1))
+    jacobian_update(z1, z1, z1, z1, z1, z1, one, np.ones((2, 5)), True, m2, m2.copy(),
+                    m2.copy(), m2.copy(), np.ones((2, 2)), 0.05)  # fmt: skip
     _warm = True

@@ -146,43 +146,62 @@ class VisionStep:
         )  # fmt: skip
         cam = self.cam
         return [
-            Pose(
-                rid=rid,
-                cam=cam,
-                seq=seq,
-                t=t,
-                x=p[0],
-                y=p[1],
-                phi=ph,
-                v=vv,
-                omega=om,
-                size=sz,
-                quality=q,
-                vx=vel[0],
-                vy=vel[1],
-                shape=sh,
-            )
+            _pose(rid, cam, seq, t, p[0], p[1], ph, vv, om, sz, q, vel[0], vel[1], sh)
             for rid, gone, p, ph, vv, om, sz, q, vel, sh in rows
             if not gone
         ]
+
+
+_POSE_FIELDS = ("rid", "cam", "seq", "t", "x", "y", "phi", "v", "omega", "size", "quality",
+                "vx", "vy", "shape")  # fmt: skip
+if Pose.__struct_fields__[: len(_POSE_FIELDS)] != _POSE_FIELDS:  # pragma: no cover
+    raise ImportError("control.messages.Pose: fields moved; update _POSE_FIELDS")
+
+
+def _pose(*values) -> Pose:
+    """A Pose from the values of ``_POSE_FIELDS`` in order: msgspec matches keyword
+    arguments one by one, a cost per field that a fleet's poses pay every frame; the
+    import-time check above keeps the order honest."""
+    return Pose(*values)
 
 
 def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | None]:
     """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
     measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
     rounded matrix stays positive semi-definite; None where unknown."""
-    known = np.isfinite(shape).all(axis=1).tolist()
-    # max(s, 0) of the diagonal in one numpy call (np.maximum keeps max()'s result, -0.0
-    # included); Python's round stays: it rounds to the nearest decimal exactly.
-    diag = np.maximum(shape[:, ::2], 0.0).tolist()
-    sxys = shape[:, 1].tolist()
-    sqrt = math.sqrt
-    out: list[tuple[float, float, float] | None] = []
-    for ok, (sxx, syy), sxy in zip(known, diag, sxys, strict=True):
-        if not ok:
-            out.append(None)
-            continue
-        sxx, syy = round(sxx, 2), round(syy, 2)
-        bound = sqrt(sxx * syy)
-        out.append((sxx, min(max(round(sxy, 2), -bound), bound), syy))
+    finite = np.isfinite(shape)
+    every = bool(finite.all())  # the usual frame: every shape known
+    known = None if every else finite.all(axis=1)
+    if known is not None and not known.any():
+        return [None] * len(shape)
+    out = np.where(finite, shape, 0.0)  # (unknown rows: None below, rounded as zeros)
+    # max(s, 0) of the diagonal (np.maximum keeps max()'s result, -0.0 included), then all
+    # rounded at once
+    out[:, ::2] = np.maximum(out[:, ::2], 0.0)
+    out = round2(out)
+    sxy, bound = out[:, 1], np.sqrt(out[:, 0] * out[:, 2])
+    # min(max(sxy, -bound), bound) as Python gives it: of two equal values (0.0 and -0.0)
+    # the first, where np.minimum would give the second
+    sxy = np.where(-bound > sxy, -bound, sxy)
+    out[:, 1] = np.where(bound < sxy, bound, sxy)
+    rows = out.tolist()
+    if every:
+        return list(map(tuple, rows))
+    return [tuple(r) if ok else None for r, ok in zip(rows, known.tolist(), strict=True)]
+
+
+def round2(x: np.ndarray) -> np.ndarray:
+    """Python's ``round(v, 2)`` of every element, the same floats: ``rint(100 v) / 100`` is
+    the correctly rounded decimal wherever ``100 v`` is not within rounding of a half
+    (a tie, where the exact decimal value of ``v`` decides) nor huge; those few elements
+    (and non-finite ones) are rounded by Python."""
+    y = x * 100.0
+    out = np.rint(y) / 100.0
+    frac = np.abs(y - np.trunc(y))
+    odd = ~((np.abs(frac - 0.5) > 1e-6) & (np.abs(y) < 1e9))
+    if odd.any():
+        flat, src = out.reshape(-1), x.reshape(-1)
+        for i in np.flatnonzero(odd).tolist():
+            v = float(src[i])
+            flat[i] = round(v, 2) if math.isfinite(v) else v
     return out

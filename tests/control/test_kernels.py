@@ -15,6 +15,8 @@ from numpy_oracle import NumpyImpedance, NumpySafetyLayer
 from control import kernels
 from control.avoidance import ImpedanceAvoidance
 from control.controller import FleetController, Measurement, Targets
+from control.jacobian import update_jacobian
+from control.observer import MatchedRate
 from control.params import Avoidance, ControllerParams, Safety
 from control.safety import Bodies, SafetyLayer
 
@@ -121,6 +123,8 @@ def test_a_controller_on_the_kernels_commands_what_the_numpy_one_does(seed):
     ref_ctrl.safety = NumpySafetyLayer(n, ref_ctrl.params.safety)
     ref_ctrl._detour_probes = types.MethodType(numpy_oracle.detour_probes, ref_ctrl)
     ref_ctrl._detour = types.MethodType(numpy_oracle.detour, ref_ctrl)
+    ref_ctrl._law = types.MethodType(numpy_oracle.law, ref_ctrl)
+    ref_ctrl._mix = types.MethodType(numpy_oracle.mix, ref_ctrl)
     for c in ctrls:
         c.safety.image = (440.0, 340.0)
     goal = rng.uniform([20.0, 20.0], [420.0, 320.0], (n, 2))
@@ -167,5 +171,80 @@ def test_after_warm_up_no_step_compiles_anything():
 
 def _dispatchers():
     names = ("safety_pairs", "judge", "bounds_along", "impedance", "extents", "forces",
-             "detour_probes", "detour_choice")
+             "detour_probes", "detour_choice", "heading_speed_law", "wheel_commands",
+             "circle_samples", "jacobian_update", "reference_velocity", "turn_right")
     return [(name, getattr(kernels, name)) for name in names]
+
+
+def test_the_heading_and_speed_laws_and_the_mixing_give_numpys_floats_exactly():
+    """The law and mixing kernels do numpy's arithmetic in numpy's order (cos and the
+    angle wrap included): the same floats, not only close ones, also for a held or NaN
+    reference heading, robots that restart their filter, and commands beyond the limits."""
+    rng = np.random.default_rng(11)
+    n = 400
+    ctrl = FleetController(n, ControllerParams())
+    ctrl.gains = ctrl.gains * rng.uniform(0.5, 2.0, (n, 5))
+    ctrl.jv, ctrl.jw = rng.uniform(50, 500, n), rng.uniform(0.5, 2.0, n)
+    ctrl.phi_r = np.where(rng.random(n) < 0.2, np.nan, rng.uniform(-40, 40, n))
+    ctrl.phi_r_rate_lp = rng.normal(0, 1, n)
+    ctrl._primed = rng.random(n) < 0.7
+    vx, vy, ax, ay = (rng.normal(0, s, n) for s in (30, 30, 5, 5))
+    vx[rng.random(n) < 0.1] = 0.0
+    v_r, phi_new = np.hypot(vx, vy), np.arctan2(-vy, vx)
+    meas = Measurement(rng.normal(0, 100, (n, 2)), rng.normal(0, 10, (n, 2)),
+                       rng.uniform(-40, 40, n), rng.normal(0, 1, n), np.full(n, 15.0),
+                       np.ones(n, bool), np.zeros(n, bool))  # fmt: skip
+    v_meas = rng.normal(0, 20, n)
+    got = ctrl._law(vx, vy, ax, ay, v_r, phi_new, meas, v_meas, 0.05)
+    want = numpy_oracle.law(ctrl, vx, vy, ax, ay, v_r, phi_new, meas, v_meas, 0.05)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    go = rng.random(n) < 0.8
+    u_plus, u_minus = rng.normal(0, 2, n), rng.normal(0, 2, n)
+    u_plus[:3], u_minus[3:6] = (np.nan, np.inf, -np.inf), (np.nan, np.inf, -np.inf)
+    for a, b in zip(ctrl._mix(u_plus, u_minus, go), numpy_oracle.mix(ctrl, u_plus, u_minus, go),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("matched", [False, True])
+def test_the_jacobian_kernel_gives_the_numpy_estimates_exactly(matched):
+    """kernels.jacobian_update: MatchedRate.update then update_jacobian of both rows, the
+    same floats over many steps (learning gated by freshness, excitation and finite
+    measurements; estimates projected onto their bounds)."""
+    rng = np.random.default_rng(21)
+    n = 300
+    ctrl = FleetController(n, ControllerParams())
+    if matched:
+        ctrl.match_measurement_filter((0.5, 0.2), (0.6, 0.3))
+    ref = MatchedRate((2, n), ctrl.matched.alpha, ctrl.matched.beta) if matched else None
+    j = np.stack([ctrl.jv, ctrl.jw])
+    for _ in range(30):
+        ctrl.observer.v_w, ctrl.observer.w_w = rng.normal(0, 0.5, n), rng.normal(0, 0.5, n)
+        v_meas, omega = rng.normal(0, 60, n), rng.normal(0, 1, n)
+        v_meas[rng.random(n) < 0.05] = np.nan
+        learn = rng.random(n) < 0.8
+        dt = float(rng.choice([0.05, 0.1]))
+        model = np.stack([ctrl.observer.v_w, ctrl.observer.w_w])
+        if matched:
+            model = ref.update(model, dt)
+        j = update_jacobian(j, np.stack([v_meas, omega]), model, *ctrl._estimator_rows, learn)
+        ctrl.jv, ctrl.jw = ctrl._estimate(v_meas, omega, learn, dt)
+        np.testing.assert_array_equal(ctrl.jv, j[0])
+        np.testing.assert_array_equal(ctrl.jw, j[1])
+    m = ctrl.params.model
+    assert (j[0] != m.jv0).any() and (j[1] != m.jw0).any()  # they learned
+
+
+def test_the_kinematic_law_and_the_detour_turn_give_numpys_floats_exactly():
+    rng = np.random.default_rng(31)
+    n = 500
+    args = [rng.normal(0, s, (n, 2)) for s in (300, 20, 3, 10, 5, 300, 20)]
+    args.append(rng.uniform(0.5, 30.0, (n, 5)))
+    got, want = kernels.reference_velocity(*args), numpy_oracle.reference_velocity(*args)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    detour = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 2, n))
+    got, want = kernels.turn_right(*want, detour), numpy_oracle.turn_right(*want, detour)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
