@@ -26,6 +26,7 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
+from numba import njit
 
 from vision.detection import (
     Detection,
@@ -38,7 +39,6 @@ from vision.detection import (
     dedupe,
 )
 
-_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299], np.float32)  # BGR, as cv2.COLOR_BGR2GRAY
 _NEXT = np.array([1, 2, 3, 0])
 # Centres of a marker's 6 x 6 cells on the unit square, row-major (``verify``).
 _CELL_U = (np.arange(36) % 6 + 0.5) / 6.0
@@ -125,26 +125,25 @@ def _shoelace(c: np.ndarray) -> np.ndarray:
     return 0.5 * np.sum(x * y[..., _NEXT] - x[..., _NEXT] * y, axis=-1)
 
 
-def _sample_gray(image: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bilinear grey levels of a BGR image at float points (..., 2)."""
-    shape = pts.shape[:-1]
-    # A 2-D map (rows of the last axis): remap's per-row overhead dominates an N x 1 map.
-    m = pts.reshape(-1, shape[-1], 2).astype(np.float32, copy=False)
-    s = cv2.remap(image, m, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(shape)
-
-
 @functools.lru_cache(maxsize=16)
-def _profile_grid(samples: int, steps: int, t_margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """Positions along an edge (S, 1) and across it (K,) of the profile samples, and the
-    midpoints of the steps across (K - 1,) as float32: constants of a refinement, made once
-    (numpy's per-call cost, not arithmetic, is what a few dozen quads cost)."""
-    t = np.linspace(t_margin, 1.0 - t_margin, samples)[:, None]
+def _profile_grid(samples: int, steps: int, t_margin: float) -> tuple[np.ndarray, ...]:
+    """Positions along an edge (S,) and across it (K,) of the profile samples, and the
+    midpoints of the steps across (K - 1,): constants of a refinement, made once."""
+    t = np.linspace(t_margin, 1.0 - t_margin, samples)
     u = np.linspace(-1.0, 1.0, steps + 1)
-    um = (0.5 * (u[:-1] + u[1:])).astype(np.float32)
+    um = 0.5 * (u[:-1] + u[1:])
     for a in (t, u, um):
         a.flags.writeable = False
     return t, u, um
+
+
+def _frame(image: np.ndarray) -> np.ndarray:
+    """``image`` as the kernels take it: C-contiguous and writeable (numba compiles one
+    variant per layout and per read-only flag; ``warm_up`` compiles this one). A view or a
+    read-only buffer (rare: frames come from the renderer or ``cv2.imdecode``) is copied."""
+    if image.flags.c_contiguous and image.flags.writeable:
+        return image
+    return np.array(image, order="C")
 
 
 def refine_corners(
@@ -165,9 +164,7 @@ def refine_corners(
     gradient); a line is fitted to each edge's points and neighbouring lines are intersected.
     Returns the corners and the edge contrast (grey levels, (M,)) of each quad. A quad whose
     refinement moves a corner by more than ``max_move`` px keeps its input corners (a bad
-    fit is worse than none). (x and y are kept in separate arrays, temporaries reused and
-    the sampling grid cached: numpy's per-call overhead, not arithmetic, is what this costs
-    for a few dozen quads — the tracker's hot path.)
+    fit is worse than none). Compiled (``_refine_kernel``): this is the tracker's hot path.
     """
     c0 = np.asarray(corners, np.float64).reshape(-1, 4, 2)
     if len(c0) == 0:
@@ -175,63 +172,12 @@ def refine_corners(
     if len(widths_cells) == 0:  # no pass: nothing measured
         return c0.copy(), np.zeros(len(c0))
     t, u, um = _profile_grid(int(samples), int(steps), float(t_margin))
-    # x and y stacked on a leading axis (2, M, 4): one numpy call does both coordinates.
-    c = c0.transpose(2, 0, 1).copy()
-    side = np.sqrt(np.abs(_shoelace(c0)))
-    m = len(c0)
-    # Profiles span +-widths_cells[i] of a marker cell (0.9..2 px) in pass i, coarse to
-    # fine: wide enough for the initial corner error, then narrow enough to stay clear of
-    # the next edges (the black border is one cell wide, the quiet zone often less).
-    for width in widths_cells:
-        half = np.minimum(np.maximum(width * side / cells, 0.9), 2.0)[:, None, None]  # (M,1,1)
-        b = c[:, :, _NEXT]  # each edge runs from corner k to corner k + 1
-        d = b - c
-        inv = 1.0 / np.maximum(np.hypot(d[0], d[1]), 1e-9)
-        n = d[::-1] * inv  # edge normals (dy, -dx) / |d| ...
-        n[1] *= -1.0
-        b += c
-        b *= 0.5
-        b -= c.sum(2, keepdims=True) / 4  # edge midpoints from the quad's centre
-        inwards = b[0] * n[0] + b[1] * n[1] < 0.0
-        n = np.where(inwards, -n, n)  # ... pointing outwards
-        base = c[..., None, None] + d[..., None, None] * t  # (2, M, 4, S, 1)
-        offs = (half * u)[:, None]  # (M, 1, 1, K)
-        maps = (base + offs * n[..., None, None]).astype(np.float32)  # (2, M, 4, S, K)
-        # One row per quad: remap's cost grows with the number of map rows.
-        s = cv2.remap(
-            image,
-            maps[0].reshape(m, -1),
-            maps[1].reshape(m, -1),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-        prof = (s.reshape(-1, 3).astype(np.float32) @ _GRAY_WEIGHTS).reshape(maps.shape[1:])
-        grad = prof[..., 1:] - prof[..., :-1]
-        np.maximum(grad, 0.0, out=grad)
-        wsum = grad.sum(-1)  # (M, 4, S)
-        off = (grad @ um) / np.maximum(wsum, 1e-9) * half
-        e = base[..., 0] + off * n[..., None]  # edge points (2, M, 4, S)
-        mean = e.sum(-1) / e.shape[-1]  # (2, M, 4)
-        e -= mean[..., None]
-        ee = (e * e).sum(-1)
-        ang = 0.5 * np.arctan2(2.0 * (e[0] * e[1]).sum(-1), ee[0] - ee[1])
-        lx, ly = -np.sin(ang), np.cos(ang)  # line normals (principal direction + 90 deg)
-        lc = -(lx * mean[0] + ly * mean[1])
-        # corner k = intersection of edge k-1 and edge k
-        px, py, pc = lx[:, _PREV], ly[:, _PREV], lc[:, _PREV]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            den = 1.0 / (px * ly - py * lx)
-            new = np.stack([(py * lc - pc * ly) * den, (pc * lx - px * lc) * den])
-        ok = np.isfinite(new).all(axis=(0, 2)) & (wsum.min(axis=(1, 2)) > 0)
-        c = np.where(ok[:, None], new, c)
-    rise = prof[..., -2:].sum(-1) - prof[..., :2].sum(-1)  # (M, 4, S)
-    contrast = rise.sum(axis=(1, 2)) / (rise.shape[1] * rise.shape[2]) * 0.5
-    moved = c - c0.transpose(2, 0, 1)
-    moved = np.hypot(moved[0], moved[1]).max(axis=-1)
-    out = np.ascontiguousarray(c.transpose(1, 2, 0))
-    bad = ~(moved <= max_move)
-    out[bad] = c0[bad]
-    return out, contrast.astype(np.float64)
+    out, contrast = np.empty_like(c0), np.empty(len(c0))
+    _refine_kernel(
+        _frame(image), c0, np.asarray(widths_cells, np.float64), t, u, um,
+        float(cells), float(max_move), out, contrast,
+    )  # fmt: skip
+    return out, contrast
 
 
 _DICTS = {
@@ -301,6 +247,7 @@ class ArucoMarkerDetector:
         self.upscale_below_px = int(upscale_below_px)
         self.marker_ids = None if marker_ids is None else frozenset(int(i) for i in marker_ids)
         self.recheck_every = int(recheck_every)
+        warm_up()
         # Adaptive-threshold windows (min, max, step) for mosaics, whose markers are ~20-40 px
         # after enlarging: one window is enough there.
         self.mosaic_thresholds = (7, 7, 10)
@@ -311,7 +258,7 @@ class ArucoMarkerDetector:
         self._detectors: dict[tuple[int, bool], cv2.aruco.ArucoDetector] = {}
         self._bit_cache: dict[int, np.ndarray] = {}
         self._ids_key: tuple[int, ...] | None = None
-        self._ids_bits: tuple[np.ndarray, ...] = ()
+        self._ids_bits = np.zeros((0, 36), bool)
 
     # --- OpenCV --------------------------------------------------------------------------
     def _detector_for(self, img: np.ndarray, mosaic: bool) -> cv2.aruco.ArucoDetector:
@@ -507,9 +454,8 @@ class ArucoMarkerDetector:
         signed = _shoelace(corners)
         area0, area = np.abs(_shoelace(c0)), np.abs(signed)
         ok = (area > 0.6 * area0) & (area < 1.6 * area0) & (contrast > 20.0)
-        coef = _square_to_quad(corners)
-        ok &= self._verify(image, coef, ids)
-        dets = self._detections(corners, ids, contrast, coef, signed)
+        ok &= self.verify(image, corners, ids)
+        dets = self._detections(corners, ids, contrast, None, signed)
         by_id = {d.marker_id: d for d in dets}
         return [
             by_id.get(i) if good else None
@@ -524,47 +470,27 @@ class ArucoMarkerDetector:
             b = self._bit_cache[marker_id] = img.reshape(-1) > 127
         return b
 
-    def _bits_of(self, ids: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(M, 36) cell patterns of markers ``ids`` (white cells, dark cells) and how many
-        cells of each (at least 1, (M,)); kept for the frame's ids (the tracker checks the
-        same markers frame after frame)."""
+    def _bits_of(self, ids: np.ndarray) -> np.ndarray:
+        """(M, 36) cell patterns of markers ``ids``, True where white; kept for the frame's
+        ids (the tracker checks the same markers frame after frame)."""
         key = tuple(ids.tolist())
         if key != self._ids_key:
             bits = [self._bits(i) for i in key]
-            white = np.stack(bits) if bits else np.zeros((0, 36), bool)
-            n_white = white.sum(axis=1)
             self._ids_key = key
-            self._ids_bits = (white, ~white, np.maximum(n_white, 1), np.maximum(36 - n_white, 1))
+            self._ids_bits = np.stack(bits) if bits else np.zeros((0, 36), bool)
         return self._ids_bits
 
     def verify(self, image: np.ndarray, corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """Whether each quad shows its marker: the grey level at every cell centre, mapped
         through the quad's homography, is on the right side of the midpoint between the
-        marker's dark and bright cells (at most one wrong cell of 36)."""
-        c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-        if len(c) == 0:
-            return np.zeros(0, bool)
-        return self._verify(image, _square_to_quad(c), ids)
-
-    def _verify(
-        self, image: np.ndarray, coef: tuple[np.ndarray, ...], ids: np.ndarray
-    ) -> np.ndarray:
-        """``verify`` with the quads' ``_square_to_quad`` coefficients."""
-        ad, be, g, h, p0, degenerate = coef
-        uu, vv = _CELL_U, _CELL_V
-        w = g[:, None] * uu + h[:, None] * vv + 1.0
-        # (M, 2, 36): x and y of every cell centre, mapped through the homography together
-        pxy = (ad[..., None] * uu + be[..., None] * vv + p0[..., None]) / w[:, None]
-        if degenerate.any() or not np.all(np.isfinite(pxy)):  # as before: none verified
-            return np.zeros(len(pxy), bool)
-        pts = np.ascontiguousarray(pxy.transpose(0, 2, 1), dtype=np.float32)  # (M, 36, 2)
-        vals = _sample_gray(image, pts)  # (M, 36)
-        bits, dark_bits, n_white, n_dark = self._bits_of(ids)
-        white = np.sum(vals * bits, axis=1) / n_white
-        dark = np.sum(vals * dark_bits, axis=1) / n_dark
-        thr = 0.5 * (white + dark)
-        wrong = np.sum((vals > thr[:, None]) != bits, axis=1)
-        return (wrong <= 1) & (white - dark > 10.0)
+        marker's dark and bright cells (at most one wrong cell of 36). A degenerate quad
+        (or one mapping a cell to infinity) in the batch: none verified."""
+        c = np.ascontiguousarray(corners, np.float64).reshape(-1, 4, 2)
+        ok = np.zeros(len(c), bool)
+        bits = self._bits_of(ids)
+        if len(c) and not _verify_kernel(_frame(image), c, bits, _CELL_U, _CELL_V, ok):
+            ok[:] = False
+        return ok
 
 
 def _moved(c: np.ndarray, c0: np.ndarray) -> np.ndarray:
@@ -584,3 +510,191 @@ def _mosaic_to_frame(
     if not out:
         return np.zeros((0, 4, 2)), np.zeros(0, int)
     return np.stack(out), ids[keep]
+
+
+# --- compiled kernels --------------------------------------------------------------------
+# The per-quad arithmetic of ``refine_corners`` and ``verify``: a few hundred grey samples per
+# quad. As numpy it was ~60 calls per pass whatever the number of quads, and that per-call
+# overhead, not arithmetic, was the tracker's cost. ``error_model="numpy"``: a division by
+# zero gives inf/nan, as it did vectorised, and the finiteness checks catch it.
+
+
+@njit(cache=True, inline="always")
+def _gray_at(image: np.ndarray, x: float, y: float) -> float:
+    """Bilinear grey level (cv2.COLOR_BGR2GRAY weights) of a BGR uint8 image at (x, y), pixel
+    centres at integers, edges replicated: ``cv2.remap`` with BORDER_REPLICATE, without its
+    1/32 px quantisation of the position and its rounding to uint8."""
+    h, w = image.shape[0], image.shape[1]
+    fx0, fy0 = math.floor(x), math.floor(y)
+    fx, fy = x - fx0, y - fy0
+    x0, y0 = int(fx0), int(fy0)
+    xa, xb = min(max(x0, 0), w - 1), min(max(x0 + 1, 0), w - 1)
+    ya, yb = min(max(y0, 0), h - 1), min(max(y0 + 1, 0), h - 1)
+    ga = 0.114 * image[ya, xa, 0] + 0.587 * image[ya, xa, 1] + 0.299 * image[ya, xa, 2]
+    gb = 0.114 * image[ya, xb, 0] + 0.587 * image[ya, xb, 1] + 0.299 * image[ya, xb, 2]
+    gc = 0.114 * image[yb, xa, 0] + 0.587 * image[yb, xa, 1] + 0.299 * image[yb, xa, 2]
+    gd = 0.114 * image[yb, xb, 0] + 0.587 * image[yb, xb, 1] + 0.299 * image[yb, xb, 2]
+    top = ga + (gb - ga) * fx
+    return top + (gc + (gd - gc) * fx - top) * fy
+
+
+@njit(cache=True, error_model="numpy")
+def _refine_kernel(
+    image: np.ndarray,
+    c0: np.ndarray,
+    widths: np.ndarray,
+    t: np.ndarray,
+    u: np.ndarray,
+    um: np.ndarray,
+    cells: float,
+    max_move: float,
+    out: np.ndarray,
+    contrast: np.ndarray,
+) -> None:
+    """``refine_corners`` of quads ``c0`` (M, 4, 2) into ``out`` (M, 4, 2) and ``contrast``
+    (M,): per quad, per pass (``widths``), per edge, ``len(t)`` profiles of ``len(u)`` samples
+    across the edge; the rising-gradient centroid of each profile is an edge point, a line is
+    fitted to each edge's points (principal axis) and neighbouring lines are intersected."""
+    n_s, n_u = t.shape[0], u.shape[0]
+    prof = np.empty((4, n_s, n_u))
+    ex, ey = np.empty(n_s), np.empty(n_s)
+    lx, ly, lc = np.empty(4), np.empty(4), np.empty(4)
+    c, new = np.empty((4, 2)), np.empty((4, 2))
+    for m in range(c0.shape[0]):
+        area = 0.0
+        for k in range(4):
+            j = (k + 1) % 4
+            area += c0[m, k, 0] * c0[m, j, 1] - c0[m, j, 0] * c0[m, k, 1]
+            c[k, 0], c[k, 1] = c0[m, k, 0], c0[m, k, 1]
+        side = math.sqrt(abs(0.5 * area))
+        for width in widths:
+            half = min(max(width * side / cells, 0.9), 2.0)
+            mx = 0.25 * (c[0, 0] + c[1, 0] + c[2, 0] + c[3, 0])
+            my = 0.25 * (c[0, 1] + c[1, 1] + c[2, 1] + c[3, 1])
+            min_wsum = np.inf
+            for k in range(4):
+                ax, ay = c[k, 0], c[k, 1]
+                dx, dy = c[(k + 1) % 4, 0] - ax, c[(k + 1) % 4, 1] - ay
+                inv = 1.0 / max(math.hypot(dx, dy), 1e-9)
+                nx, ny = dy * inv, -dx * inv
+                if (ax + 0.5 * dx - mx) * nx + (ay + 0.5 * dy - my) * ny < 0.0:
+                    nx, ny = -nx, -ny  # pointing outwards
+                sx = sy = 0.0
+                for s in range(n_s):
+                    bx, by = ax + dx * t[s], ay + dy * t[s]
+                    for j in range(n_u):
+                        o = half * u[j]
+                        prof[k, s, j] = _gray_at(image, bx + o * nx, by + o * ny)
+                    wsum = wu = 0.0
+                    for j in range(n_u - 1):
+                        g = prof[k, s, j + 1] - prof[k, s, j]
+                        if g > 0.0:
+                            wsum += g
+                            wu += g * um[j]
+                    min_wsum = min(min_wsum, wsum)
+                    off = wu / max(wsum, 1e-9) * half
+                    ex[s], ey[s] = bx + off * nx, by + off * ny
+                    sx += ex[s]
+                    sy += ey[s]
+                sx /= n_s
+                sy /= n_s
+                sxx = syy = sxy = 0.0
+                for s in range(n_s):
+                    qx, qy = ex[s] - sx, ey[s] - sy
+                    sxx += qx * qx
+                    syy += qy * qy
+                    sxy += qx * qy
+                ang = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+                lx[k], ly[k] = -math.sin(ang), math.cos(ang)  # normal of the principal axis
+                lc[k] = -(lx[k] * sx + ly[k] * sy)
+            ok = min_wsum > 0.0
+            for k in range(4):  # corner k: where edge k - 1 meets edge k
+                p = (k + 3) % 4
+                den = 1.0 / (lx[p] * ly[k] - ly[p] * lx[k])
+                new[k, 0] = (ly[p] * lc[k] - lc[p] * ly[k]) * den
+                new[k, 1] = (lc[p] * lx[k] - lx[p] * lc[k]) * den
+                ok &= math.isfinite(new[k, 0]) and math.isfinite(new[k, 1])
+            if ok:
+                c[:] = new
+        rise = 0.0
+        for k in range(4):
+            for s in range(n_s):
+                rise += prof[k, s, n_u - 2] + prof[k, s, n_u - 1] - prof[k, s, 0] - prof[k, s, 1]
+        contrast[m] = 0.5 * rise / (4 * n_s)
+        moved = 0.0
+        for k in range(4):
+            moved = max(moved, math.hypot(c[k, 0] - c0[m, k, 0], c[k, 1] - c0[m, k, 1]))
+        keep = moved <= max_move  # False for nan: a bad fit is worse than none
+        for k in range(4):
+            out[m, k, 0] = c[k, 0] if keep else c0[m, k, 0]
+            out[m, k, 1] = c[k, 1] if keep else c0[m, k, 1]
+
+
+@njit(cache=True, error_model="numpy")
+def _verify_kernel(
+    image: np.ndarray,
+    corners: np.ndarray,
+    white: np.ndarray,
+    cell_u: np.ndarray,
+    cell_v: np.ndarray,
+    ok: np.ndarray,
+) -> bool:
+    """``verify`` into ``ok`` (M,): the grey level at each cell centre (``cell_u``,
+    ``cell_v`` on the unit square), mapped through the quad's square-to-quad homography
+    (Heckbert's closed form, as ``_square_to_quad``), on the side of its marker's cell
+    (``white`` (M, 36)) of the midpoint between the bright and dark cells' means, at most
+    one cell wrong, a contrast above 10. Returns False if a quad is degenerate or maps a
+    cell off the finite plane (the caller then verifies none, as before)."""
+    n_c = cell_u.shape[0]
+    vals = np.empty(n_c)
+    for m in range(corners.shape[0]):
+        x0, y0 = corners[m, 0, 0], corners[m, 0, 1]
+        x1, y1 = corners[m, 1, 0], corners[m, 1, 1]
+        x2, y2 = corners[m, 2, 0], corners[m, 2, 1]
+        x3, y3 = corners[m, 3, 0], corners[m, 3, 1]
+        dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
+        dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
+        det = dx1 * dy2 - dx2 * dy1
+        if det == 0.0:
+            return False
+        g = (dx3 * dy2 - dx2 * dy3) / det
+        h = (dx1 * dy3 - dx3 * dy1) / det
+        a, d = x1 - x0 + g * x1, y1 - y0 + g * y1
+        b, e = x3 - x0 + h * x3, y3 - y0 + h * y3
+        sw = sd = 0.0
+        nw = 0
+        for j in range(n_c):
+            w = g * cell_u[j] + h * cell_v[j] + 1.0
+            px = (a * cell_u[j] + b * cell_v[j] + x0) / w
+            py = (d * cell_u[j] + e * cell_v[j] + y0) / w
+            if not (math.isfinite(px) and math.isfinite(py)):
+                return False
+            vals[j] = _gray_at(image, px, py)
+            if white[m, j]:
+                sw += vals[j]
+                nw += 1
+            else:
+                sd += vals[j]
+        mean_w, mean_d = sw / max(nw, 1), sd / max(n_c - nw, 1)
+        thr = 0.5 * (mean_w + mean_d)
+        wrong = 0
+        for j in range(n_c):
+            wrong += (vals[j] > thr) != white[m, j]
+        ok[m] = wrong <= 1 and mean_w - mean_d > 10.0
+    return True
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads the kernels' machine code (compiles it the first time on a machine: seconds),
+    so that no frame pays for it; once per process, from the detector's constructor."""
+    global _warm
+    if _warm:
+        return
+    image = np.full((8, 8, 3), 128, np.uint8)
+    quad = np.array([[[2.0, 2.0], [5.0, 2.0], [5.0, 5.0], [2.0, 5.0]]])
+    refine_corners(image, quad)
+    _verify_kernel(image, quad, np.zeros((1, 36), bool), _CELL_U, _CELL_V, np.zeros(1, bool))
+    _warm = True

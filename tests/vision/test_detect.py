@@ -221,6 +221,18 @@ def test_following_known_markers_verifies_their_bits() -> None:
     # The same corners claimed for other ids fail the bit check.
     wrong = [((m + 1) % 50 if (m + 1) % 50 not in first else (m + 2) % 50, c) for m, c in priors]
     assert sum(d is not None for d in det.track(img, wrong)) <= 1
+    # A read-only frame, or a view of a larger one, is followed alike (the compiled kernels
+    # take one layout: such frames are copied to it).
+    frozen = img.copy()
+    frozen.flags.writeable = False
+    wide = np.zeros((img.shape[0], img.shape[1] + 8, 3), np.uint8)
+    wide[:, 4:-4] = img
+    for other in (frozen, wide[:, 4:-4]):
+        again = det.track(other, priors)
+        assert [d is None for d in again] == [d is None for d in followed]
+        for a, b in zip(again, followed, strict=True):
+            if a is not None:
+                assert (a.x, a.y, a.phi) == (b.x, b.y, b.phi)
 
 
 def test_obstacles_become_image_circles() -> None:
