@@ -122,7 +122,7 @@ def _shoelace(c: np.ndarray) -> np.ndarray:
     """Signed areas of quads (M, 4, 2): positive when the corners run clockwise on the
     picture (y down)."""
     x, y = c[..., 0], c[..., 1]
-    return 0.5 * np.sum(x * y[..., _NEXT] - x[..., _NEXT] * y, axis=-1)
+    return 0.5 * (x * y[..., _NEXT] - x[..., _NEXT] * y).sum(-1)
 
 
 @functools.lru_cache(maxsize=16)
@@ -538,6 +538,22 @@ def _gray_at(image: np.ndarray, x: float, y: float) -> float:
     return top + (gc + (gd - gc) * fx - top) * fy
 
 
+@njit(cache=True, inline="always")
+def _gray_inside(flat: np.ndarray, row: int, x: float, y: float) -> float:
+    """``_gray_at`` for (x, y) known to be at least one pixel inside the image (no edge
+    handling: most samples are), ``flat`` the image's bytes, ``row`` its bytes per row."""
+    x0, y0 = int(x), int(y)  # trunc = floor: non-negative here
+    fx, fy = x - x0, y - y0
+    i = y0 * row + 3 * x0
+    j = i + row
+    ga = 0.114 * flat[i] + 0.587 * flat[i + 1] + 0.299 * flat[i + 2]
+    gb = 0.114 * flat[i + 3] + 0.587 * flat[i + 4] + 0.299 * flat[i + 5]
+    gc = 0.114 * flat[j] + 0.587 * flat[j + 1] + 0.299 * flat[j + 2]
+    gd = 0.114 * flat[j + 3] + 0.587 * flat[j + 4] + 0.299 * flat[j + 5]
+    top = ga + (gb - ga) * fx
+    return top + (gc + (gd - gc) * fx - top) * fy
+
+
 @njit(cache=True, error_model="numpy")
 def _refine_kernel(
     image: np.ndarray,
@@ -560,6 +576,8 @@ def _refine_kernel(
     ex, ey = np.empty(n_s), np.empty(n_s)
     lx, ly, lc = np.empty(4), np.empty(4), np.empty(4)
     c, new = np.empty((4, 2)), np.empty((4, 2))
+    flat, row = image.reshape(-1), 3 * image.shape[1]
+    reach = 2.0 * max(abs(u[0]), abs(u[-1]))  # px beyond the quad a sample may fall
     for m in range(c0.shape[0]):
         area = 0.0
         for k in range(4):
@@ -572,6 +590,11 @@ def _refine_kernel(
             mx = 0.25 * (c[0, 0] + c[1, 0] + c[2, 0] + c[3, 0])
             my = 0.25 * (c[0, 1] + c[1, 1] + c[2, 1] + c[3, 1])
             min_wsum = np.inf
+            # Quads well inside the image (most): samples need no edge handling.
+            inside = min(c[0, 0], c[1, 0], c[2, 0], c[3, 0]) - reach >= 1.0
+            inside &= min(c[0, 1], c[1, 1], c[2, 1], c[3, 1]) - reach >= 1.0
+            inside &= max(c[0, 0], c[1, 0], c[2, 0], c[3, 0]) + reach <= image.shape[1] - 2.0
+            inside &= max(c[0, 1], c[1, 1], c[2, 1], c[3, 1]) + reach <= image.shape[0] - 2.0
             for k in range(4):
                 ax, ay = c[k, 0], c[k, 1]
                 dx, dy = c[(k + 1) % 4, 0] - ax, c[(k + 1) % 4, 1] - ay
@@ -584,7 +607,11 @@ def _refine_kernel(
                     bx, by = ax + dx * t[s], ay + dy * t[s]
                     for j in range(n_u):
                         o = half * u[j]
-                        prof[k, s, j] = _gray_at(image, bx + o * nx, by + o * ny)
+                        px, py = bx + o * nx, by + o * ny
+                        if inside:
+                            prof[k, s, j] = _gray_inside(flat, row, px, py)
+                        else:
+                            prof[k, s, j] = _gray_at(image, px, py)
                     wsum = wu = 0.0
                     for j in range(n_u - 1):
                         g = prof[k, s, j + 1] - prof[k, s, j]
