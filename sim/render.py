@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from sim.camera import CameraGeometry, PinholeCamera
 
@@ -107,14 +108,21 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     return patch
 
 
+@njit(cache=True)
 def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
     """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
-    dst * (1 - alpha) + patch * gain, rounded, in float32 OpenCV calls (no numpy temporaries;
-    the GIL is released while they run)."""
-    keep = cv2.cvtColor(cv2.bitwise_not(cv2.extractChannel(patch, 3)), cv2.COLOR_GRAY2BGR)
-    under = cv2.multiply(dst, keep, scale=1.0 / 255.0, dtype=cv2.CV_32F)
-    colour = cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)
-    cv2.addWeighted(under, 1.0, colour, gain, 0.0, dst=dst, dtype=cv2.CV_8U)
+    dst * (1 - alpha) + patch * gain in float32, rounded half to even and saturated (as
+    the OpenCV calls this replaced: cv2.multiply, then cv2.addWeighted), in one pass over
+    the face with no temporaries (and without the GIL)."""
+    g = np.float32(gain)
+    scale = np.float32(1.0 / 255.0)
+    for y in range(dst.shape[0]):
+        for x in range(dst.shape[1]):
+            keep = np.float32(255 - patch[y, x, 3])
+            for c in range(3):
+                v = np.float32(np.float32(dst[y, x, c]) * keep * scale)
+                v = np.float32(v + np.float32(patch[y, x, c]) * g)
+                dst[y, x, c] = min(max(np.rint(v), np.float32(0.0)), np.float32(255.0))
 
 
 def _floor_texture(rng: np.random.Generator, size_px: int) -> np.ndarray:
@@ -170,6 +178,7 @@ class FrameRenderer:
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
         self._patches: dict[int, np.ndarray] = {}
+        _warm_up()
         self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
         self._base = self._render_floor(floor_extent_m)
@@ -423,3 +432,16 @@ class FrameRenderer:
             np.add.at(k, (y0 + dy, x0 + dx), w)
         k /= k.sum()
         return cv2.filter2D(img, -1, k.astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+
+
+_warm = False
+
+
+def _warm_up() -> None:
+    """Loads the compositing kernel's machine code (compiles it the first time on a
+    machine), for the argument layouts ``_draw_robots`` passes, so no frame pays for it."""
+    global _warm
+    if not _warm:
+        frame = np.zeros((4, 4, 3), np.uint8)
+        _composite(frame[1:3, 1:3], np.zeros((2, 2, 4), np.uint8), 1.0)
+        _warm = True
