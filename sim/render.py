@@ -6,10 +6,13 @@ the detector's own. Everything costly is done once at construction (floor textur
 lighting, marker patches, a bank of sensor noise); a frame is a copy of the floor, a few
 convex polygons and one small perspective warp per robot, and a random window of the noise
 bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
-times the resolution, then box-filter down), which is what sub-pixel detection relies on.
+times the resolution, then box-filter down), which is what sub-pixel detection relies on;
+the warp reads the marker patch resampled to about one texel per supersample, so bilinear
+interpolation fills in between supersamples (3 a side then come close to what 4 from the
+full patch gave, at 9/16 of the warped pixels).
 The fleet's geometry (projections, boxes, homographies, lighting) is computed for all robots
-at once; per robot only OpenCV calls remain, which release the GIL while they run (the
-renderer shares its process with vision and the controllers).
+at once; per robot only OpenCV calls and one compiled compositing pass remain, which release
+the GIL while they run (the renderer shares its process with vision and the controllers).
 
 Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
 """
@@ -46,7 +49,7 @@ class RenderStyle:
     obstacle_bgr: tuple[int, int, int] = (50, 160, 40)  # green discs
     noise_std: float = 2.0  # sensor noise, grey levels
     exposure_s: float = 0.0  # > 0: motion blur over this exposure time
-    supersample: int = 4
+    supersample: int = 3  # supersamples a side per pixel (module docstring)
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -108,7 +111,22 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     return patch
 
 
-@njit(cache=True)
+# Resampled patches: side / 2**(l / _LEVELS_PER_OCTAVE) texels, down to _SMALLEST_LEVEL_PX.
+_LEVELS_PER_OCTAVE = 4
+_SMALLEST_LEVEL_PX = 12
+
+
+def _level_sides(side: int) -> list[int]:
+    """Sides (texels) of a patch's resampled levels, the full patch first."""
+    sides, level = [side], 1
+    while (s := round(side / 2.0 ** (level / _LEVELS_PER_OCTAVE))) >= _SMALLEST_LEVEL_PX:
+        if s < sides[-1]:
+            sides.append(s)
+        level += 1
+    return sides
+
+
+@njit(cache=True, nogil=True)
 def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
     """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
     dst * (1 - alpha) + patch * gain in float32, rounded half to even and saturated (as
@@ -177,7 +195,7 @@ class FrameRenderer:
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
-        self._patches: dict[int, np.ndarray] = {}
+        self._patches: dict[int, list[np.ndarray]] = {}
         _warm_up()
         self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
@@ -201,12 +219,16 @@ class FrameRenderer:
         # back-right, back-left = patch top-left, top-right, bottom-right, bottom-left.
         self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
         # Patch texel (column, row, 1) -> robot frame (x, y, 1), texel centres at +0.5: the
-        # patch's outer corners are the top face's corners in the order above.
+        # patch's outer corners are the top face's corners in the order above. One matrix
+        # per resampled level of the patch (``_patch``).
         self._patch_px = marker_patch(0, style).shape[0]
-        k = style.body_size_m / self._patch_px
-        self._texel_to_robot = np.array(
-            [[0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]]
-        )
+        self._sides = np.array(_level_sides(self._patch_px))
+        self._texel_to_robot = np.empty((len(self._sides), 3, 3))
+        for level, side in enumerate(self._sides.tolist()):
+            k = style.body_size_m / side
+            self._texel_to_robot[level] = [
+                [0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]
+            ]  # fmt: skip
 
     # --- one-off -------------------------------------------------------------------------
     def _render_floor(self, extent_m: float) -> np.ndarray:
@@ -227,10 +249,17 @@ class FrameRenderer:
         )
         return np.clip(floor.astype(np.float32) * self._gain[..., None], 0, 255).astype(np.uint8)
 
-    def _patch(self, marker_id: int) -> np.ndarray:
+    def _patch(self, marker_id: int) -> list[np.ndarray]:
+        """The marker's patch and its resampled levels (``_level_sides``; area-averaged:
+        premultiplied colours average right)."""
         p = self._patches.get(marker_id)
         if p is None:
-            p = self._patches[marker_id] = marker_patch(marker_id, self.style)
+            full = marker_patch(marker_id, self.style)
+            p = [full] + [
+                cv2.resize(full, (side, side), interpolation=cv2.INTER_AREA)
+                for side in self._sides[1:].tolist()
+            ]
+            self._patches[marker_id] = p
         return p
 
     @property
@@ -357,12 +386,18 @@ class FrameRenderer:
         hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
         size = np.array([self.width, self.height])
         b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
+        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
+        # Patch level: the one whose texels come closest to the supersample spacing (then
+        # bilinear interpolation between texels is a tent as wide as the spacing, and the
+        # supersamples of a pixel add up to its coverage without locking edges to the
+        # supersample grid). Warping costs per output pixel, whatever the level.
+        want = ss * np.maximum(sides, 1e-9)  # patch side with one texel per supersample
+        level = np.abs(np.log(self._sides[None, :] / want[:, None])).argmin(axis=1)
         # The top face's own box, inside the body's: only there is the patch warped and
         # composited. A pixel gets coverage if one of its supersamples (the outermost 0.5/ss
         # inside its edge) falls within bilinear reach of the quad: half a texel, bounded
-        # here by a whole one (the longest projected side over the patch's texels).
-        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
-        reach = sides / self._patch_px
+        # here by a whole one (the longest projected side over the level's texels).
+        reach = sides / self._sides[level]
         margin = (0.5 - 0.5 / ss + reach + 1.0 / 16.0)[:, None]
         t0 = np.clip(np.floor(top.min(axis=1) - margin).astype(int), b0, b1)
         t1 = np.clip(np.floor(top.max(axis=1) + margin).astype(int) + 1, t0, b1)
@@ -380,10 +415,11 @@ class FrameRenderer:
         box[:, 0, 0] = box[:, 1, 1] = ss
         box[:, :2, 2] = (0.5 - t0) * ss - 0.5
         box[:, 2, 2] = 1.0
-        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot
+        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot[level]
         # Python scalars in bulk: the loop below indexes lists, not arrays.
         blurred = np.any(np.abs(blur) > 0.25, axis=1).tolist()
         visible, gains, markers = visible.tolist(), gain.tolist(), ids.tolist()
+        levels = level.tolist()
         b0, b1, t0, t1 = b0.tolist(), b1.tolist(), t0.tolist(), t1.tolist()
         linear, constant, area = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT, cv2.INTER_AREA
         for i in np.argsort(-depth[:, -1]).tolist():  # far robots first, near ones on top
@@ -396,7 +432,7 @@ class FrameRenderer:
             tw, th = tx1 - tx0, ty1 - ty0
             if tw <= 0 or th <= 0:
                 continue
-            tex = self._patch(markers[i])
+            tex = self._patch(markers[i])[levels[i]]
             warped = cv2.warpPerspective(tex, warp[i], (tw * ss, th * ss), None, linear, constant)
             small = cv2.resize(warped, (tw, th), interpolation=area)
             face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))

@@ -554,7 +554,7 @@ def _gray_inside(flat: np.ndarray, row: int, x: float, y: float) -> float:
     return top + (gc + (gd - gc) * fx - top) * fy
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _refine_kernel(
     image: np.ndarray,
     c0: np.ndarray,
@@ -657,7 +657,7 @@ def _refine_kernel(
             out[m, k, 1] = c[k, 1] if keep else c0[m, k, 1]
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, nogil=True, error_model="numpy")
 def _verify_kernel(
     image: np.ndarray,
     corners: np.ndarray,
