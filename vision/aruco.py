@@ -520,8 +520,16 @@ def _mosaic_to_frame(
 
 
 @njit(cache=True, inline="always")
+def _grey14(b: int, g: int, r: int) -> int:
+    """Grey level x 2**14 of a BGR pixel, cv2.COLOR_BGR2GRAY's weights in integers (as
+    OpenCV's own conversion; 1e-4 from the float weights): integer arithmetic per pixel and
+    one conversion to float per sample instead of three."""
+    return 1868 * np.int32(b) + 9617 * np.int32(g) + 4899 * np.int32(r)
+
+
+@njit(cache=True, inline="always")
 def _gray_at(image: np.ndarray, x: float, y: float) -> float:
-    """Bilinear grey level (cv2.COLOR_BGR2GRAY weights) of a BGR uint8 image at (x, y), pixel
+    """Bilinear grey level (``_grey14``) of a BGR uint8 image at (x, y), pixel
     centres at integers, edges replicated: ``cv2.remap`` with BORDER_REPLICATE, without its
     1/32 px quantisation of the position and its rounding to uint8."""
     h, w = image.shape[0], image.shape[1]
@@ -530,12 +538,12 @@ def _gray_at(image: np.ndarray, x: float, y: float) -> float:
     x0, y0 = int(fx0), int(fy0)
     xa, xb = min(max(x0, 0), w - 1), min(max(x0 + 1, 0), w - 1)
     ya, yb = min(max(y0, 0), h - 1), min(max(y0 + 1, 0), h - 1)
-    ga = 0.114 * image[ya, xa, 0] + 0.587 * image[ya, xa, 1] + 0.299 * image[ya, xa, 2]
-    gb = 0.114 * image[ya, xb, 0] + 0.587 * image[ya, xb, 1] + 0.299 * image[ya, xb, 2]
-    gc = 0.114 * image[yb, xa, 0] + 0.587 * image[yb, xa, 1] + 0.299 * image[yb, xa, 2]
-    gd = 0.114 * image[yb, xb, 0] + 0.587 * image[yb, xb, 1] + 0.299 * image[yb, xb, 2]
+    ga = _grey14(image[ya, xa, 0], image[ya, xa, 1], image[ya, xa, 2])
+    gb = _grey14(image[ya, xb, 0], image[ya, xb, 1], image[ya, xb, 2])
+    gc = _grey14(image[yb, xa, 0], image[yb, xa, 1], image[yb, xa, 2])
+    gd = _grey14(image[yb, xb, 0], image[yb, xb, 1], image[yb, xb, 2])
     top = ga + (gb - ga) * fx
-    return top + (gc + (gd - gc) * fx - top) * fy
+    return (top + (gc + (gd - gc) * fx - top) * fy) * (1.0 / 16384.0)
 
 
 @njit(cache=True, inline="always")
@@ -546,12 +554,12 @@ def _gray_inside(flat: np.ndarray, row: int, x: float, y: float) -> float:
     fx, fy = x - x0, y - y0
     i = y0 * row + 3 * x0
     j = i + row
-    ga = 0.114 * flat[i] + 0.587 * flat[i + 1] + 0.299 * flat[i + 2]
-    gb = 0.114 * flat[i + 3] + 0.587 * flat[i + 4] + 0.299 * flat[i + 5]
-    gc = 0.114 * flat[j] + 0.587 * flat[j + 1] + 0.299 * flat[j + 2]
-    gd = 0.114 * flat[j + 3] + 0.587 * flat[j + 4] + 0.299 * flat[j + 5]
+    ga = _grey14(flat[i], flat[i + 1], flat[i + 2])
+    gb = _grey14(flat[i + 3], flat[i + 4], flat[i + 5])
+    gc = _grey14(flat[j], flat[j + 1], flat[j + 2])
+    gd = _grey14(flat[j + 3], flat[j + 4], flat[j + 5])
     top = ga + (gb - ga) * fx
-    return top + (gc + (gd - gc) * fx - top) * fy
+    return (top + (gc + (gd - gc) * fx - top) * fy) * (1.0 / 16384.0)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
