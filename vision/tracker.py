@@ -263,18 +263,22 @@ class Tracker:
             if p is not None:
                 # Window sightings far from the prediction are another copy of the id (a
                 # misread marker elsewhere): only the full scan may move a robot that far.
-                cands = [
-                    d
-                    for d in cands
-                    if id(d) in from_full or math.hypot(d.x - p.x, d.y - p.y) <= 2.0 * p.half
-                ]
-                if not cands:
-                    continue
-                best = (
-                    cands[0]  # the usual case: the one marker followed there
-                    if len(cands) == 1
-                    else min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
-                )
+                reach = 2.0 * p.half
+                if len(cands) == 1:  # the usual case: the one marker followed there
+                    best = cands[0]
+                    if not (
+                        math.hypot(best.x - p.x, best.y - p.y) <= reach or id(best) in from_full
+                    ):
+                        continue
+                else:
+                    cands = [
+                        d
+                        for d in cands
+                        if id(d) in from_full or math.hypot(d.x - p.x, d.y - p.y) <= reach
+                    ]
+                    if not cands:
+                        continue
+                    best = min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
             else:
                 best = max(cands, key=lambda d: d.quality)
             out[rid] = best
