@@ -211,25 +211,38 @@ class ColorBarDetector:
         ratio = d / np.maximum(expect, 1e-9)
         ok = (ratio > 0.6) & (ratio < 1.6) & (f.tile[:, None] == b.tile[None, :])
         cost = np.where(ok, np.abs(np.log(np.maximum(ratio, 1e-9))), np.inf)
-        out = []
-        while np.isfinite(cost).any():
-            i, j = np.unravel_index(np.argmin(cost), cost.shape)
-            cost[i, :] = np.inf
-            cost[:, j] = np.inf
-            af, ab = float(f.area[i]), float(b.area[j])
-            # The robot centre between the bars' centres of mass. Perspective makes the
-            # nearer bar bigger; the image of the midpoint divides the segment in the ratio
-            # w_back / w_front of the homography's depths, and areas scale as w^-3. (The
-            # area-weighted centre of mass of both bars is pulled the other way, towards the
-            # near bar, by up to ~0.3 px at 2.5 m.)
-            rho = (af / ab) ** (1.0 / 3.0)
-            x = (f.x[i] + rho * b.x[j]) / (1.0 + rho)
-            y = (f.y[i] + rho * b.y[j]) / (1.0 + rho)
-            phi = math.atan2(-(f.y[i] - b.y[j]), f.x[i] - b.x[j])
-            quality = min(af, ab) / max(af, ab)
-            size = float(d[i, j]) * self.spacing_to_side
-            out.append(Detection(-1, float(x), float(y), phi, size, quality, False))
-        return out
+        # Greedy: the cheapest pair first, then the cheapest of the rest, ... = the finite
+        # costs in ascending order (ties in reading order, as argmin), each taken unless
+        # one of its bars already is.
+        flat = np.flatnonzero(np.isfinite(cost))
+        order = flat[np.argsort(cost.ravel()[flat], kind="stable")]
+        nb = cost.shape[1]
+        used_f, used_b, fi, bj = set(), set(), [], []
+        for k in order.tolist():
+            i, j = divmod(k, nb)
+            if i not in used_f and j not in used_b:
+                used_f.add(i)
+                used_b.add(j)
+                fi.append(i)
+                bj.append(j)
+        if not fi:
+            return []
+        af, ab = f.area[fi], b.area[bj]
+        # The robot centre between the bars' centres of mass. Perspective makes the nearer
+        # bar bigger; the image of the midpoint divides the segment in the ratio
+        # w_back / w_front of the homography's depths, and areas scale as w^-3. (The
+        # area-weighted centre of mass of both bars is pulled the other way, towards the
+        # near bar, by up to ~0.3 px at 2.5 m.)
+        rho = (af / ab) ** (1.0 / 3.0)
+        x = (f.x[fi] + rho * b.x[bj]) / (1.0 + rho)
+        y = (f.y[fi] + rho * b.y[bj]) / (1.0 + rho)
+        phi = np.arctan2(-(f.y[fi] - b.y[bj]), f.x[fi] - b.x[bj])
+        quality = np.minimum(af, ab) / np.maximum(af, ab)
+        size = d[fi, bj] * self.spacing_to_side
+        rows = zip(
+            x.tolist(), y.tolist(), phi.tolist(), size.tolist(), quality.tolist(), strict=True
+        )
+        return [Detection(-1, x_, y_, p, s, q, False) for x_, y_, p, s, q in rows]
 
 
 def detect_obstacles(
