@@ -181,10 +181,10 @@ def dedupe(dets: list[Detection]) -> list[Detection]:
     radius = 0.25 * np.maximum([d.size for d in dets], 8.0)
     near = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) < radius[:, None]
     near &= mid[:, None] == mid[None, :]
-    keep = np.ones(len(dets), bool)
-    for i in range(len(dets)):
+    # Best first: each detection still kept drops the later ones near it (pairs (i, j),
+    # i < j, come out of nonzero in order of i; there are few).
+    keep = [True] * len(dets)
+    for i, j in zip(*np.nonzero(np.triu(near, 1)), strict=True):
         if keep[i]:
-            later = near[i].copy()
-            later[: i + 1] = False
-            keep &= ~later
+            keep[j] = False
     return [d for d, k in zip(dets, keep, strict=True) if k]
