@@ -126,20 +126,42 @@ def _level_sides(side: int) -> list[int]:
     return sides
 
 
-@njit(cache=True, nogil=True)
-def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
-    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
-    dst * (1 - alpha) + patch * gain in float32, rounded half to even and saturated (as
-    the OpenCV calls this replaced: cv2.multiply, then cv2.addWeighted), in one pass over
-    the face with no temporaries (and without the GIL)."""
+@njit(cache=True, nogil=True, boundscheck=False)
+def _composite(dst: np.ndarray, warped: np.ndarray, ss: int, gain: float) -> None:
+    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``warped`` (``ss`` times
+    ``dst``'s size a side) box-filtered down and lit by ``gain``: dst * (1 - alpha) +
+    patch * gain. One pass, no temporaries but a row of sums, no GIL; the same integers as
+    the OpenCV calls it replaced (cv2.resize INTER_AREA: the mean of ss x ss, rounded half
+    up for ss = 2 and half to even otherwise; then cv2.multiply and cv2.addWeighted in
+    float32, half to even). OpenCV's area resize has a fast path for halving only."""
     g = np.float32(gain)
     scale = np.float32(1.0 / 255.0)
+    inv_n = np.float32(1.0 / (ss * ss))
+    row = warped.shape[1] * 4
+    flat = warped.reshape(-1)
+    sums = np.empty(row, np.int32)  # a row of supersamples, summed over ss rows
+    px = np.empty(4, np.float32)
     for y in range(dst.shape[0]):
+        first = flat[y * ss * row : (y * ss + 1) * row]
+        for i in range(row):
+            sums[i] = first[i]
+        for sy in range(1, ss):
+            more = flat[(y * ss + sy) * row : (y * ss + sy + 1) * row]
+            for i in range(row):  # contiguous: vectorised
+                sums[i] += more[i]
         for x in range(dst.shape[1]):
-            keep = np.float32(255 - patch[y, x, 3])
+            for c in range(4):
+                acc = 0
+                for sx in range(ss):
+                    acc += sums[(x * ss + sx) * 4 + c]
+                if ss == 2:
+                    px[c] = (acc + 2) // 4
+                else:
+                    px[c] = np.rint(np.float32(acc) * inv_n)
+            keep = np.float32(255.0) - px[3]
             for c in range(3):
                 v = np.float32(np.float32(dst[y, x, c]) * keep * scale)
-                v = np.float32(v + np.float32(patch[y, x, c]) * g)
+                v = np.float32(v + px[c] * g)
                 dst[y, x, c] = min(max(np.rint(v), np.float32(0.0)), np.float32(255.0))
 
 
@@ -434,9 +456,9 @@ class FrameRenderer:
                 continue
             tex = self._patch(markers[i])[levels[i]]
             warped = cv2.warpPerspective(tex, warp[i], (tw * ss, th * ss), None, linear, constant)
-            small = cv2.resize(warped, (tw, th), interpolation=area)
             face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))
             if blurred[i]:
+                small = cv2.resize(warped, (tw, th), interpolation=area)
                 comp = roi.astype(np.float32)
                 sf = small.astype(np.float32)
                 a = sf[..., 3:4] * (1.0 / 255.0)
@@ -444,7 +466,7 @@ class FrameRenderer:
                 comp = self._motion_blur(comp, blur[i])
                 roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
             else:
-                _composite(roi[face], small, gains[i])
+                _composite(roi[face], warped, ss, gains[i])
 
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -479,5 +501,5 @@ def _warm_up() -> None:
     global _warm
     if not _warm:
         frame = np.zeros((4, 4, 3), np.uint8)
-        _composite(frame[1:3, 1:3], np.zeros((2, 2, 4), np.uint8), 1.0)
+        _composite(frame[1:3, 1:3], np.zeros((6, 6, 4), np.uint8), 3, 1.0)
         _warm = True
