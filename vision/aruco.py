@@ -562,6 +562,33 @@ def _gray_inside(flat: np.ndarray, row: int, x: float, y: float) -> float:
     return (top + (gc + (gd - gc) * fx - top) * fy) * (1.0 / 16384.0)
 
 
+@njit(cache=True, nogil=True)
+def _touch(image: np.ndarray, quads: np.ndarray, margin: float) -> int:
+    """Reads one byte per cache line of every quad's box (``margin`` px around it) and
+    returns their sum (so that the reads stay). A frame fresh from the camera is not in
+    the cache; these loads are independent of each other, so the memory system serves
+    many at once, where the bilinear samples' own loads would come a few at a time."""
+    h, w = image.shape[0], image.shape[1]
+    flat, row = image.reshape(-1), 3 * w
+    total = 0
+    for m in range(quads.shape[0]):
+        x0, x1 = quads[m, 0, 0], quads[m, 0, 0]
+        y0, y1 = quads[m, 0, 1], quads[m, 0, 1]
+        for k in range(1, 4):
+            x0, x1 = min(x0, quads[m, k, 0]), max(x1, quads[m, k, 0])
+            y0, y1 = min(y0, quads[m, k, 1]), max(y1, quads[m, k, 1])
+        if not (
+            math.isfinite(x0) and math.isfinite(x1) and math.isfinite(y0) and math.isfinite(y1)
+        ):
+            continue
+        c0 = 3 * min(max(int(x0 - margin), 0), w - 1)
+        c1 = 3 * min(max(int(x1 + margin) + 1, 0), w - 1)
+        for y in range(min(max(int(y0 - margin), 0), h - 1), min(max(int(y1 + margin) + 1, 0), h)):
+            for i in range(y * row + c0, y * row + c1 + 1, 64):
+                total += flat[i]
+    return total
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _refine_kernel(
     image: np.ndarray,
@@ -574,7 +601,7 @@ def _refine_kernel(
     max_move: float,
     out: np.ndarray,
     contrast: np.ndarray,
-) -> None:
+) -> int:
     """``refine_corners`` of quads ``c0`` (M, 4, 2) into ``out`` (M, 4, 2) and ``contrast``
     (M,): per quad, per pass (``widths``), per edge, ``len(t)`` profiles of ``len(u)`` samples
     across the edge; the rising-gradient centroid of each profile is an edge point, a line is
@@ -586,6 +613,7 @@ def _refine_kernel(
     c, new = np.empty((4, 2)), np.empty((4, 2))
     flat, row = image.reshape(-1), 3 * image.shape[1]
     reach = 2.0 * max(abs(u[0]), abs(u[-1]))  # px beyond the quad a sample may fall
+    touched = _touch(image, c0, reach + 2.0)
     for m in range(c0.shape[0]):
         area = 0.0
         for k in range(4):
@@ -663,6 +691,7 @@ def _refine_kernel(
         for k in range(4):
             out[m, k, 0] = c[k, 0] if keep else c0[m, k, 0]
             out[m, k, 1] = c[k, 1] if keep else c0[m, k, 1]
+    return touched
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
