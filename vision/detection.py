@@ -176,15 +176,19 @@ def dedupe(dets: list[Detection]) -> list[Detection]:
     if len(dets) < 2:
         return dets
     dets = sorted(dets, key=lambda d: -d.quality)
-    xy = np.array([(d.x, d.y) for d in dets])
+    x = np.array([d.x for d in dets])
+    y = np.array([d.y for d in dets])
     mid = np.array([d.marker_id for d in dets])
     radius = 0.25 * np.maximum([d.size for d in dets], 8.0)
-    near = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) < radius[:, None]
+    dx, dy = x[:, None] - x[None, :], y[:, None] - y[None, :]
+    near = dx * dx + dy * dy < (radius * radius)[:, None]  # squared: np.hypot is slow
     near &= mid[:, None] == mid[None, :]
     # Best first: each detection still kept drops the later ones near it (pairs (i, j),
     # i < j, come out of nonzero in order of i; there are few).
+    ii, jj = np.nonzero(near)
+    later = ii < jj
     keep = [True] * len(dets)
-    for i, j in zip(*np.nonzero(np.triu(near, 1)), strict=True):
+    for i, j in zip(ii[later].tolist(), jj[later].tolist(), strict=True):
         if keep[i]:
             keep[j] = False
     return [d for d, k in zip(dets, keep, strict=True) if k]
