@@ -301,10 +301,11 @@ class Tracker:
             gate = self.gate_sizes * size
             # An older prediction (not tracking last frame): the whole window is the gate.
             gate = np.where(tracking, gate, np.maximum(gate, [preds[r].half for r in active]))
-            dist = np.hypot(*(dxy[None, :, :] - pxy[:, None, :]).transpose(2, 0, 1))
-            turn = np.angle(
-                np.exp(1j * (dphi[None, :] - np.array([tr.phi for tr in trs])[:, None]))
-            )
+            dx, dy = (dxy[None, :, :] - pxy[:, None, :]).transpose(2, 0, 1)
+            dist = np.sqrt(dx * dx + dy * dy)  # np.hypot is several times slower
+            # heading difference wrapped to [-pi, pi) (complex exp and angle: far slower)
+            turn = dphi[None, :] - np.array([tr.phi for tr in trs])[:, None] + math.pi
+            turn = np.remainder(turn, math.tau) - math.pi
             cost = (dist / gate[:, None]) ** 2 + np.where(
                 tracking[:, None], self.heading_weight * turn**2, 0.0
             )
