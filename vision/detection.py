@@ -77,7 +77,23 @@ def check_image(image: object, name: str = "image") -> np.ndarray:
 
 
 def clip_rois(rois: Sequence[Roi], width: int, height: int) -> list[Roi]:
-    """Windows cut to the frame; those left smaller than 8 px (nothing to find) dropped."""
+    """Windows cut to the frame; those left smaller than 8 px (nothing to find) dropped.
+    (All windows in a few array operations: the tracker passes one per robot per frame.)"""
+    try:
+        a = np.array(rois, np.float64).reshape(len(rois), 4)
+    except (TypeError, ValueError):
+        a = None
+    if a is not None and np.isfinite(a).all():
+        lo = np.maximum(np.trunc(a[:, :2]), 0.0)  # int(): towards zero, then into the frame
+        hi = np.minimum(np.ceil(a[:, 2:]), (width, height))
+        ok = ((hi - lo) >= 8.0).all(axis=1)
+        box = np.concatenate([lo[ok], hi[ok]], axis=1).astype(np.int64)
+        return [tuple(r) for r in box.tolist()]
+    return _clip_rois_checked(rois, width, height)
+
+
+def _clip_rois_checked(rois: Sequence[Roi], width: int, height: int) -> list[Roi]:
+    """``clip_rois`` one window at a time, naming the first malformed one."""
     out = []
     for r in rois:
         if len(r) != 4 or not all(math.isfinite(v) for v in r):
