@@ -496,7 +496,7 @@ class ArucoMarkerDetector:
 def _moved(c: np.ndarray, c0: np.ndarray) -> np.ndarray:
     """How far the farthest corner of each quad (M, 4, 2) moved from ``c0``, px."""
     d = c - c0
-    return np.hypot(d[..., 0], d[..., 1]).max(axis=1)
+    return np.sqrt((d * d).sum(-1)).max(axis=1)  # (np.hypot is several times slower)
 
 
 def _mosaic_to_frame(

@@ -206,7 +206,7 @@ class ColorBarDetector:
             return []
         dx = f.x[:, None] - b.x[None, :]
         dy = f.y[:, None] - b.y[None, :]
-        d = np.hypot(dx, dy)
+        d = np.sqrt(dx * dx + dy * dy)  # (np.hypot is several times slower)
         expect = self.spacing_per_sqrt_area * np.sqrt(0.5 * (f.area[:, None] + b.area[None, :]))
         ratio = d / np.maximum(expect, 1e-9)
         ok = (ratio > 0.6) & (ratio < 1.6) & (f.tile[:, None] == b.tile[None, :])
