@@ -38,10 +38,14 @@ def test_constant_velocity_and_turn_rate_through_the_wrap():
 def test_missed_detections_predict_then_lose_the_track():
     est = PoseEstimator(2, EstimatorConfig(dt=0.05, lost_after_s=0.5))
     for k in range(40):
-        est.update(k * 0.05, np.array([True, True]), np.array([[10.0 * k * 0.05, 0], [0, 0]]), np.zeros(2))
+        est.update(
+            k * 0.05, np.array([True, True]), np.array([[10.0 * k * 0.05, 0], [0, 0]]), np.zeros(2)
+        )
     x_before = est.pos[0, 0]
     for k in range(40, 46):  # robot 0 missing for 0.3 s: predicted forward
-        est.update(k * 0.05, np.array([False, True]), np.array([[np.nan, np.nan], [0, 0]]), np.zeros(2))
+        est.update(
+            k * 0.05, np.array([False, True]), np.array([[np.nan, np.nan], [0, 0]]), np.zeros(2)
+        )
     assert est.pos[0, 0] > x_before + 2.0 and not est.lost[0] and not est.fresh[0]
     for k in range(46, 60):
         est.update(k * 0.05, np.array([False, True]), np.full((2, 2), np.nan), np.full(2, np.nan))
