@@ -408,12 +408,15 @@ class FrameRenderer:
         hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
         size = np.array([self.width, self.height])
         b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
-        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
-        # Patch level: the one whose texels come closest to the supersample spacing (then
+        edges = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1)
+        sides = edges.max(axis=1)
+        # Patch level: the one whose texels come closest to the supersample spacing along
+        # the face's shortest projected side (the direction squeezed most: as mipmapping
+        # picks its level, so no direction has texels finer than the supersamples). Then
         # bilinear interpolation between texels is a tent as wide as the spacing, and the
         # supersamples of a pixel add up to its coverage without locking edges to the
-        # supersample grid). Warping costs per output pixel, whatever the level.
-        want = ss * np.maximum(sides, 1e-9)  # patch side with one texel per supersample
+        # supersample grid. Warping costs per output pixel, whatever the level.
+        want = ss * np.maximum(edges.min(axis=1), 1e-9)  # patch side: a texel a supersample
         level = np.abs(np.log(self._sides[None, :] / want[:, None])).argmin(axis=1)
         # The top face's own box, inside the body's: only there is the patch warped and
         # composited. A pixel gets coverage if one of its supersamples (the outermost 0.5/ss
