@@ -163,19 +163,21 @@ def build_mosaic(
         int(sizes[:, 0].max()), int(math.sqrt(float((sizes + gap).prod(axis=1).sum())) * 1.2)
     )
     order = np.argsort(-sizes[:, 1], kind="stable")
-    origin = np.zeros((n, 2), int)
+    # The packing and the copies run on Python ints (numpy scalars cost more per window).
+    dims = sizes.tolist()
+    places: list[tuple[int, int]] = [(0, 0)] * n
     x = y = row_h = 0
-    for i in order:
-        w, h = sizes[i]
+    for i in order.tolist():
+        w, h = dims[i]
         if x > 0 and x + w > target:
             x, y, row_h = 0, y + row_h + gap, 0
-        origin[i] = (x, y)
+        places[i] = (x, y)
         x += w + gap
         row_h = max(row_h, h)
+    origin = np.array(places, int).reshape(n, 2)
     height, width = y + row_h, int((origin[:, 0] + sizes[:, 0]).max())
     mos = np.full((height, width, image.shape[2]), fill, np.uint8)
-    for i, (x0, y0, x1, y1) in enumerate(rois):
-        ox, oy = origin[i]
+    for (x0, y0, x1, y1), (ox, oy) in zip(rois, places, strict=True):
         mos[oy : oy + (y1 - y0), ox : ox + (x1 - x0)] = image[y0:y1, x0:x1]
     if code is not None:
         mos = cv2.cvtColor(mos, code)
