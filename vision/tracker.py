@@ -217,7 +217,7 @@ class Tracker:
         if not rids:
             return []
         cs, mv = np.array(rot), np.array(move)
-        rel = np.stack(last) - mv[:, None, :2]  # (M, 4, 2)
+        rel = np.array(last, np.float64) - mv[:, None, :2]  # (M, 4, 2); np.stack costs more
         rx, ry = rel[..., 0], rel[..., 1]
         c, s = cs[:, :1], cs[:, 1:]
         turned = np.empty_like(rel)  # rel @ [[c, -s], [s, c]], + the predicted centre
