@@ -218,7 +218,7 @@ class FrameRenderer:
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
         self._patches: dict[int, list[np.ndarray]] = {}
-        _warm_up()
+        warm_up()
         self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
         self._base = self._render_floor(floor_extent_m)
@@ -498,7 +498,7 @@ class FrameRenderer:
 _warm = False
 
 
-def _warm_up() -> None:
+def warm_up() -> None:
     """Loads the compositing kernel's machine code (compiles it the first time on a
     machine), for the argument layouts ``_draw_robots`` passes, so no frame pays for it."""
     global _warm
