@@ -7,14 +7,15 @@ lighting, marker patches, a bank of sensor noise); a frame is a copy of the floo
 convex polygons and one small perspective warp per robot, and a random window of the noise
 bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
 times the resolution, then box-filter down), which is what sub-pixel detection relies on;
-the warp reads the marker patch resampled to about one texel per supersample, so bilinear
-interpolation fills in between supersamples (3 a side then come close to what 4 from the
-full patch gave, at 9/16 of the warped pixels).
+the warp reads the marker patch resampled to about one texel per supersample (along the
+face's most foreshortened side), so bilinear interpolation fills in between supersamples:
+3 a side give the detectors the accuracy 4 from the full patch gave, for 9/16 of the
+warped pixels (edges a little softer).
 The fleet's geometry (projections, boxes, homographies, lighting) is computed for all robots
 at once; per robot only OpenCV calls and one compiled compositing pass remain, which release
 the GIL while they run (the renderer shares its process with vision and the controllers).
 
-Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
+Pure: numpy, OpenCV and numba on arrays, time is an argument, randomness from a seeded Generator.
 """
 
 from __future__ import annotations
