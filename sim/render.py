@@ -6,12 +6,16 @@ the detector's own. Everything costly is done once at construction (floor textur
 lighting, marker patches, a bank of sensor noise); a frame is a copy of the floor, a few
 convex polygons and one small perspective warp per robot, and a random window of the noise
 bank. Edges are anti-aliased by supersampling each robot's top face (warp at ``supersample``
-times the resolution, then box-filter down), which is what sub-pixel detection relies on.
+times the resolution, then box-filter down), which is what sub-pixel detection relies on;
+the warp reads the marker patch resampled to about one texel per supersample (along the
+face's most foreshortened side), so bilinear interpolation fills in between supersamples:
+3 a side give the detectors the accuracy 4 from the full patch gave, for 9/16 of the
+warped pixels (edges a little softer).
 The fleet's geometry (projections, boxes, homographies, lighting) is computed for all robots
-at once; per robot only OpenCV calls remain, which release the GIL while they run (the
-renderer shares its process with vision and the controllers).
+at once; per robot only OpenCV calls and one compiled compositing pass remain, which release
+the GIL while they run (the renderer shares its process with vision and the controllers).
 
-Pure: numpy and OpenCV on arrays, time is an argument, randomness from a seeded Generator.
+Pure: numpy, OpenCV and numba on arrays, time is an argument, randomness from a seeded Generator.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from sim.camera import CameraGeometry, PinholeCamera
 
@@ -45,7 +50,7 @@ class RenderStyle:
     obstacle_bgr: tuple[int, int, int] = (50, 160, 40)  # green discs
     noise_std: float = 2.0  # sensor noise, grey levels
     exposure_s: float = 0.0  # > 0: motion blur over this exposure time
-    supersample: int = 4
+    supersample: int = 3  # supersamples a side per pixel (module docstring)
 
     def __post_init__(self) -> None:
         if self.style not in STYLES:
@@ -107,14 +112,58 @@ def marker_patch(marker_id: int, style: RenderStyle) -> np.ndarray:
     return patch
 
 
-def _composite(dst: np.ndarray, patch: np.ndarray, gain: float) -> None:
-    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``patch`` lit by ``gain``:
-    dst * (1 - alpha) + patch * gain, rounded, in float32 OpenCV calls (no numpy temporaries;
-    the GIL is released while they run)."""
-    keep = cv2.cvtColor(cv2.bitwise_not(cv2.extractChannel(patch, 3)), cv2.COLOR_GRAY2BGR)
-    under = cv2.multiply(dst, keep, scale=1.0 / 255.0, dtype=cv2.CV_32F)
-    colour = cv2.cvtColor(patch, cv2.COLOR_BGRA2BGR)
-    cv2.addWeighted(under, 1.0, colour, gain, 0.0, dst=dst, dtype=cv2.CV_8U)
+# Resampled patches: side / 2**(l / _LEVELS_PER_OCTAVE) texels, down to _SMALLEST_LEVEL_PX.
+_LEVELS_PER_OCTAVE = 4
+_SMALLEST_LEVEL_PX = 12
+
+
+def _level_sides(side: int) -> list[int]:
+    """Sides (texels) of a patch's resampled levels, the full patch first."""
+    sides, level = [side], 1
+    while (s := round(side / 2.0 ** (level / _LEVELS_PER_OCTAVE))) >= _SMALLEST_LEVEL_PX:
+        if s < sides[-1]:
+            sides.append(s)
+        level += 1
+    return sides
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _composite(dst: np.ndarray, warped: np.ndarray, ss: int, gain: float) -> None:
+    """``dst`` (uint8 BGR, in place) under the premultiplied BGRA ``warped`` (``ss`` times
+    ``dst``'s size a side) box-filtered down and lit by ``gain``: dst * (1 - alpha) +
+    patch * gain. One pass, no temporaries but a row of sums, no GIL; the same integers as
+    the OpenCV calls it replaced (cv2.resize INTER_AREA: the mean of ss x ss, rounded half
+    up for ss = 2 and half to even otherwise; then cv2.multiply and cv2.addWeighted in
+    float32, half to even). OpenCV's area resize has a fast path for halving only."""
+    g = np.float32(gain)
+    scale = np.float32(1.0 / 255.0)
+    inv_n = np.float32(1.0 / (ss * ss))
+    row = warped.shape[1] * 4
+    flat = warped.reshape(-1)
+    sums = np.empty(row, np.int32)  # a row of supersamples, summed over ss rows
+    px = np.empty(4, np.float32)
+    for y in range(dst.shape[0]):
+        first = flat[y * ss * row : (y * ss + 1) * row]
+        for i in range(row):
+            sums[i] = first[i]
+        for sy in range(1, ss):
+            more = flat[(y * ss + sy) * row : (y * ss + sy + 1) * row]
+            for i in range(row):  # contiguous: vectorised
+                sums[i] += more[i]
+        for x in range(dst.shape[1]):
+            for c in range(4):
+                acc = 0
+                for sx in range(ss):
+                    acc += sums[(x * ss + sx) * 4 + c]
+                if ss == 2:
+                    px[c] = (acc + 2) // 4
+                else:
+                    px[c] = np.rint(np.float32(acc) * inv_n)
+            keep = np.float32(255.0) - px[3]
+            for c in range(3):
+                v = np.float32(np.float32(dst[y, x, c]) * keep * scale)
+                v = np.float32(v + px[c] * g)
+                dst[y, x, c] = min(max(np.rint(v), np.float32(0.0)), np.float32(255.0))
 
 
 def _floor_texture(rng: np.random.Generator, size_px: int) -> np.ndarray:
@@ -169,7 +218,8 @@ class FrameRenderer:
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self.camera = PinholeCamera(geometry)  # floor plane, for the texture
         self.marker_camera = PinholeCamera(geometry, plane_z=style.marker_height_m)
-        self._patches: dict[int, np.ndarray] = {}
+        self._patches: dict[int, list[np.ndarray]] = {}
+        warm_up()
         self._discs: dict[tuple[float, float, float], tuple | None] = {}
         self._gain = _lighting(self.width, self.height)
         self._base = self._render_floor(floor_extent_m)
@@ -192,12 +242,16 @@ class FrameRenderer:
         # back-right, back-left = patch top-left, top-right, bottom-right, bottom-left.
         self._top = np.array([[half, half], [half, -half], [-half, -half], [-half, half]])
         # Patch texel (column, row, 1) -> robot frame (x, y, 1), texel centres at +0.5: the
-        # patch's outer corners are the top face's corners in the order above.
+        # patch's outer corners are the top face's corners in the order above. One matrix
+        # per resampled level of the patch (``_patch``).
         self._patch_px = marker_patch(0, style).shape[0]
-        k = style.body_size_m / self._patch_px
-        self._texel_to_robot = np.array(
-            [[0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]]
-        )
+        self._sides = np.array(_level_sides(self._patch_px))
+        self._texel_to_robot = np.empty((len(self._sides), 3, 3))
+        for level, side in enumerate(self._sides.tolist()):
+            k = style.body_size_m / side
+            self._texel_to_robot[level] = [
+                [0.0, -k, half - 0.5 * k], [-k, 0.0, half - 0.5 * k], [0.0, 0.0, 1.0]
+            ]  # fmt: skip
 
     # --- one-off -------------------------------------------------------------------------
     def _render_floor(self, extent_m: float) -> np.ndarray:
@@ -218,10 +272,17 @@ class FrameRenderer:
         )
         return np.clip(floor.astype(np.float32) * self._gain[..., None], 0, 255).astype(np.uint8)
 
-    def _patch(self, marker_id: int) -> np.ndarray:
+    def _patch(self, marker_id: int) -> list[np.ndarray]:
+        """The marker's patch and its resampled levels (``_level_sides``; area-averaged:
+        premultiplied colours average right)."""
         p = self._patches.get(marker_id)
         if p is None:
-            p = self._patches[marker_id] = marker_patch(marker_id, self.style)
+            full = marker_patch(marker_id, self.style)
+            p = [full] + [
+                cv2.resize(full, (side, side), interpolation=cv2.INTER_AREA)
+                for side in self._sides[1:].tolist()
+            ]
+            self._patches[marker_id] = p
         return p
 
     @property
@@ -348,12 +409,21 @@ class FrameRenderer:
         hi = np.ceil(body.max(axis=1)).astype(int) + 3 + spread
         size = np.array([self.width, self.height])
         b0, b1 = np.maximum(lo, 0), np.minimum(hi, size)
+        edges = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1)
+        sides = edges.max(axis=1)
+        # Patch level: the one whose texels come closest to the supersample spacing along
+        # the face's shortest projected side (the direction squeezed most: as mipmapping
+        # picks its level, so no direction has texels finer than the supersamples). Then
+        # bilinear interpolation between texels is a tent as wide as the spacing, and the
+        # supersamples of a pixel add up to its coverage without locking edges to the
+        # supersample grid. Warping costs per output pixel, whatever the level.
+        want = ss * np.maximum(edges.min(axis=1), 1e-9)  # patch side: a texel a supersample
+        level = np.abs(np.log(self._sides[None, :] / want[:, None])).argmin(axis=1)
         # The top face's own box, inside the body's: only there is the patch warped and
         # composited. A pixel gets coverage if one of its supersamples (the outermost 0.5/ss
         # inside its edge) falls within bilinear reach of the quad: half a texel, bounded
-        # here by a whole one (the longest projected side over the patch's texels).
-        sides = np.linalg.norm(top - np.roll(top, 1, axis=1), axis=-1).max(axis=1)
-        reach = sides / self._patch_px
+        # here by a whole one (the longest projected side over the level's texels).
+        reach = sides / self._sides[level]
         margin = (0.5 - 0.5 / ss + reach + 1.0 / 16.0)[:, None]
         t0 = np.clip(np.floor(top.min(axis=1) - margin).astype(int), b0, b1)
         t1 = np.clip(np.floor(top.max(axis=1) + margin).astype(int) + 1, t0, b1)
@@ -371,10 +441,11 @@ class FrameRenderer:
         box[:, 0, 0] = box[:, 1, 1] = ss
         box[:, :2, 2] = (0.5 - t0) * ss - 0.5
         box[:, 2, 2] = 1.0
-        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot
+        warp = box @ self.marker_camera.H @ pose @ self._texel_to_robot[level]
         # Python scalars in bulk: the loop below indexes lists, not arrays.
         blurred = np.any(np.abs(blur) > 0.25, axis=1).tolist()
         visible, gains, markers = visible.tolist(), gain.tolist(), ids.tolist()
+        levels = level.tolist()
         b0, b1, t0, t1 = b0.tolist(), b1.tolist(), t0.tolist(), t1.tolist()
         linear, constant, area = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT, cv2.INTER_AREA
         for i in np.argsort(-depth[:, -1]).tolist():  # far robots first, near ones on top
@@ -387,11 +458,11 @@ class FrameRenderer:
             tw, th = tx1 - tx0, ty1 - ty0
             if tw <= 0 or th <= 0:
                 continue
-            tex = self._patch(markers[i])
+            tex = self._patch(markers[i])[levels[i]]
             warped = cv2.warpPerspective(tex, warp[i], (tw * ss, th * ss), None, linear, constant)
-            small = cv2.resize(warped, (tw, th), interpolation=area)
             face = (slice(ty0 - y0, ty1 - y0), slice(tx0 - x0, tx1 - x0))
             if blurred[i]:
+                small = cv2.resize(warped, (tw, th), interpolation=area)
                 comp = roi.astype(np.float32)
                 sf = small.astype(np.float32)
                 a = sf[..., 3:4] * (1.0 / 255.0)
@@ -399,7 +470,7 @@ class FrameRenderer:
                 comp = self._motion_blur(comp, blur[i])
                 roi[...] = np.clip(comp + 0.5, 0, 255).astype(np.uint8)
             else:
-                _composite(roi[face], small, gains[i])
+                _composite(roi[face], warped, ss, gains[i])
 
     @staticmethod
     def _motion_blur(img: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -423,3 +494,16 @@ class FrameRenderer:
             np.add.at(k, (y0 + dy, x0 + dx), w)
         k /= k.sum()
         return cv2.filter2D(img, -1, k.astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads the compositing kernel's machine code (compiles it the first time on a
+    machine), for the argument layouts ``_draw_robots`` passes, so no frame pays for it."""
+    global _warm
+    if not _warm:
+        frame = np.zeros((4, 4, 3), np.uint8)
+        _composite(frame[1:3, 1:3], np.zeros((6, 6, 4), np.uint8), 3, 1.0)
+        _warm = True

@@ -77,7 +77,23 @@ def check_image(image: object, name: str = "image") -> np.ndarray:
 
 
 def clip_rois(rois: Sequence[Roi], width: int, height: int) -> list[Roi]:
-    """Windows cut to the frame; those left smaller than 8 px (nothing to find) dropped."""
+    """Windows cut to the frame; those left smaller than 8 px (nothing to find) dropped.
+    (All windows in a few array operations: the tracker passes one per robot per frame.)"""
+    try:
+        a = np.array(rois, np.float64).reshape(len(rois), 4)
+    except (TypeError, ValueError):
+        a = None
+    if a is not None and np.isfinite(a).all():
+        lo = np.maximum(np.trunc(a[:, :2]), 0.0)  # int(): towards zero, then into the frame
+        hi = np.minimum(np.ceil(a[:, 2:]), (width, height))
+        ok = ((hi - lo) >= 8.0).all(axis=1)
+        box = np.concatenate([lo[ok], hi[ok]], axis=1).astype(np.int64)
+        return [tuple(r) for r in box.tolist()]
+    return _clip_rois_checked(rois, width, height)
+
+
+def _clip_rois_checked(rois: Sequence[Roi], width: int, height: int) -> list[Roi]:
+    """``clip_rois`` one window at a time, naming the first malformed one."""
     out = []
     for r in rois:
         if len(r) != 4 or not all(math.isfinite(v) for v in r):
@@ -147,19 +163,21 @@ def build_mosaic(
         int(sizes[:, 0].max()), int(math.sqrt(float((sizes + gap).prod(axis=1).sum())) * 1.2)
     )
     order = np.argsort(-sizes[:, 1], kind="stable")
-    origin = np.zeros((n, 2), int)
+    # The packing and the copies run on Python ints (numpy scalars cost more per window).
+    dims = sizes.tolist()
+    places: list[tuple[int, int]] = [(0, 0)] * n
     x = y = row_h = 0
-    for i in order:
-        w, h = sizes[i]
+    for i in order.tolist():
+        w, h = dims[i]
         if x > 0 and x + w > target:
             x, y, row_h = 0, y + row_h + gap, 0
-        origin[i] = (x, y)
+        places[i] = (x, y)
         x += w + gap
         row_h = max(row_h, h)
+    origin = np.array(places, int).reshape(n, 2)
     height, width = y + row_h, int((origin[:, 0] + sizes[:, 0]).max())
     mos = np.full((height, width, image.shape[2]), fill, np.uint8)
-    for i, (x0, y0, x1, y1) in enumerate(rois):
-        ox, oy = origin[i]
+    for (x0, y0, x1, y1), (ox, oy) in zip(rois, places, strict=True):
         mos[oy : oy + (y1 - y0), ox : ox + (x1 - x0)] = image[y0:y1, x0:x1]
     if code is not None:
         mos = cv2.cvtColor(mos, code)
@@ -176,15 +194,19 @@ def dedupe(dets: list[Detection]) -> list[Detection]:
     if len(dets) < 2:
         return dets
     dets = sorted(dets, key=lambda d: -d.quality)
-    xy = np.array([(d.x, d.y) for d in dets])
+    x = np.array([d.x for d in dets])
+    y = np.array([d.y for d in dets])
     mid = np.array([d.marker_id for d in dets])
     radius = 0.25 * np.maximum([d.size for d in dets], 8.0)
-    near = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) < radius[:, None]
+    dx, dy = x[:, None] - x[None, :], y[:, None] - y[None, :]
+    near = dx * dx + dy * dy < (radius * radius)[:, None]  # squared: np.hypot is slow
     near &= mid[:, None] == mid[None, :]
-    keep = np.ones(len(dets), bool)
-    for i in range(len(dets)):
+    # Best first: each detection still kept drops the later ones near it (pairs (i, j),
+    # i < j, come out of nonzero in order of i; there are few).
+    ii, jj = np.nonzero(near)
+    later = ii < jj
+    keep = [True] * len(dets)
+    for i, j in zip(ii[later].tolist(), jj[later].tolist(), strict=True):
         if keep[i]:
-            later = near[i].copy()
-            later[: i + 1] = False
-            keep &= ~later
+            keep[j] = False
     return [d for d, k in zip(dets, keep, strict=True) if k]

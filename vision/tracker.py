@@ -217,7 +217,7 @@ class Tracker:
         if not rids:
             return []
         cs, mv = np.array(rot), np.array(move)
-        rel = np.stack(last) - mv[:, None, :2]  # (M, 4, 2)
+        rel = np.array(last, np.float64) - mv[:, None, :2]  # (M, 4, 2); np.stack costs more
         rx, ry = rel[..., 0], rel[..., 1]
         c, s = cs[:, :1], cs[:, 1:]
         turned = np.empty_like(rel)  # rel @ [[c, -s], [s, c]], + the predicted centre
@@ -263,18 +263,22 @@ class Tracker:
             if p is not None:
                 # Window sightings far from the prediction are another copy of the id (a
                 # misread marker elsewhere): only the full scan may move a robot that far.
-                cands = [
-                    d
-                    for d in cands
-                    if id(d) in from_full or math.hypot(d.x - p.x, d.y - p.y) <= 2.0 * p.half
-                ]
-                if not cands:
-                    continue
-                best = (
-                    cands[0]  # the usual case: the one marker followed there
-                    if len(cands) == 1
-                    else min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
-                )
+                reach = 2.0 * p.half
+                if len(cands) == 1:  # the usual case: the one marker followed there
+                    best = cands[0]
+                    if not (
+                        math.hypot(best.x - p.x, best.y - p.y) <= reach or id(best) in from_full
+                    ):
+                        continue
+                else:
+                    cands = [
+                        d
+                        for d in cands
+                        if id(d) in from_full or math.hypot(d.x - p.x, d.y - p.y) <= reach
+                    ]
+                    if not cands:
+                        continue
+                    best = min(cands, key=lambda d: math.hypot(d.x - p.x, d.y - p.y))
             else:
                 best = max(cands, key=lambda d: d.quality)
             out[rid] = best
@@ -297,10 +301,11 @@ class Tracker:
             gate = self.gate_sizes * size
             # An older prediction (not tracking last frame): the whole window is the gate.
             gate = np.where(tracking, gate, np.maximum(gate, [preds[r].half for r in active]))
-            dist = np.hypot(*(dxy[None, :, :] - pxy[:, None, :]).transpose(2, 0, 1))
-            turn = np.angle(
-                np.exp(1j * (dphi[None, :] - np.array([tr.phi for tr in trs])[:, None]))
-            )
+            dx, dy = (dxy[None, :, :] - pxy[:, None, :]).transpose(2, 0, 1)
+            dist = np.sqrt(dx * dx + dy * dy)  # np.hypot is several times slower
+            # heading difference wrapped to [-pi, pi) (complex exp and angle: far slower)
+            turn = dphi[None, :] - np.array([tr.phi for tr in trs])[:, None] + math.pi
+            turn = np.remainder(turn, math.tau) - math.pi
             cost = (dist / gate[:, None]) ** 2 + np.where(
                 tracking[:, None], self.heading_weight * turn**2, 0.0
             )
