@@ -154,8 +154,17 @@ async def test_a_foreign_delete_of_a_configured_obstacle_is_undone_without_a_key
         await vision.startup()
         seen = x.inbox(x.keys.obstacle("*"), Obstacle)
         await routes(bus, x)
+        bus.token("test", "vision")  # and x knows vision's subscription: else the delete
+        await x.wait_alive("test", "vision")  # it sends may go nowhere
         x.session.delete(x.keys.obstacle("o1"))
-        await seen.wait_for(lambda: any(i.ok for i in list(seen._items)), 3.0, "the restore")
+
+        def restored() -> bool:  # vision's first put may reach x too: wait for the restore
+            items = list(seen._items)
+            gone = next((n for n, it in enumerate(items) if it.deleted), None)
+            later = gone is not None and any(it.ok for it in items[gone + 1 :])
+            return later and vision.obstacles_restored >= 1
+
+        await seen.wait_for(restored, 3.0, "the restore")
         assert vision.obstacles_restored == 1
         latched = await x.get(x.keys.obstacle("o1"), Obstacle)
         assert [r.value.radius for r in latched if r.ok] == [25.0]
