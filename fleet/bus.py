@@ -97,6 +97,15 @@ def decode_shared(type_: Any, payload: bytes) -> Any:
     return value
 
 
+def direct(callback: Callable[[Any], None]) -> zenoh.handlers.Callback:
+    """``callback`` run on the zenoh thread that receives the sample. zenoh-python's
+    default runs each subscription's callback on a Python thread of its own, so every
+    delivery is one more hand-over of the interpreter lock (and a thread per subscription).
+    Only for callbacks that return at once and make no blocking zenoh call: ours screen,
+    decode and post to the loop, or hand a batch to a radio gateway."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def _decode(type_: Any, payload: bytes) -> tuple[Any, BadMessage | None]:
     if type_ is bytes:
         return payload, None
@@ -288,7 +297,7 @@ class Bus:
                 return
             self.post(deliver, item)
 
-        return self._track(self.session.declare_subscriber(keyexpr, callback))
+        return self._track(self.session.declare_subscriber(keyexpr, direct(callback)))
 
     # -- subscriptions ------------------------------------------------------------------
 
@@ -705,7 +714,7 @@ class Alive(_Watchable):
             bus.post(self._on_token, key, gone)
 
         self._sub = bus._track(
-            bus.session.liveliness().declare_subscriber(keyexpr, callback, history=True)
+            bus.session.liveliness().declare_subscriber(keyexpr, direct(callback), history=True)
         )
 
     def _on_token(self, key: str, gone: bool) -> None:
@@ -793,7 +802,7 @@ class Publisher(Generic[T]):
         )
         self._matching = True
         if skip_unmatched:
-            bus._track(self._pub.declare_matching_listener(self._on_matching))
+            bus._track(self._pub.declare_matching_listener(direct(self._on_matching)))
             self._matching = self._pub.matching_status.matching  # now, after the listener
         self._latch: _Latch | None = None
         if latched:

@@ -18,7 +18,7 @@ import zenoh
 
 from common.keys import spec
 from control.messages import CommandBatch, RadioState, RobotState, WheelCommand
-from fleet.bus import Bus, Received, decode_shared
+from fleet.bus import Bus, Received, decode_shared, direct
 from fleet.stops import on_fleet_stop
 from radio.gateway import RadioGateway
 
@@ -72,7 +72,7 @@ class RadioService:
         self._batched: dict[int, float] = {}  # rid -> when a batch last brought its command
         self._cmd_stale_s = spec("robot_cmd").stale_s or 0.25
         session = self.bus.session
-        self.bus._track(session.declare_subscriber(k.controller_cmds("*"), self._on_batch))
+        self.bus._track(session.declare_subscriber(k.controller_cmds("*"), direct(self._on_batch)))
         self._single: dict[int, object] = {}  # rid -> its per-robot subscriber, while needed
         self._tend_singles()
         on_fleet_stop(self.bus, self.name, lambda _reason: self.gateway.on_operator_stop())
@@ -156,7 +156,7 @@ class RadioService:
             elif not batched and sub is None:
                 key = self.bus.keys.robot_cmd(rid)
                 self._single[rid] = self.bus._track(
-                    self.bus.session.declare_subscriber(key, self._on_sample))
+                    self.bus.session.declare_subscriber(key, direct(self._on_sample)))
 
     async def _tend_loop(self) -> None:
         while True:
