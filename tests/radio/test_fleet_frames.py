@@ -372,6 +372,10 @@ async def test_a_late_robot_does_not_hold_the_others_past_the_bound(tmp_path):
     assert snap["pwm"][15][0] == 0  # and stop-all at shutdown
 
 
+def _windows_full(gw: RadioGateway) -> bool:
+    return all(len(d) == d.maxlen for d in (gw.air_ms, gw.latency_ms))
+
+
 async def test_gateway_memory_stays_flat_per_step(tmp_path):
     """Nothing the gateway keeps grows with the number of control steps: after its bounded
     windows are full, 400 more steps of 16 robots allocate (net) almost nothing in radio/."""
@@ -397,9 +401,13 @@ async def test_gateway_memory_stays_flat_per_step(tmp_path):
         try:
             assert await gw.wait_connected(3.0)
             tracemalloc.start()  # traced from the start: a value replaced in a full window
-            await steps(0, 300)  # nets out; 4096 samples fill in 256 steps of 16 robots
+            k = 0  # nets out; 4096 samples fill in 256 steps of 16 robots, more on a loaded
+            while k < 2000 and not _windows_full(gw):  # machine (a command replaced before
+                await steps(k, 50)  # it went out carries no sample)
+                k += 50
+            assert _windows_full(gw)
             before = tracemalloc.take_snapshot()
-            await steps(300, 400)
+            await steps(k, 400)
             after = tracemalloc.take_snapshot()
             tracemalloc.stop()
         finally:
