@@ -150,9 +150,12 @@ async def test_no_pings_once_a_component_failed(notify):
     assert len(notify.times("WATCHDOG=1")) >= 2
     failing.go.set()
     assert await asyncio.wait_for(task, 5.0) == 1
-    failed_at = time.monotonic()
+    pings = service.watchdog_pings
     await asyncio.sleep(0.3)
-    assert not [t for t in notify.times("WATCHDOG=1") if t > failed_at]
+    # Counted, not timed: the socket's reader stamps a ping when it reads it, which on a
+    # loaded machine can be after the failure although it was sent before.
+    assert service.watchdog_pings == pings  # none sent after the failure
+    assert len(notify.times("WATCHDOG=1")) == pings  # and none reached the socket
 
 
 async def test_no_watchdog_without_watchdog_usec(notify, monkeypatch):
