@@ -26,6 +26,7 @@ from typing import BinaryIO
 
 import msgspec
 
+from common.histogram import Histogram
 from common.keys import spec
 from control import replay
 from control.fleet_core import (
@@ -85,7 +86,7 @@ class ControllerService:
         self.gate = FrameGate(self.core.settings)
         self._obstacles_version = -1
         self._gate_logged = 0
-        self.frame_latency_ms: list[float] = []
+        self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
         # frame numbers a camera's batches skipped (a step still running when newer came)
@@ -231,8 +232,7 @@ class ControllerService:
         out = self.core.update(poses, newest, now)
         t_sent = self.clock()
         self._send(out.commands, t_sent)  # commands first: the states can wait, not the robots
-        self.frame_latency_ms.extend((t_sent - cmd.t_frame) * 1e3 for cmd in out.commands)
-        del self.frame_latency_ms[:-4096]
+        self.frame_latency_ms.add((t_sent - cmd.t_frame) * 1e3 for cmd in out.commands)
         # The states go a moment later: the loop idles meanwhile, so a radio gateway in this
         # process takes the commands on zenoh's threads without waiting for the GIL.
         self.bus.loop.call_later(STATE_DEFER_S, self._publish_states, out.states, now, t_sent,

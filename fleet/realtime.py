@@ -285,11 +285,11 @@ def realtime_report(scn: Scenario, fleet: Fleet, states: dict[str, MissionState]
     report = build_report(
         scn, h, rec.ids, obstacle_array(scn), states, wall_s, t0=rec.t0 or 0.0
     )
-    lat = np.array(fleet.controller.frame_latency_ms)
+    lat = fleet.controller.frame_latency_ms  # every command of the run, 0.1 ms bins
     report["latency_ms"] = (
-        {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)}
-        if len(lat) else None
-    )  # fmt: skip
+        {"p50": round(lat.percentile(50), 2), "p99": round(lat.percentile(99), 2)}
+        if lat.total else None
+    )
     report["vision"] = {"frames": fleet.vision.frames, "corrupt": fleet.vision.corrupt}
     counters = zip(fleet.frame_counters(), fleet.frames_at_start, strict=True)
     report["frames"] = frame_counts(*(now - then for now, then in counters))
