@@ -116,17 +116,23 @@ class Fleet:
     radios: list = field(default_factory=list)  # every RadioService, one per 16 robots
 
     # the frame counters when the missions started (the start-up's are not the run's)
-    frames_at_start: tuple[int, ...] = (0, 0, 0, 0, 0)
+    frames_at_start: dict[str, int] = field(default_factory=dict)
 
     def close(self) -> None:
         for close in self.closers:
             close()
 
-    def frame_counters(self) -> tuple[int, ...]:
+    def frame_counters(self) -> dict[str, int]:
         """Camera frames, vision frames, control steps, and the frames vision and the
-        controller skipped, so far (``frame_counts`` takes them)."""
+        controller skipped, so far: ``frame_counts``'s arguments."""
         v, c = self.vision, self.controller
-        return (self.world.seq, v.frames, c.steps, v.frames_skipped, c.frames_skipped)
+        return {"camera": self.world.seq, "vision": v.frames, "stepped": c.steps,
+                "vision_skipped": v.frames_skipped, "control_skipped": c.frames_skipped}  # fmt: skip
+
+    def frames_since_start(self) -> dict[str, int]:
+        """``frame_counts`` of the run: the counters since the missions started."""
+        start = self.frames_at_start
+        return frame_counts(**{k: n - start.get(k, 0) for k, n in self.frame_counters().items()})
 
 
 class FirmwareRadios:
@@ -291,8 +297,7 @@ def realtime_report(scn: Scenario, fleet: Fleet, states: dict[str, MissionState]
         if lat.total else None
     )
     report["vision"] = {"frames": fleet.vision.frames, "corrupt": fleet.vision.corrupt}
-    counters = zip(fleet.frame_counters(), fleet.frames_at_start, strict=True)
-    report["frames"] = frame_counts(*(now - then for now, then in counters))
+    report["frames"] = fleet.frames_since_start()
     return report, h
 
 
