@@ -101,6 +101,21 @@ class Output:
     record: StepRecord | None = None
 
 
+@dataclass(slots=True)
+class _RefPlan:
+    """Which robots run which reference (``FleetCore._make_plan``), by slot."""
+
+    refs: list[Reference | None]
+    have: list[int]  # robots with a reference, in slot order
+    live: list[Reference]  # their references
+    waiting: list[int]  # the ones whose reference waits for them
+    waiting_at: list[int]  # their places in ``have``
+    timed: np.ndarray  # the ones on the clock
+    timed_start: np.ndarray  # their assignments' t_start
+    groups: list[list[int]]  # the robots of each mission that share one progress
+    ending: list[tuple[int, int]]  # (place in ``have``, slot) of references with an end
+
+
 class FrameGate:
     """Tells which pose sequence number is a new frame so that no single message can poison
     it: a number more than ``max_seq_jump`` ahead of the last frame stepped (a forged or
@@ -164,6 +179,7 @@ class FleetCore:
         self._seen_t = np.full(n, -np.inf)
         self._assignment: list[Assignment | None] = [None] * n
         self._refs: list[Reference | None] = [None] * n
+        self._plan: _RefPlan | None = None  # who runs what (dropped when that changes)
         self._mission_refs: dict[tuple[str, float], dict[int, Reference]] = {}
         self._sampler = BatchSampler()  # the references of a frame, sampled together
         self._tau = np.full(n, np.nan)  # s, each robot's progress along its reference
@@ -203,6 +219,7 @@ class FleetCore:
         if key == self._key[i]:
             return False
         self._assignment[i], self._key[i], self._refs[i] = assignment, key, None
+        self._plan = None
         self._tau[i], self._stalled[i], self.lag_s[i] = np.nan, 0.0, 0.0
         self._best_left[i], self._path_px[i] = np.nan, 0.0
         self.blocked[i] = False
@@ -360,19 +377,22 @@ class FleetCore:
         are (``_elsewhere``): a swap's goals may be their starts."""
         rows = []
         self._elsewhere = {}
-        for rid, rp in poses.items():
-            if rid in self.slot or not self._usable(rid, rp, now):
+        # (the usual frame has none but this core's robots: one set difference tells)
+        foreign = poses.keys() - self.slot.keys()
+        for rid, rp in poses.items() if foreign else ():
+            if rid not in foreign or not self._usable(rid, rp, now):
                 continue
             p = rp.pose
             self._elsewhere[rid] = (p.x, p.y)
             v = (p.vx, p.vy) if p.vx is not None and p.vy is not None else (
                 p.v * np.cos(p.phi), -p.v * np.sin(p.phi))  # fmt: skip
             rows.append((p.x, p.y, *v, max(p.size, 1.0), True, rid, *_shape_of(p)))
-        recent = lost & (now - self._seen_t <= self.settings.stale_obstacle_s)
-        for i in np.flatnonzero(recent):
-            x, y = self._seen_pos[i]
-            sh = self._seen_shape[i]
-            rows.append((x, y, 0.0, 0.0, widest(sh[None])[0], False, self.robots[i], *sh))
+        if lost.any():
+            recent = lost & (now - self._seen_t <= self.settings.stale_obstacle_s)
+            for i in np.flatnonzero(recent):
+                x, y = self._seen_pos[i]
+                sh = self._seen_shape[i]
+                rows.append((x, y, 0.0, 0.0, widest(sh[None])[0], False, self.robots[i], *sh))
         if not rows:
             return self._no_others
         a = np.array(rows, float)
@@ -416,30 +436,25 @@ class FleetCore:
 
     def _references(self, pos, vel, size, usable, t: float, dt: float):
         """Every robot's reference at ``t``. A reference that ``waits`` (goto, waypoints,
-        formation, convoy, …) runs on the robot's own progress ``tau``: at full speed while the
-        robot keeps within ``wait_from_px`` of it along the path, slower behind, not at all
-        beyond ``wait_lead_px`` (a detour sideways does not hold it), so a robot that yielded resumes instead of chasing. The members of a
-        formation or convoy share the slowest member's progress. Timed ones keep the clock."""
+        formation, convoy, …) runs on the robot's own progress ``tau``: at full speed while
+        the robot keeps within ``wait_from_px`` of it along the path, slower behind, not at
+        all beyond ``wait_lead_px`` (a detour sideways does not hold it), so a robot that
+        yielded resumes instead of chasing. The members of a formation or convoy share the
+        slowest member's progress. Timed ones keep the clock."""
         s = self.settings
         n = len(self.robots)
         ref_p, ref_v, ref_a = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2))
         active = np.zeros(n, bool)
         finished = np.zeros(n, bool)
+        plan = self._plan if self._plan is not None else self._make_plan(pos, usable)
+        refs = plan.refs
+        if len(plan.timed):  # the clock's progress, all at once
+            self._tau[plan.timed] = t - plan.timed_start
         rate = np.ones(n)
         behind_px = np.zeros(n)
         speed_px = np.zeros(n)
-        refs: list[Reference | None] = [None] * n
-        for i in range(n):
-            a = self._assignment[i]
-            if a is None:
-                continue
-            ref = self._refs[i] if self._refs[i] is not None else self._build(i, a, pos, usable)
-            if ref is None:
-                continue
-            refs[i] = ref
-            if not ref.waits:
-                self._tau[i] = t - a.t_start
-                continue
+        for i in plan.waiting:
+            ref, a = refs[i], self._assignment[i]
             if np.isnan(self._tau[i]):
                 self._tau[i] = max(t - a.t_start, 0.0)
             here = ref.sample(self._tau[i])
@@ -452,15 +467,12 @@ class FleetCore:
                 # than wait_detour_rate; one held beyond its detour still stops it.
                 own, _, _ = self._wait_rate(here, pos[i] - self.ctrl.avoid.offset[i], usable[i])
                 rate[i] = max(rate[i], min(own, s.wait_detour_rate))
-        for key in self._together_keys:
-            group = [i for i in range(n) if self._key[i] == key and refs[i] is not None]
+        for group in plan.groups:
             rate[group] = rate[group].min()
         # narrow gates: one way at a time, a queue on each side (control.passage)
         hold = self._gates.step(self._tau, pos, size, usable, self.ctrl.safety.rank, t)
         rate[hold] = 0.0
-        have = [i for i in range(n) if refs[i] is not None]
-        waiting_refs = [i for i in have if refs[i].waits]
-        for i in waiting_refs:
+        for i in plan.waiting:
             ref, a = refs[i], self._assignment[i]
             self._tau[i] += rate[i] * dt
             self._path_px[i] += rate[i] * dt * speed_px[i]
@@ -471,23 +483,51 @@ class FleetCore:
             waiting = speed_px[i] <= 1e-6 or hold[i]
             self._track_progress(i, ref, pos[i], t, usable[i], waiting,
                                  self._path_px[i] - behind_px[i])  # fmt: skip
+        have = plan.have
         if not have:
             return ref_p, ref_v, ref_a, active, finished
         # every reference sampled at its progress at once; a timed one runs at rate 1
-        live = [refs[i] for i in have]
-        tau = self._tau[have]
-        p, v, acc = self._sampler.sample(live, tau)
-        if waiting_refs:
-            k = np.ones(len(have))
-            k[[j for j, ref in enumerate(live) if ref.waits]] = rate[waiting_refs]
-            v, acc = k[:, None] * v, (k * k)[:, None] * acc
         at = slice(None) if len(have) == n else have  # every robot has one: no scatter
+        tau = self._tau[at]
+        p, v, acc = self._sampler.sample(plan.live, tau)
+        if plan.waiting:
+            k = np.ones(len(have))
+            k[plan.waiting_at] = rate[plan.waiting]
+            v, acc = k[:, None] * v, (k * k)[:, None] * acc
         ref_p[at], ref_v[at], ref_a[at] = p, v, acc
         active[at] = True
         # (a reference without an end never finishes: its finished() need not be asked)
-        finished[at] = [ref.end_time is not None and ref.finished(x)
-                        for ref, x in zip(live, tau.tolist(), strict=True)]  # fmt: skip
+        for j, i in plan.ending:
+            finished[i] = refs[i].finished(float(tau[j]))
         return ref_p, ref_v, ref_a, active, finished
+
+    def _make_plan(self, pos: np.ndarray, usable: np.ndarray) -> _RefPlan:
+        """Which robots run which reference, as :meth:`_references` walks them every frame;
+        the references not built yet are built now (``_build``). Kept until an assignment
+        changes (``set_assignment`` drops it): a mission's references, once built, stay."""
+        n = len(self.robots)
+        refs: list[Reference | None] = [None] * n
+        for i in range(n):
+            a = self._assignment[i]
+            if a is not None:
+                refs[i] = self._refs[i] if self._refs[i] is not None else self._build(
+                    i, a, pos, usable)  # fmt: skip
+        have = [i for i in range(n) if refs[i] is not None]
+        waiting = [i for i in have if refs[i].waits]
+        timed = [i for i in have if not refs[i].waits]
+        groups = [[i for i in have if self._key[i] == key] for key in self._together_keys]
+        plan = _RefPlan(
+            refs=refs, have=have, live=[refs[i] for i in have], waiting=waiting,
+            waiting_at=[j for j, i in enumerate(have) if refs[i].waits],
+            timed=np.array(timed, np.intp),
+            timed_start=np.array([self._assignment[i].t_start for i in timed], float),
+            groups=groups, ending=[(j, i) for j, i in enumerate(have)
+                                   if refs[i].end_time is not None],
+        )  # fmt: skip
+        # (a reference that could not be built yet is asked again next frame)
+        pending = any(a is not None and refs[i] is None for i, a in enumerate(self._assignment))
+        self._plan = None if pending else plan
+        return plan
 
     def _wait_rate(self, here: RefSample, pos: np.ndarray, seen: bool):
         """``(rate, behind, speed)``: the progress rate of a waiting reference sampled
