@@ -255,15 +255,6 @@ class FleetCore:
         """One control step for frame ``seq``: every robot with a usable pose gets a command
         and a state; robots without one are left to :meth:`watchdog`."""
         n = len(self.robots)
-        pos = np.zeros((n, 2))
-        vel = np.zeros((n, 2))
-        phi = np.zeros(n)
-        omega = np.zeros(n)
-        size = np.ones(n)
-        shape = np.ones((n, 3))
-        fresh = np.zeros(n, bool)
-        lost = np.ones(n, bool)
-        t_frame = np.full(n, np.nan)
         seen, rows = [], []  # one row per usable pose, into the arrays at once
         for i, p in enumerate(self._usable_poses(poses, now)):
             if p is None:
@@ -276,18 +267,23 @@ class FleetCore:
             seen.append(i)
             rows.append((p.x, p.y, vx, vy, p.phi, p.omega, max(p.size, 1.0), *_shape_of(p),
                          p.t, fresh_i))  # fmt: skip
-        if seen:
-            a = np.array(rows, float)
-            at = slice(None) if len(seen) == n else seen  # every robot seen: no gather
-            pos[at], vel[at], phi[at], omega[at] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
-            size[at], shape[at], t_frame[at] = a[:, 6], a[:, 7:10], a[:, 10]
-            fresh[at], lost[at] = a[:, 11] > 0.5, False
+        a = np.array(rows, float).reshape(-1, 12)
+        if len(seen) == n:  # the usual frame, every robot seen: the columns as they are
+            pos, vel, shape = a[:, 0:2].copy(), a[:, 2:4].copy(), a[:, 7:10].copy()
+            phi, omega, size = a[:, 4].copy(), a[:, 5].copy(), a[:, 6].copy()
+            t_frame = a[:, 10].copy()
+            fresh, lost = a[:, 11] > 0.5, np.zeros(n, bool)
+            self._seen_pos[:], self._seen_shape[:], self._seen_t[:] = pos, shape, now
+        else:  # the unseen robots' rows: at rest at the origin, round, lost
+            pos, vel, phi, omega = np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n), np.zeros(n)
+            size, shape, t_frame = np.ones(n), np.ones((n, 3)), np.full(n, np.nan)
+            fresh, lost = np.zeros(n, bool), np.ones(n, bool)
+            pos[seen], vel[seen], phi[seen], omega[seen] = a[:, 0:2], a[:, 2:4], a[:, 4], a[:, 5]
+            size[seen], shape[seen], t_frame[seen] = a[:, 6], a[:, 7:10], a[:, 10]
+            fresh[seen], lost[seen] = a[:, 11] > 0.5, False
+            self._seen_pos[seen], self._seen_shape[seen], self._seen_t[seen] = (
+                pos[seen], shape[seen], now)  # fmt: skip
         here = ~lost
-        self._seen_pos[here], self._seen_shape[here], self._seen_t[here] = (
-            pos[here],
-            shape[here],
-            now,
-        )
         others = self._others(poses, lost, now)
         s = self.settings
         frame_t = _newest(t_frame.tolist(), now)

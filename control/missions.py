@@ -45,6 +45,7 @@ import math
 from collections import deque
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 
 import msgspec
 
@@ -87,6 +88,9 @@ class _IdProbe(msgspec.Struct):
     """Just the ``id`` of a submission (unknown fields ignored), to tell "absent" from "m"."""
 
     id: object = msgspec.UNSET
+
+
+_BY_ORDER = attrgetter("order")  # entries in submission order
 
 
 @dataclass
@@ -613,7 +617,7 @@ class MissionManager:
     def _open(self, status: str | None = None) -> list[_Entry]:
         wanted = OPEN if status is None else {status}
         return sorted(
-            (e for e in self._entries.values() if e.state.status in wanted), key=lambda e: e.order
+            (e for e in self._entries.values() if e.state.status in wanted), key=_BY_ORDER
         )
 
     def _reject(
@@ -730,9 +734,9 @@ class MissionManager:
 
     def _schedule(self, now: float) -> None:
         """Starts queued missions whose robots are free, in submission order per robot."""
+        if not any(e.state.status == "queued" for e in self._entries.values()):
+            return  # nothing waits to start (the usual tick; asked before any sorting)
         opened = self._open()
-        if not any(e.state.status == "queued" for e in opened):
-            return  # nothing waits to start (the usual tick)
         busy: set[int] = set()
         for entry in opened:
             robots = set(entry.mission.robots)
@@ -793,8 +797,14 @@ class MissionManager:
             self._finish(entry, "completed", now, "every robot reached the end of its reference")
             return
         errors = []
+        last = self._last
         for i, rid in enumerate(mission.robots):
-            if (blocked := self._blocked(rid, mid)) is not None:
+            s = last.get(rid)  # (the usual robot is not blocked: asked before the call)
+            if (
+                s is not None
+                and s.mode == "blocked"
+                and (blocked := self._blocked(rid, mid)) is not None
+            ):
                 errors.append(MissionError("robot_blocked", f"robots[{i}]", blocked))
                 continue
             heard = self._heard.get(rid, started)
