@@ -107,7 +107,7 @@ class _RefPlan:
 
     refs: list[Reference | None]
     have: list[int]  # robots with a reference, in slot order
-    live: list[Reference]  # their references
+    sampler: BatchSampler  # their references, sampled together
     waiting: list[int]  # the ones whose reference waits for them
     waiting_at: list[int]  # their places in ``have``
     timed: np.ndarray  # the ones on the clock
@@ -181,7 +181,6 @@ class FleetCore:
         self._refs: list[Reference | None] = [None] * n
         self._plan: _RefPlan | None = None  # who runs what (dropped when that changes)
         self._mission_refs: dict[tuple[str, float], dict[int, Reference]] = {}
-        self._sampler = BatchSampler()  # the references of a frame, sampled together
         self._tau = np.full(n, np.nan)  # s, each robot's progress along its reference
         self._stalled = np.zeros(n)  # s without progress while its reference waits
         self._best_left = np.full(n, np.nan)  # px, closest it came to its reference's end
@@ -259,14 +258,13 @@ class FleetCore:
         for i, p in enumerate(self._usable_poses(poses, now)):
             if p is None:
                 continue
-            if p.vx is not None and p.vy is not None:
-                vx, vy = p.vx, p.vy
-            else:  # a unicycle moves along its image heading
+            vx, vy, sz, sh = p.vx, p.vy, p.size, p.shape
+            if vx is None or vy is None:  # a unicycle moves along its image heading
                 vx, vy = p.v * heading_vector(np.array([p.phi]))[0]
             fresh_i = p.seq == seq and p.quality >= FRESH_QUALITY
             seen.append(i)
-            rows.append((p.x, p.y, vx, vy, p.phi, p.omega, max(p.size, 1.0), *_shape_of(p),
-                         p.t, fresh_i))  # fmt: skip
+            rows.append((p.x, p.y, vx, vy, p.phi, p.omega, 1.0 if sz < 1.0 else sz,
+                         *(sh if sh is not None else _shape_of(p)), p.t, fresh_i))  # fmt: skip
         a = np.array(rows, float).reshape(-1, 12)
         if len(seen) == n:  # the usual frame, every robot seen: the columns as they are
             pos, vel, shape = a[:, 0:2].copy(), a[:, 2:4].copy(), a[:, 7:10].copy()
@@ -485,7 +483,7 @@ class FleetCore:
         # every reference sampled at its progress at once; a timed one runs at rate 1
         at = slice(None) if len(have) == n else have  # every robot has one: no scatter
         tau = self._tau[at]
-        p, v, acc = self._sampler.sample(plan.live, tau)
+        p, v, acc = plan.sampler.sample(tau)
         if plan.waiting:
             k = np.ones(len(have))
             k[plan.waiting_at] = rate[plan.waiting]
@@ -513,7 +511,7 @@ class FleetCore:
         timed = [i for i in have if not refs[i].waits]
         groups = [[i for i in have if self._key[i] == key] for key in self._together_keys]
         plan = _RefPlan(
-            refs=refs, have=have, live=[refs[i] for i in have], waiting=waiting,
+            refs=refs, have=have, sampler=BatchSampler([refs[i] for i in have]), waiting=waiting,
             waiting_at=[j for j, i in enumerate(have) if refs[i].waits],
             timed=np.array(timed, np.intp),
             timed_start=np.array([self._assignment[i].t_start for i in timed], float),
@@ -595,7 +593,8 @@ class FleetCore:
     ) -> list[RobotState]:  # fmt: skip
         """The states of a frame step's robots (``seen``), as :meth:`_state` gives them: the
         numbers of every robot in one (N, 11) array, checked finite at once (a row with a
-        NaN or inf goes the per-value way) and taken to Python floats in one ``tolist``."""
+        NaN or inf goes the per-value way) and taken to Python floats in one ``tolist``;
+        each state built positionally in ``_STATE_FIELDS`` order."""
         c, s = self.ctrl, self.settings
         err = np.hypot(ref_p[:, 0] - pos[:, 0], ref_p[:, 1] - pos[:, 1])
         cols = (err, ref_p[:, 0], ref_p[:, 1], c.jv, c.jw, (now - t_frame) * 1e3, pos[:, 0],
@@ -608,22 +607,29 @@ class FleetCore:
         act_l, fin_l, avo_l = active.tolist(), finished.tolist(), avoiding.tolist()
         halted_l, blocked_l = self.halted.tolist(), self.blocked.tolist()
         states = []
+        robots, keys, refs, tol = self.robots, self._key, self._refs, s.arrive_tol_px
         for i in seen:
-            row, act, key = rows[i], act_l[i], self._key[i]
-            raw_err = row[0] if act else None
-            done = bool(fin_l[i] and raw_err is not None and raw_err <= s.arrive_tol_px)
-            if not finite[i]:
-                row = [_finite(x) for x in row]
+            row = rows[i] if finite[i] else [_finite(x) for x in rows[i]]
             e, xd, yd, jv, jw, age, x, y, lag, psi, force = row
-            age = max(age, 0.0) if age is not None else None
-            mode = _mode(act, halted_l[i], blocked_l[i], avo_l[i],
-                         fin_l[i] or isinstance(self._refs[i], HoldRef))  # fmt: skip
-            states.append(_robot_state(
-                self.robots[i], now, mode, key[0] if key else None, e if act else None,
-                xd if act else None, yd if act else None, jv, jw, u[i][0], u[i][1], age, age,
-                done, x, y, self._detail(i, mode) if blocked_l[i] else "", lag if key else None,
-                psi if key else None, force if key else None,
-            ))  # fmt: skip
+            if act_l[i]:  # the mode: blocked, avoiding, holding (its reference finished, or
+                # a hold), tracking; without a reference stopped (a stop-all) or idle
+                done = fin_l[i] and e is not None and e <= tol
+                mode = ("blocked" if blocked_l[i] else "avoiding" if avo_l[i] else
+                        "holding" if fin_l[i] or isinstance(refs[i], HoldRef) else "tracking")
+            else:
+                e = xd = yd = None
+                done, mode = False, "stopped" if halted_l[i] else "idle"
+            if age is not None and age < 0.0:
+                age = 0.0
+            key = keys[i]
+            if key:
+                mid = key[0]
+            else:
+                mid = lag = psi = force = None
+            ul, ur = u[i]
+            detail = self._detail(i, mode) if blocked_l[i] else ""
+            states.append(RobotState(robots[i], now, mode, mid, e, xd, yd, jv, jw, ul, ur, age,
+                                     age, done, x, y, detail, lag, psi, force))  # fmt: skip
         return states
 
     def _state(
@@ -654,19 +660,6 @@ class FleetCore:
         gap = self.ctrl.safety.min_gap[i]
         near = f"; closest gap {gap:.0f} px" if np.isfinite(gap) else ""
         return f"no progress for {self._stalled[i]:.0f} s{near}"
-
-
-def _mode(active: bool, halted: bool, blocked: bool, avoiding: bool, holding: bool) -> str:
-    """A robot's mode from its flags (``holding``: its reference finished, or a hold)."""
-    if not active:
-        return "stopped" if halted else "idle"
-    if blocked:
-        return "blocked"
-    if avoiding:
-        return "avoiding"
-    if holding:
-        return "holding"
-    return "tracking"
 
 
 def _newest(times: list[float], default: float) -> float:

@@ -128,37 +128,29 @@ class CircleBatch:
 
 
 class BatchSampler:
-    """Samples many references at once: the plain circles in one :class:`CircleBatch`
-    (kept while the same circles come back, frame after frame), every other reference on
-    its own."""
+    """Samples a fixed set of references at once: the plain circles among them in one
+    :class:`CircleBatch`, every other reference on its own. Built once for a set (the fleet
+    core keeps one while its robots run the same references), so a frame only samples."""
 
-    def __init__(self) -> None:
-        self._circles: CircleBatch | None = None
+    def __init__(self, refs: Sequence[Reference]) -> None:
+        self.refs = tuple(refs)
+        self._ring = [j for j, r in enumerate(self.refs) if type(r) is CircleRef]
+        self._others = [j for j, r in enumerate(self.refs) if type(r) is not CircleRef]
+        self._circles = CircleBatch([self.refs[j] for j in self._ring]) if self._ring else None
 
-    def sample(
-        self, refs: Sequence[Reference], t: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(p, v, a)`` (K, 2) of ``refs[k]`` sampled at ``t[k]``."""
-        k = len(refs)
-        ring = [j for j, r in enumerate(refs) if type(r) is CircleRef]
-        if len(ring) == k:  # only circles (a grid of them: the demo, the bench)
-            return self._batch(list(refs)).sample(t)
+        if self._circles is not None and not self._others:  # only circles (the demo, the bench)
+            return self._circles.sample(t)
+        k = len(self.refs)
         p, v, a = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+        ring = self._ring
         if ring:
-            p[ring], v[ring], a[ring] = self._batch([refs[j] for j in ring]).sample(t[ring])
-        if len(ring) < k:
-            for j, r in enumerate(refs):
-                if type(r) is not CircleRef:
-                    smp = r.sample(t[j])
-                    p[j], v[j], a[j] = smp.p, smp.v, smp.a
+            p[ring], v[ring], a[ring] = self._circles.sample(t[ring])
+        for j in self._others:
+            smp = self.refs[j].sample(t[j])
+            p[j], v[j], a[j] = smp.p, smp.v, smp.a
         return p, v, a
-
-    def _batch(self, circles: list[CircleRef]) -> CircleBatch:
-        kept = self._circles
-        if kept is None or len(kept.refs) != len(circles) or any(
-                x is not y for x, y in zip(kept.refs, circles, strict=True)):  # fmt: skip
-            kept = self._circles = CircleBatch(circles)
-        return kept
 
 
 class PolynomialRef(Reference):

@@ -67,18 +67,20 @@ def test_waypoints_and_hold():
 def test_a_batch_samples_each_reference_as_it_samples_itself():
     """BatchSampler (the fleet core's one call per frame): every reference, the circles
     among them sampled together, gives the floats its own sample() gives, before its start
-    (t <= 0) too; a changed set of circles is not served from the kept batch."""
+    (t <= 0) too; for a mixed set, only circles, and only other references."""
     rng = np.random.default_rng(4)
-    refs = [make_reference(SPECS[i % len(SPECS)]) for i in range(14)]
-    sampler = BatchSampler()
-    for step in range(3):
-        t = rng.uniform(-2.0, 40.0, len(refs))
-        t[:2] = 0.0, -0.0
-        p, v, a = sampler.sample(refs, t)
-        for k, ref in enumerate(refs):
-            s = ref.sample(t[k])
-            for got, want in ((p[k], s.p), (v[k], s.v), (a[k], s.a)):
-                np.testing.assert_array_equal(got, want)
-        if step == 1:  # other circles, fewer of them
-            refs = [r for r in refs if not isinstance(r, CircleRef)] + [
-                make_reference(CircleSpec(center=(10.0, 20.0), radius=5.0, omega=1.0))]
+    mixed = [make_reference(SPECS[i % len(SPECS)]) for i in range(14)]
+    circles = [make_reference(CircleSpec(center=(10.0 * i, 20.0), radius=5.0 + i, omega=1.0))
+               for i in range(5)]  # fmt: skip
+    others = [r for r in mixed if not isinstance(r, CircleRef)]
+    assert 0 < len(others) < len(mixed)
+    for refs in (mixed, circles, others):
+        sampler = BatchSampler(refs)
+        for _ in range(3):
+            t = rng.uniform(-2.0, 40.0, len(refs))
+            t[:2] = 0.0, -0.0
+            p, v, a = sampler.sample(t)
+            for k, ref in enumerate(refs):
+                s = ref.sample(t[k])
+                for got, want in ((p[k], s.p), (v[k], s.v), (a[k], s.a)):
+                    np.testing.assert_array_equal(got, want)
