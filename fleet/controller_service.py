@@ -85,6 +85,7 @@ class ControllerService:
         self._last_state: dict[int, float] = {}
         self.gate = FrameGate(self.core.settings)
         self._obstacles_version = -1
+        self._assign_version = -1
         self._gate_logged = 0
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
@@ -263,11 +264,15 @@ class ControllerService:
         return out
 
     def _sync_inputs(self) -> None:
-        """Hands the core the assignments and obstacles that changed since the last step."""
-        for r in self.robots:
-            a = self.assign.get(self._assign_key[r])
-            if self.core.set_assignment(r, a):
-                self._log(replay.Assign(r, a))
+        """Hands the core the assignments and obstacles that changed since the last step
+        (nothing to look at while neither table changed: an assignment given again is
+        no change, so each is handed over once)."""
+        if self.assign.version != self._assign_version:  # (64 robots: ~30 us a frame)
+            self._assign_version = self.assign.version
+            for r in self.robots:
+                a = self.assign.get(self._assign_key[r])
+                if self.core.set_assignment(r, a):
+                    self._log(replay.Assign(r, a))
         if self.obstacles.version != self._obstacles_version:
             self._obstacles_version = self.obstacles.version
             obstacles = list(self.obstacles.values().values())
