@@ -16,6 +16,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import msgspec
+
 from common.errors import BadInput
 from radio.codec import (
     MAX_ADDRESS,
@@ -183,9 +185,10 @@ def _is_number(value: Any) -> bool:
     return kind is float or kind is int or (isinstance(value, int | float) and kind is not bool)
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
-    """A validated wheel command (docs/ZENOH_API.md WheelCommand), u already finite and in [-1, 1]."""
+class Command(msgspec.Struct, frozen=True, gc=False):
+    """A validated wheel command (docs/ZENOH_API.md WheelCommand), u already finite and in
+    [-1, 1]. A frozen struct, not a frozen dataclass: built for every command a radio
+    takes, and a frozen dataclass's __init__ costs ~1 us against ~0.1."""
 
     rid: int
     seq: int
@@ -239,20 +242,17 @@ def parse_command(obj: Any) -> tuple[Command, bool]:
     not an error of the message shape: it comes back as u = 0 with ``False``, so the caller
     stops the robot and counts it, and the number never reaches the wire.
     """
-    rid, seq, *numbers = values = _values(obj)
-    if not isinstance(rid, int) or isinstance(rid, bool):
-        raise CommandError("rid", f"must be an integer, got {rid!r}")
-    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-        raise CommandError("seq", f"must be an integer >= 0, got {seq!r}")
-    for name, value in zip(_FIELDS[2:], numbers, strict=True):
-        if not _is_number(value):
-            raise CommandError(name, f"must be a number, got {value!r}")
-    t, t_frame, u_left, u_right, ttl_ms = map(float, values[2:])
-    if not math.isfinite(t):
+    values = _values(obj)
+    rid, seq, t, t_frame, u_left, u_right, ttl_ms = values
+    if not (type(rid) is int and type(seq) is int and seq >= 0 and type(t) is float
+            and type(t_frame) is float and type(u_left) is float and type(u_right) is float
+            and type(ttl_ms) is float):  # fmt: skip
+        t, t_frame, u_left, u_right, ttl_ms = _checked_numbers(values)  # (raises on bad ones)
+    if not -math.inf < t < math.inf:
         raise CommandError("t", f"not finite ({t!r})")
-    if not math.isfinite(ttl_ms) or ttl_ms <= 0:
+    if not 0.0 < ttl_ms < math.inf:
         raise CommandError("ttl_ms", f"must be a positive finite number, got {ttl_ms!r}")
-    finite = math.isfinite(u_left) and math.isfinite(u_right)
+    finite = -math.inf < u_left < math.inf and -math.inf < u_right < math.inf
     if not finite:
         u_left = u_right = 0.0
     command = Command(
@@ -265,6 +265,21 @@ def parse_command(obj: Any) -> tuple[Command, bool]:
         ttl_ms,
     )
     return command, finite
+
+
+def _checked_numbers(values: tuple[Any, ...]) -> tuple[float, float, float, float, float]:
+    """``parse_command``'s slow path (a field not a plain int or float): every field's type
+    checked, CommandError naming the first wrong one; the numbers as floats."""
+    rid, seq, *numbers = values
+    if not isinstance(rid, int) or isinstance(rid, bool):
+        raise CommandError("rid", f"must be an integer, got {rid!r}")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise CommandError("seq", f"must be an integer >= 0, got {seq!r}")
+    for name, value in zip(_FIELDS[2:], numbers, strict=True):
+        if not _is_number(value):
+            raise CommandError(name, f"must be a number, got {value!r}")
+    t, t_frame, u_left, u_right, ttl_ms = map(float, numbers)
+    return t, t_frame, u_left, u_right, ttl_ms
 
 
 @dataclass(slots=True)
