@@ -381,6 +381,12 @@ def test_non_finite_u_becomes_stop_and_is_counted(bad):
         ({"ttl_ms": 0}, "ttl_ms"),
         ({"ttl_ms": math.inf}, "ttl_ms"),
         ({"u_right": True}, "u_right"),
+        # every field a plain float or int, the values wrong (the type check's fast path)
+        ({"t": math.inf}, "t"),
+        ({"ttl_ms": -5.0}, "ttl_ms"),
+        ({"ttl_ms": math.nan}, "ttl_ms"),
+        ({"seq": True}, "seq"),
+        ({"rid": 1.0}, "rid"),
     ],
 )
 def test_malformed_commands_name_the_field(patch, field):
@@ -389,6 +395,13 @@ def test_malformed_commands_name_the_field(patch, field):
     with pytest.raises(CommandError) as info:
         parse_command(cmd(1, 1, 0.0) | patch)
     assert info.value.field == field
+
+
+def test_int_numbers_parse_as_the_same_floats():
+    """A command whose numbers are ints (a hand-written JSON) is the command of floats."""
+    as_floats, _ = parse_command(cmd(1, 1, 2.0, u_left=1.0, ttl_ms=250.0) | {"t_frame": 2.0})
+    as_ints, _ = parse_command(cmd(1, 1, 2, u_left=1, ttl_ms=250) | {"t_frame": 2})
+    assert as_ints == as_floats and type(as_ints.t) is float and type(as_ints.ttl_ms) is float
 
 
 def test_malformed_command_stops_only_that_robot():
