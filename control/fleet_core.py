@@ -19,6 +19,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from common.keys import spec
@@ -71,9 +72,10 @@ class CoreSettings:
     resync_s: float = 1.0  # without a step for this long, any sequence is believed again
 
 
-@dataclass(frozen=True, slots=True)
-class ReceivedPose:
-    """A pose and when it arrived (on the core's clock): staleness is judged on arrival."""
+class ReceivedPose(msgspec.Struct, frozen=True, gc=False):
+    """A pose and when it arrived (on the core's clock): staleness is judged on arrival. A
+    frozen struct: one is built per robot per frame, ~0.1 us against a frozen dataclass's
+    ~1 us."""
 
     pose: Pose
     t_recv: float
