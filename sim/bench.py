@@ -1,8 +1,8 @@
 """Lockstep simulation speed: N robots tracking circles, ``realtime_factor`` = sim s / wall s.
 
-The control kernels, the physics' integrator and the vision filters' kernels are loaded
-first (``warm_up``, once per process, a compile only on a machine's first run): the figure
-is the lockstep loop's speed."""
+The control kernels, the camera's projection, the physics' integrator and the vision
+filters' kernels are loaded first (``warm_up``, once per process, a compile only on a
+machine's first run): the figure is the lockstep loop's speed."""
 
 from __future__ import annotations
 
@@ -12,10 +12,12 @@ from sim.runner import run_scenario
 
 def run(args) -> dict:
     from control.kernels import warm_up
+    from sim.camera import warm_up as warm_up_camera
     from sim.physics import warm_up as warm_up_physics
     from vision.estimation import warm_up as warm_up_filters
 
     warm_up()
+    warm_up_camera()
     warm_up_physics()
     warm_up_filters()
     duration = args.duration or 60.0

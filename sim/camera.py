@@ -7,14 +7,19 @@ the usual convention (origin top-left, y down) and headings are coherent (docs/A
 ``phi = atan2(-dv, du)``, so every camera above the floor gives positive Jacobians unless the
 picture itself is mirrored.
 
-Pure numpy, vectorised over points; nothing here knows about time or I/O.
+Vectorised over points (the poses in one compiled loop: a fleet's few rows each frame);
+nothing here knows about time or I/O.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +81,7 @@ class PinholeCamera:
             [self.R[:, 0], self.R[:, 1], self.R[:, 2] * plane_z + self.t]
         )
         self.H_inv = np.linalg.inv(self.H)
+        warm_up()  # the projection's machine code loaded now, not in the first frame
 
     # --- points ---------------------------------------------------------------------------
     def project(self, xy: np.ndarray) -> np.ndarray:
@@ -96,46 +102,21 @@ class PinholeCamera:
         uvw = pc @ self.K.T
         return uvw[..., :2] / uvw[..., 2:3], pc[..., 2]
 
-    def local_jacobian(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel positions (N, 2) and the 2x2 derivative d(u, v)/d(x, y) at each floor point."""
-        xy = np.asarray(xy, dtype=float)
-        p = xy @ self.H[:, :2].T + self.H[:, 2]
-        w = p[..., 2]
-        uv = p[..., :2] / w[..., None]
-        # d(u)/d(x) = (H[0,:2] - u * H[2,:2]) / w, etc.
-        m = (self.H[None, :2, :2] - uv[..., :, None] * self.H[None, 2:3, :2]) / w[..., None, None]
-        return uv, m
-
     # --- poses ----------------------------------------------------------------------------
     def project_pose(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Floor poses -> image ``u, v, phi`` and the true Jacobians ``jv`` (px/m), ``jw``."""
-        uv, m = self.local_jacobian(_pairs(x, y))
-        return self._pose_at(uv, m, theta)
+        rows, shape = self._pose_rows(x, y, theta, 0.0)
+        return tuple(r.reshape(shape) for r in rows[:5])
 
     def project_pose_and_shape(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, side_m: float
     ) -> tuple[np.ndarray, ...]:
         """``project_pose`` and ``marker_shape`` of the same floor poses (N,), sharing the
         projection's derivative: the ideal camera's whole measurement of one frame."""
-        uv, m = self.local_jacobian(_pairs(x, y).reshape(-1, 2))
-        return (*self._pose_at(uv, m, theta), _shape_at(m, theta, side_m))
-
-    @staticmethod
-    def _pose_at(
-        uv: np.ndarray, m: np.ndarray, theta: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        c, s = np.cos(theta), np.sin(theta)
-        d = m @ _pairs(c, s)[..., None]  # image direction of the heading
-        dp = m @ _pairs(-s, c)[..., None]  # its derivative w.r.t. theta
-        du, dv = d[..., 0, 0], d[..., 1, 0]
-        dup, dvp = dp[..., 0, 0], dp[..., 1, 0]
-        n2 = du * du + dv * dv
-        phi = np.arctan2(-dv, du)
-        jv = np.sqrt(n2)
-        jw = (dv * dup - du * dvp) / n2
-        return uv[..., 0], uv[..., 1], phi, jv, jw
+        rows, _ = self._pose_rows(x, y, theta, side_m)
+        return rows[0], rows[1], rows[2], rows[3], rows[4], rows[6:].T
 
     def marker_shape(
         self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, side_m: float
@@ -144,8 +125,21 @@ class PinholeCamera:
         markers ``side_m`` a side at floor poses (x, y, theta) on this camera's plane:
         S = J Jᵀ, J's columns the images of the marker's side vectors along and across the
         heading (the projection's derivative at the centre, as vision measures it)."""
-        _, m = self.local_jacobian(_pairs(x, y).reshape(-1, 2))
-        return _shape_at(m, theta, side_m)
+        return self._pose_rows(x, y, theta, side_m)[0][6:].T
+
+    def _pose_rows(
+        self, x: np.ndarray, y: np.ndarray, theta: np.ndarray, side_m: float
+    ) -> tuple[np.ndarray, tuple[int, ...]]:
+        """``_project_poses``'s rows of the poses (flattened) and their shape; the heading's
+        image angle by numpy's arctan2 (the compiled one differs from it in the last bits)."""
+        x, y, theta = (np.asarray(a, float) for a in (x, y, theta))
+        if x.shape != y.shape:
+            raise ValueError(f"x, y: shapes differ ({x.shape} vs {y.shape})")
+        if theta.size != x.size:
+            raise ValueError("theta: one heading per pose")
+        rows = _project_poses(self.H, _flat(x), _flat(y), _flat(theta), side_m * side_m)
+        np.arctan2(rows[2], rows[5], out=rows[2])
+        return rows, x.shape
 
     def floor_pose(self, u: float, v: float, phi: float) -> tuple[float, float, float]:
         """Back-projects an image pose onto the floor (for ``image_pose`` in scenarios)."""
@@ -176,27 +170,71 @@ class PinholeCamera:
         )
 
 
-def _shape_at(m: np.ndarray, theta: np.ndarray, side_m: float) -> np.ndarray:
-    """``marker_shape`` from the projection's derivatives ``m`` (N, 2, 2) at the markers.
-    J = side · m R(theta) (R the heading's rotation, orthonormal), so S = J Jᵀ = side² m mᵀ:
-    a square's apparent shape does not depend on its heading, and no trigonometry is needed
-    (``theta`` only fixes how many markers there are)."""
-    m = m.reshape(-1, 2, 2)
-    if len(m) != np.size(theta):
-        raise ValueError("theta: one heading per marker")
-    a, b, c, d = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
-    s2 = side_m * side_m
-    out = np.empty((len(m), 3))  # filled column by column: np.stack costs more than the sums
-    out[:, 0], out[:, 1], out[:, 2] = a * a + b * b, a * c + b * d, c * c + d * d
-    out *= s2
+def _flat(a: np.ndarray) -> np.ndarray:
+    """1-D C-contiguous float64 (the one layout ``_project_poses`` is compiled for)."""
+    return np.ascontiguousarray(a, np.float64).reshape(-1)
+
+
+@njit(cache=True)
+def _project_poses(H, x, y, theta, side2):
+    """Rows (9, N) of the floor poses on the plane of homography ``H``: ``u, v``, ``-dv``
+    (the caller turns it into phi = atan2(-dv, du)), ``jv, jw``, ``du``, and the marker
+    shape ``sxx, sxy, syy`` (side² m mᵀ, m = d(u, v)/d(x, y)), with (du, dv) = m (cos θ,
+    sin θ) the heading's image direction. One loop for what took thirty numpy calls on a
+    fleet's few rows; the multiply-adds fused where numpy's matrix products fuse them
+    (OpenBLAS's kernels on an FMA machine), so the values are numpy's to the bit there."""
+    n = x.shape[0]
+    out = np.empty((9, n))
+    for i in range(n):
+        # (x, y) @ H[:, :2].T + H[:, 2]: numpy's product of one point fuses the x term (a
+        # matrix-vector kernel), of several points the y term (a matrix-matrix kernel)
+        xi, yi = x[i], y[i]
+        if n == 1:
+            p0 = _fma(xi, H[0, 0], yi * H[0, 1]) + H[0, 2]
+            p1 = _fma(xi, H[1, 0], yi * H[1, 1]) + H[1, 2]
+            w = _fma(xi, H[2, 0], yi * H[2, 1]) + H[2, 2]
+        else:
+            p0 = _fma(yi, H[0, 1], xi * H[0, 0]) + H[0, 2]
+            p1 = _fma(yi, H[1, 1], xi * H[1, 0]) + H[1, 2]
+            w = _fma(yi, H[2, 1], xi * H[2, 0]) + H[2, 2]
+        u, v = p0 / w, p1 / w
+        # d(u, v)/d(x, y) = (H[:2, :2] - (u, v) H[2, :2]) / w
+        m00, m01 = (H[0, 0] - u * H[2, 0]) / w, (H[0, 1] - u * H[2, 1]) / w
+        m10, m11 = (H[1, 0] - v * H[2, 0]) / w, (H[1, 1] - v * H[2, 1]) / w
+        c, s = math.cos(theta[i]), math.sin(theta[i])
+        du, dv = _fma(m00, c, m01 * s), _fma(m10, c, m11 * s)
+        dup, dvp = _fma(m00, -s, m01 * c), _fma(m10, -s, m11 * c)
+        n2 = du * du + dv * dv
+        out[0, i], out[1, i], out[2, i], out[5, i] = u, v, -dv, du
+        out[3, i] = math.sqrt(n2)
+        out[4, i] = (dv * dup - du * dvp) / n2
+        out[6, i] = (m00 * m00 + m01 * m01) * side2
+        out[7, i] = (m00 * m10 + m01 * m11) * side2
+        out[8, i] = (m10 * m10 + m11 * m11) * side2
     return out
 
 
-def _pairs(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Points (..., 2) from coordinates ``x``, ``y`` (as ``np.stack([x, y], -1)``, cheaper)."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    if x.shape != y.shape:
-        raise ValueError(f"x, y: shapes differ ({x.shape} vs {y.shape})")
-    xy = np.empty((*x.shape, 2))
-    xy[..., 0], xy[..., 1] = x, y
-    return xy
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (LLVM's fma): what OpenBLAS's kernels compute."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        f64 = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [f64], ir.FunctionType(f64, [f64] * 3))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads (the first time on a machine: compiles) the projection kernel, once per
+    process."""
+    global _warm
+    if not _warm:
+        one = np.zeros(1)
+        _project_poses(np.eye(3), one, one, one, 1.0)
+        _warm = True

@@ -90,3 +90,52 @@ def test_far_markers_of_a_tilted_view_look_wider_than_tall():
     assert np.sqrt(sxx / syy) > 1.9 and sxy == pytest.approx(0.0, abs=1e-9)
     ((sxx0, _, syy0),) = cam.marker_shape(np.zeros(1), np.zeros(1), np.zeros(1), 0.08)
     assert 1.3 < np.sqrt(sxx0 / syy0) < np.sqrt(sxx / syy)  # less so at the image centre
+
+
+def _numpy_pose_and_shape(cam: PinholeCamera, x, y, theta, side_m):
+    """The vectorised numpy form ``_project_poses`` replaced (the oracle): the homography's
+    derivative m at each point, the heading's image direction m (cos, sin) and its
+    derivative, the shape side² m mᵀ."""
+    H = cam.H
+    xy = np.stack([x, y], -1)
+    p = xy @ H[:, :2].T + H[:, 2]
+    w = p[..., 2]
+    uv = p[..., :2] / w[..., None]
+    m = (H[None, :2, :2] - uv[..., :, None] * H[None, 2:3, :2]) / w[..., None, None]
+    c, s = np.cos(theta), np.sin(theta)
+    d = m @ np.stack([c, s], -1)[..., None]
+    dp = m @ np.stack([-s, c], -1)[..., None]
+    du, dv, dup, dvp = d[:, 0, 0], d[:, 1, 0], dp[:, 0, 0], dp[:, 1, 0]
+    n2 = du * du + dv * dv
+    a, b, c_, d_ = m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1]
+    shape = np.stack([a * a + b * b, a * c_ + b * d_, c_ * c_ + d_ * d_], -1) * side_m**2
+    return uv[:, 0], uv[:, 1], np.arctan2(-dv, du), np.sqrt(n2), (dv * dup - du * dvp) / n2, shape
+
+
+@pytest.mark.parametrize("n", [1, 2, 16])
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_compiled_projection_is_the_numpy_form(n, mirrored):
+    """One loop gives what thirty numpy calls gave (to the last bits: numpy's matrix products
+    may or may not fuse multiply-adds, depending on the machine's BLAS)."""
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        g = CameraGeometry(tilt_deg=rng.uniform(0, 60), yaw_deg=rng.uniform(-180, 180),
+                           roll_deg=rng.uniform(-10, 10), mirrored=mirrored)  # fmt: skip
+        cam = PinholeCamera(g, plane_z=0.05)
+        x, y, th = rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(-4, 4, n)
+        got = cam.project_pose_and_shape(x, y, th, 0.08)
+        want = _numpy_pose_and_shape(cam, x, y, th, 0.08)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-12)
+        for a, b in zip(cam.project_pose(x, y, th), got[:5], strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(cam.marker_shape(x, y, th, 0.08), got[5])
+
+
+def test_projection_keeps_the_shape_of_its_arguments():
+    cam = PinholeCamera(CameraGeometry())
+    x = np.zeros((2, 3))
+    u, v, phi, jv, jw = cam.project_pose(x, x, x)
+    assert u.shape == v.shape == phi.shape == jv.shape == jw.shape == (2, 3)
+    with pytest.raises(ValueError, match="shapes differ"):
+        cam.project_pose(np.zeros(2), np.zeros(3), np.zeros(2))
