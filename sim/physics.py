@@ -50,6 +50,7 @@ class RobotPhysics:
         # Speed and turn rate in one (2, N) array (``v``, ``w`` are its rows): one numpy call
         # updates both lags.
         self.vw = np.zeros((2, len(poses)))
+        self._gains = (math.nan, 0.0, 0.0)  # the lags' gains of substeps of h s: (h, v, w)
         warm_up()  # the integrator's machine code loaded now, not in the first step
 
     @property
@@ -77,18 +78,17 @@ class RobotPhysics:
     def step(self, u_left: np.ndarray, u_right: np.ndarray, dt: float, substeps: int = 4) -> None:
         """Advances by ``dt`` with the wheel commands held (zero-order hold)."""
         d = self.dyn
-        # NaN -> 0, then within ±1 (±inf to ±1): clip(nan_to_num(u)) without nan_to_num's cost
         u = np.array((u_left, u_right), float)
-        u = np.minimum(np.maximum(np.where(np.isnan(u), 0.0, u), -1.0), 1.0)
-        ul, ur = u[0], u[1]
-        if d.actuator_noise > 0.0:
-            ul = ul + self.rng.normal(0.0, d.actuator_noise, ul.shape)
-            ur = ur + self.rng.normal(0.0, d.actuator_noise, ur.shape)
-        target = np.stack([d.K_v * (ur + ul), d.K_w * (ur - ul)])  # (2, N): v, w
+        noise = _NO_NOISE
+        if d.actuator_noise > 0.0:  # the left wheels' draws, then the right's
+            left = self.rng.normal(0.0, d.actuator_noise, self.n)
+            noise = np.array((left, self.rng.normal(0.0, d.actuator_noise, self.n)))
         h = dt / substeps
-        gain_v, gain_w = 1.0 - np.exp(-h / d.T_v), 1.0 - np.exp(-h / d.T_w)
-        _substeps(self.x, self.y, self.theta, self.vw, target, gain_v, gain_w, h, substeps,
-                  d.wheel_max / d.half_track, d.wheel_max, d.half_track)  # fmt: skip
+        if self._gains[0] != h:
+            self._gains = (h, 1.0 - np.exp(-h / d.T_v), 1.0 - np.exp(-h / d.T_w))
+        _, gain_v, gain_w = self._gains
+        _substeps(self.x, self.y, self.theta, self.vw, u, noise, d.K_v, d.K_w, gain_v, gain_w,
+                  h, substeps, d.wheel_max / d.half_track, d.wheel_max, d.half_track)  # fmt: skip
 
     def poses(self) -> np.ndarray:
         """(N, 3) x, y, theta (a copy)."""
@@ -97,15 +97,26 @@ class RobotPhysics:
         return out
 
 
+_NO_NOISE = np.zeros((2, 0))
+
+
 @njit(cache=True)
-def _substeps(x, y, theta, vw, target, gain_v, gain_w, h, substeps, w_lim, wheel_max, half):
-    """``substeps`` steps of ``h`` s of every robot, in place: the lags towards ``target``
-    (2, N), the wheel speed limit (v ± w D within ±wheel_max, turning kept first), then the
-    exact arc. The arithmetic of the vectorised form it replaced, robot by robot (the same
-    values: a lockstep run takes thousands of steps, where numpy's per-call cost was what
-    the physics cost)."""
+def _substeps(x, y, theta, vw, u, noise, k_v, k_w, gain_v, gain_w, h, substeps, w_lim,
+              wheel_max, half):  # fmt: skip
+    """``substeps`` steps of ``h`` s of every robot, in place, under wheel commands ``u``
+    (2, N) (NaN: 0, then within ±1; plus ``noise`` (2, N) unless it is empty): the lags
+    towards ``k_v u_+``, ``k_w u_-``, the wheel speed limit (v ± w D within ±wheel_max,
+    turning kept first), then the exact arc. The arithmetic of the vectorised form it
+    replaced, robot by robot (the same values: a lockstep run takes thousands of steps,
+    where numpy's per-call cost was what the physics cost)."""
+    noisy = noise.shape[1] > 0
     for i in range(x.shape[0]):
-        v, w, tv, tw = vw[0, i], vw[1, i], target[0, i], target[1, i]
+        ul = _clip(0.0 if u[0, i] != u[0, i] else u[0, i], -1.0, 1.0)
+        ur = _clip(0.0 if u[1, i] != u[1, i] else u[1, i], -1.0, 1.0)
+        if noisy:
+            ul, ur = ul + noise[0, i], ur + noise[1, i]
+        tv, tw = k_v * (ur + ul), k_w * (ur - ul)
+        v, w = vw[0, i], vw[1, i]
         xi, yi, th = x[i], y[i], theta[i]
         for _ in range(substeps):
             v += gain_v * (tv - v)
@@ -141,7 +152,7 @@ def warm_up() -> None:
     """Loads (the first time on a machine: compiles) the integrator, once per process."""
     global _warm
     if not _warm:
-        one = np.zeros(1)
-        _substeps(one.copy(), one.copy(), one.copy(), np.zeros((2, 1)), np.zeros((2, 1)),
+        one, two = np.zeros(1), np.zeros((2, 1))
+        _substeps(one.copy(), one.copy(), one.copy(), two.copy(), two, _NO_NOISE, 0.15, 1.5,
                   0.5, 0.5, 0.01, 1, 8.0, 0.32, 0.04)  # fmt: skip
         _warm = True
