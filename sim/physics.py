@@ -136,6 +136,18 @@ def _substeps(x, y, theta, vw, u, noise, k_v, k_w, gain_v, gain_w, h, substeps, 
         vw[0, i], vw[1, i], x[i], y[i], theta[i] = v, w, xi, yi, th
 
 
+@njit(cache=True)
+def hold_commands(u, rows):
+    """Writes commands ``rows`` (K, 3) ``slot, u_left, u_right`` into the held commands
+    ``u`` (N, 2) in order (a slot listed twice: the last wins): within ±1, non-finite
+    values 0 (a stop)."""
+    for j in range(rows.shape[0]):
+        i = int(rows[j, 0])
+        for c in range(2):
+            a = rows[j, 1 + c]
+            u[i, c] = _clip(a, -1.0, 1.0) if abs(a) < math.inf else 0.0
+
+
 @njit(cache=True, inline="always")
 def _clip(a, lo, hi):
     """``np.minimum(np.maximum(a, lo), hi)`` of one float (NaN propagates, as numpy's)."""
@@ -149,10 +161,12 @@ _warm = False
 
 
 def warm_up() -> None:
-    """Loads (the first time on a machine: compiles) the integrator, once per process."""
+    """Loads (the first time on a machine: compiles) the integrator and the commands' writer,
+    once per process."""
     global _warm
     if not _warm:
         one, two = np.zeros(1), np.zeros((2, 1))
         _substeps(one.copy(), one.copy(), one.copy(), two.copy(), two, _NO_NOISE, 0.15, 1.5,
                   0.5, 0.5, 0.01, 1, 8.0, 0.32, 0.04)  # fmt: skip
+        hold_commands(np.zeros((1, 2)), np.zeros((1, 3)))
         _warm = True

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.camera import CameraGeometry, PinholeCamera
-from sim.physics import RobotDynamics, RobotPhysics
+from sim.physics import RobotDynamics, RobotPhysics, hold_commands
 from vision.detect import marker_style
 
 
@@ -98,20 +98,15 @@ class SimWorld:
 
     def command(self, rid: int, u_left: float, u_right: float) -> None:
         """Holds a wheel command for robot ``rid``; non-finite values stop it."""
-        i = self.slot[rid]
-        pair = np.array([u_left, u_right], float)
-        self.u[i] = np.where(np.isfinite(pair), np.clip(pair, -1.0, 1.0), 0.0)
+        self.command_many(((rid, u_left, u_right),))
 
     def command_many(self, commands: Iterable[tuple[int, float, float]]) -> None:
         """``command`` for several ``(rid, u_left, u_right)`` at once (a robot listed twice:
-        the last wins): one array operation for the fleet's commands of a frame."""
-        last = {self.slot[rid]: (ul, ur) for rid, ul, ur in commands}
-        if not last:
-            return
-        pair = np.array(list(last.values()), float)
-        self.u[list(last)] = np.where(
-            np.isfinite(pair), np.minimum(np.maximum(pair, -1.0), 1.0), 0.0
-        )
+        the last wins): one compiled loop for the fleet's commands of a frame."""
+        slot = self.slot
+        rows = [(slot[rid], u_left, u_right) for rid, u_left, u_right in commands]
+        if rows:
+            hold_commands(self.u, np.array(rows, float))
 
     def stop(self, rid: int | None = None) -> None:
         if rid is None:

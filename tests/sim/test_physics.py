@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.physics import RobotDynamics, RobotPhysics
+from sim.physics import RobotDynamics, RobotPhysics, hold_commands
 
 
 def _numpy_step(p: RobotPhysics, u_left, u_right, dt: float, substeps: int) -> None:
@@ -54,3 +54,17 @@ def test_compiled_step_is_the_numpy_form(noise):
         for a, b in ((fast.x, slow.x), (fast.y, slow.y), (fast.theta, slow.theta),
                      (fast.vw, slow.vw)):  # fmt: skip
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+
+
+def test_held_commands_are_the_numpy_form():
+    """Within ±1, non-finite values a stop, the last of a robot's commands wins."""
+    rng = np.random.default_rng(4)
+    u = np.zeros((5, 2))
+    rows = np.column_stack([rng.integers(0, 5, 12), rng.uniform(-2, 2, (12, 2))])
+    rows[[1, 4, 7], [1, 2, 1]] = np.nan, np.inf, -np.inf
+    hold_commands(u, rows)
+    want = np.zeros((5, 2))
+    for i, *pair in rows:
+        pair = np.array(pair)
+        want[int(i)] = np.where(np.isfinite(pair), np.minimum(np.maximum(pair, -1.0), 1.0), 0.0)
+    np.testing.assert_array_equal(u, want)
