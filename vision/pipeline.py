@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from control.messages import Pose
 from vision.estimation import EstimatorConfig, PoseEstimator
@@ -97,6 +98,7 @@ class VisionStep:
         self.est = PoseEstimator(len(self.rids), cfg)
         self.tracker = tracker
         self.found = np.zeros(len(self.rids), bool)
+        warm_up()  # the publishing kernel's machine code loaded now, not in the first frame
 
     @property
     def measurement_gains(self) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -130,26 +132,23 @@ class VisionStep:
         est = self.est
         est.update(t, s.found, s.pos, s.phi, s.size, s.shape)
         self.found = est.measured  # what the filter took (it ignores non-finite sightings)
-        lost = est.lost
-        phi = est.phi_wrapped
-        heading_x, heading_y = np.cos(phi), -np.sin(phi)
-        v = est.vel[:, 0] * heading_x + est.vel[:, 1] * heading_y
-        quality = np.where(est.fresh, FOUND_QUALITY,
-                           np.where(self.found, RESTART_QUALITY, PREDICTED_QUALITY))  # fmt: skip
-        shapes = _published_shapes(est.shape)
+        cols, every = _published(est.pos, est.vel, est.phi_wrapped, est.omega, est.size,
+                                 est.shape, est.fresh, self.found)  # fmt: skip
         # Python scalars in bulk (``tolist``): per-element float() of numpy scalars cost more
         # than the filters for a fleet (the lockstep runner does this every simulated frame).
-        rows = zip(
-            self.rids, lost.tolist(), est.pos.tolist(), phi.tolist(), v.tolist(),
-            est.omega.tolist(), np.maximum(est.size, 0.0).tolist(), quality.tolist(),
-            est.vel.tolist(), shapes, strict=True,
-        )  # fmt: skip
+        x, y, phi, v, omega, size, quality, vx, vy, sxx, sxy, syy, state = cols.tolist()
+        shapes: list = list(zip(sxx, sxy, syy, strict=True))
+        if not every:  # unknown shapes, or a value only Python rounds right
+            shapes = [
+                sh if st == _ROUNDED else None if st == _UNKNOWN else _published_shape(*raw)
+                for sh, st, raw in zip(shapes, state, est.shape.tolist(), strict=True)
+            ]
+        rows = zip(self.rids, est.lost.tolist(), x, y, phi, v, omega, size, quality, vx, vy,
+                   shapes, strict=True)  # fmt: skip
         cam = self.cam
-        return [
-            _pose(rid, cam, seq, t, p[0], p[1], ph, vv, om, sz, q, vel[0], vel[1], sh)
-            for rid, gone, p, ph, vv, om, sz, q, vel, sh in rows
-            if not gone
-        ]
+        # Pose's fields in ``_POSE_FIELDS``'s order, positional: msgspec matches keyword
+        # arguments one by one, a cost per field that a fleet's poses pay every frame
+        return [Pose(rid, cam, seq, t, *pose) for rid, gone, *pose in rows if not gone]
 
 
 _POSE_FIELDS = ("rid", "cam", "seq", "t", "x", "y", "phi", "v", "omega", "size", "quality",
@@ -158,50 +157,70 @@ if Pose.__struct_fields__[: len(_POSE_FIELDS)] != _POSE_FIELDS:  # pragma: no co
     raise ImportError("control.messages.Pose: fields moved; update _POSE_FIELDS")
 
 
-def _pose(*values) -> Pose:
-    """A Pose from the values of ``_POSE_FIELDS`` in order: msgspec matches keyword
-    arguments one by one, a cost per field that a fleet's poses pay every frame; the
-    import-time check above keeps the order honest."""
-    return Pose(*values)
+def _published_shape(sxx: float, sxy: float, syy: float) -> tuple[float, float, float]:
+    """A filter's shape as a ``Pose.shape`` value: rounded to 0.01 px² (the measurement is
+    good to a few percent), the diagonal at least 0 and ``sxy`` kept within sqrt(sxx syy)
+    so the rounded matrix stays positive semi-definite. The definition ``_published``
+    follows (and calls on for the values it cannot round); a negative zero is 0.0 (as
+    ``np.maximum(s, 0.0)`` gives it, where ``max`` keeps -0.0)."""
+    sxx, syy = round(sxx if sxx > 0.0 else 0.0, 2), round(syy if syy > 0.0 else 0.0, 2)
+    bound = math.sqrt(sxx * syy)
+    return sxx, min(max(round(sxy, 2), -bound), bound), syy
 
 
-def _published_shapes(shape: np.ndarray) -> list[tuple[float, float, float] | None]:
-    """The filters' shapes (N, 3) as ``Pose.shape`` values: rounded to 0.01 px² (the
-    measurement is good to a few percent), with ``sxy`` kept within sqrt(sxx syy) so the
-    rounded matrix stays positive semi-definite; None where unknown."""
-    finite = np.isfinite(shape)
-    every = bool(finite.all())  # the usual frame: every shape known
-    known = None if every else finite.all(axis=1)
-    if known is not None and not known.any():
-        return [None] * len(shape)
-    out = np.where(finite, shape, 0.0)  # (unknown rows: None below, rounded as zeros)
-    # max(s, 0) of the diagonal (np.maximum keeps max()'s result, -0.0 included), then all
-    # rounded at once
-    out[:, ::2] = np.maximum(out[:, ::2], 0.0)
-    out = round2(out)
-    sxy, bound = out[:, 1], np.sqrt(out[:, 0] * out[:, 2])
-    # min(max(sxy, -bound), bound) as Python gives it: of two equal values (0.0 and -0.0)
-    # the first, where np.minimum would give the second
-    sxy = np.where(-bound > sxy, -bound, sxy)
-    out[:, 1] = np.where(bound < sxy, bound, sxy)
-    rows = out.tolist()
-    if every:
-        return list(map(tuple, rows))
-    return [tuple(r) if ok else None for r, ok in zip(rows, known.tolist(), strict=True)]
+_UNKNOWN, _ROUNDED, _BY_PYTHON = 0.0, 1.0, 2.0  # ``_published``'s shape states
 
 
-def round2(x: np.ndarray) -> np.ndarray:
-    """Python's ``round(v, 2)`` of every element, the same floats: ``rint(100 v) / 100`` is
-    the correctly rounded decimal wherever ``100 v`` is not within rounding of a half
-    (a tie, where the exact decimal value of ``v`` decides) nor huge; those few elements
-    (and non-finite ones) are rounded by Python."""
-    y = x * 100.0
-    out = np.rint(y) / 100.0
-    frac = np.abs(y - np.trunc(y))
-    odd = ~((np.abs(frac - 0.5) > 1e-6) & (np.abs(y) < 1e9))
-    if odd.any():
-        flat, src = out.reshape(-1), x.reshape(-1)
-        for i in np.flatnonzero(odd).tolist():
-            v = float(src[i])
-            flat[i] = round(v, 2) if math.isfinite(v) else v
-    return out
+@njit(cache=True)
+def _published(pos, vel, phi, omega, size, shape, fresh, found):
+    """What ``observe`` publishes of each filter, rows (13, N): ``x, y, phi, v, omega,
+    size, quality, vx, vy`` (v along the heading, size at least 0), the shape rounded as
+    ``_published_shape`` (``round(s, 2)`` as ``rint(100 s) / 100``: the correctly rounded
+    decimal wherever ``100 s`` is neither within rounding of a half, where the exact value
+    decides, nor huge) and its state: ``_UNKNOWN`` (a non-finite value), ``_ROUNDED``, or
+    ``_BY_PYTHON`` (left to ``_published_shape``); and whether every shape is ``_ROUNDED``.
+    One loop for what took forty numpy calls on a fleet's few rows."""
+    n = phi.shape[0]
+    out = np.empty((13, n))
+    every = True
+    for i in range(n):
+        out[0, i], out[1, i], out[2, i] = pos[i, 0], pos[i, 1], phi[i]
+        out[3, i] = vel[i, 0] * math.cos(phi[i]) + vel[i, 1] * -math.sin(phi[i])
+        out[4, i] = omega[i]
+        out[5, i] = size[i] if size[i] > 0.0 or size[i] != size[i] else 0.0  # np.maximum
+        restart = RESTART_QUALITY if found[i] else PREDICTED_QUALITY
+        out[6, i] = FOUND_QUALITY if fresh[i] else restart
+        out[7, i], out[8, i] = vel[i, 0], vel[i, 1]
+        state = _ROUNDED
+        for c in range(3):
+            s = shape[i, c]
+            if not abs(s) < math.inf:
+                state = _UNKNOWN
+                break
+            if c != 1 and not s > 0.0:
+                s = 0.0
+            y = s * 100.0
+            if not (abs(abs(y - np.trunc(y)) - 0.5) > 1e-6 and abs(y) < 1e9):
+                state = _BY_PYTHON
+            out[9 + c, i] = np.rint(y) / 100.0
+        bound = math.sqrt(out[9, i] * out[11, i])
+        sxy = out[10, i]
+        sxy = -bound if -bound > sxy else sxy
+        out[10, i] = bound if bound < sxy else sxy
+        out[12, i] = state
+        every = every and state == _ROUNDED
+    return out, every
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Loads (the first time on a machine: compiles) the publishing kernel, once per
+    process."""
+    global _warm
+    if not _warm:
+        one, two = np.zeros(1), np.zeros((1, 2))
+        flag = np.zeros(1, np.bool_)
+        _published(two, two, one, one, one, np.zeros((1, 3)), flag, flag)
+        _warm = True
