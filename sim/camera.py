@@ -214,6 +214,33 @@ def _project_poses(H, x, y, theta, side2):
     return out
 
 
+@njit(cache=True)
+def ideal_sightings(u, v, phi, jv, shape, draw, drop_rate, pos_noise, phi_noise, width,
+                    height, k_v, side):  # fmt: skip
+    """The ideal camera's frame from the true image poses ``u, v, phi`` (N,), Jacobians
+    ``jv`` and shapes (N, 3): a marker is seen where its ``draw`` (uniform) is at least
+    ``drop_rate`` and its centre is in view (``PinholeCamera.in_view`` of a ``width`` x
+    ``height`` image); then its position plus ``pos_noise`` (N, 2) and its shape, NaN
+    unseen; every heading plus ``phi_noise``, every size ``jv / k_v * side``. Returns
+    ``seen, true_pos`` (N, 2), ``pos, phi, size, shape``. One loop for the runner's fifteen
+    numpy calls a frame, the same arithmetic."""
+    n = u.shape[0]
+    seen, true_pos, pos = np.empty(n, np.bool_), np.empty((n, 2)), np.empty((n, 2))
+    phi_out, size, shape_out = np.empty(n), np.empty(n), np.empty((n, 3))
+    for i in range(n):
+        ui, vi = u[i], v[i]
+        ok = draw[i] >= drop_rate and 0.0 <= ui <= width and 0.0 <= vi <= height
+        seen[i] = ok
+        true_pos[i, 0], true_pos[i, 1] = ui, vi
+        pos[i, 0] = ui + pos_noise[i, 0] if ok else math.nan
+        pos[i, 1] = vi + pos_noise[i, 1] if ok else math.nan
+        phi_out[i] = phi[i] + phi_noise[i]
+        size[i] = jv[i] / k_v * side
+        for c in range(3):
+            shape_out[i, c] = shape[i, c] if ok else math.nan
+    return seen, true_pos, pos, phi_out, size, shape_out
+
+
 @intrinsic
 def _fma(typingctx, a, b, c):
     """a * b + c rounded once (LLVM's fma): what OpenBLAS's kernels compute."""
@@ -231,10 +258,12 @@ _warm = False
 
 
 def warm_up() -> None:
-    """Loads (the first time on a machine: compiles) the projection kernel, once per
-    process."""
+    """Loads (the first time on a machine: compiles) the projection and the ideal camera's
+    kernels, once per process."""
     global _warm
     if not _warm:
         one = np.zeros(1)
-        _project_poses(np.eye(3), one, one, one, 1.0)
+        rows = _project_poses(np.eye(3), one, one, one, 1.0)
+        ideal_sightings(rows[0], rows[1], rows[2], rows[3], rows[6:].T, one, 0.0,
+                        np.zeros((1, 2)), one, 1.0, 1.0, 1.0, 1.0)  # fmt: skip
         _warm = True

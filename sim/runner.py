@@ -21,6 +21,7 @@ from common.errors import BadInput
 from control.fleet_core import FleetCore, ReceivedPose
 from control.messages import MissionState
 from control.missions import MissionManager
+from sim.camera import ideal_sightings
 from sim.scenario import Scenario
 from sim.world import SimWorld
 from vision.pipeline import Sightings, VisionStep, tracker_for
@@ -105,22 +106,25 @@ def run_scenario(
     noise_h = np.radians(scn.camera.heading_noise_deg)
     marker_side = scn.camera.marker_side_m
     k_v = scn.dynamics.K_v
+    drop_rate = scn.camera.drop_rate
+    width, height = float(world.geometry.width), float(world.geometry.height)  # in_view's
     slot = {rid: i for i, rid in enumerate(ids)}
     mode = np.full(n, "idle", dtype=object)
     mission_id = np.full(n, "", dtype=object)
     for k in range(steps + 1):
         t = k * scn.dt
         truth = world.truth(t, None if pixels else marker_side)
-        true_pos = np.column_stack([truth.u, truth.v])
         # --- camera + vision: the driver's one difference is where sightings come from ----
         if pixels:
+            true_pos = np.column_stack([truth.u, truth.v])
             sightings = vision.track(world.frame(t), t)  # None: unusable, skipped as live
         else:
-            seen = (rng.random(n) >= scn.camera.drop_rate) & world.camera.in_view(true_pos)
-            pos = np.where(seen[:, None], true_pos + rng.normal(0.0, noise_px, (n, 2)), np.nan)
-            phi = truth.phi + rng.normal(0.0, noise_h, n)
-            shape = np.where(seen[:, None], truth.shape, np.nan)
-            sightings = Sightings(seen, pos, phi, truth.jv / k_v * marker_side, shape=shape)
+            draw, pos_noise = rng.random(n), rng.normal(0.0, noise_px, (n, 2))
+            seen, true_pos, pos, phi, size, shape = ideal_sightings(
+                truth.u, truth.v, truth.phi, truth.jv, truth.shape, draw, drop_rate, pos_noise,
+                rng.normal(0.0, noise_h, n), width, height, k_v, marker_side,
+            )  # fmt: skip
+            sightings = Sightings(seen, pos, phi, size, shape=shape)
         for pose in vision.observe(t, sightings, k) if sightings is not None else ():
             latest[pose.rid] = ReceivedPose(pose, t)
         # --- missions -> assignments, then the fleet step -----------------------------

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.camera import CameraGeometry, PinholeCamera
+from sim.camera import CameraGeometry, PinholeCamera, ideal_sightings
 
 
 @settings(max_examples=60, deadline=None)
@@ -139,3 +139,23 @@ def test_projection_keeps_the_shape_of_its_arguments():
     assert u.shape == v.shape == phi.shape == jv.shape == jw.shape == (2, 3)
     with pytest.raises(ValueError, match="shapes differ"):
         cam.project_pose(np.zeros(2), np.zeros(3), np.zeros(2))
+
+
+def test_ideal_sightings_are_the_numpy_form():
+    """The ideal camera's kernel: what the runner's numpy calls made of the truth and the
+    draws, to the bit."""
+    rng = np.random.default_rng(9)
+    cam = PinholeCamera(CameraGeometry(), plane_z=0.05)
+    n = 40
+    x, y, th = rng.uniform(-2.5, 2.5, n), rng.uniform(-1, 3, n), rng.uniform(-4, 4, n)
+    u, v, phi, jv, _, shape = cam.project_pose_and_shape(x, y, th, 0.08)
+    draw, pos_noise, phi_noise = rng.random(n), rng.normal(0, 0.5, (n, 2)), rng.normal(0, 0.02, n)
+    got = ideal_sightings(u, v, phi, jv, shape, draw, 0.3, pos_noise, phi_noise, 1280.0, 720.0,
+                          0.15, 0.08)  # fmt: skip
+    true_pos = np.column_stack([u, v])
+    seen = (draw >= 0.3) & cam.in_view(true_pos)
+    want = (seen, true_pos, np.where(seen[:, None], true_pos + pos_noise, np.nan),
+            phi + phi_noise, jv / 0.15 * 0.08, np.where(seen[:, None], shape, np.nan))  # fmt: skip
+    assert 0 < seen.sum() < n
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
