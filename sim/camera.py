@@ -132,7 +132,7 @@ class PinholeCamera:
     ) -> tuple[np.ndarray, tuple[int, ...]]:
         """``_project_poses``'s rows of the poses (flattened) and their shape; the heading's
         image angle by numpy's arctan2 (the compiled one differs from it in the last bits)."""
-        x, y, theta = (np.asarray(a, float) for a in (x, y, theta))
+        x, y, theta = np.asarray(x, float), np.asarray(y, float), np.asarray(theta, float)
         if x.shape != y.shape:
             raise ValueError(f"x, y: shapes differ ({x.shape} vs {y.shape})")
         if theta.size != x.size:

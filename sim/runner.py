@@ -43,20 +43,20 @@ class History:
     jw_true: list[np.ndarray] = field(default_factory=list)
     psi: list[np.ndarray] = field(default_factory=list)
     force: list[np.ndarray] = field(default_factory=list)
-    active: list[np.ndarray] = field(default_factory=list)
     floor_xy: list[np.ndarray] = field(default_factory=list)
     u: list[np.ndarray] = field(default_factory=list)
     # The robot states the core reported (the report's blocked robots and times to goal); a
-    # robot without a state this step keeps its last mode.
-    mode: list[np.ndarray] = field(default_factory=list)  # str (object rows while running)
-    mission_id: list[np.ndarray] = field(default_factory=list)  # str, "" without a mission
-    mission_done: list[np.ndarray] = field(default_factory=list)  # bool
+    # robot without a state this step keeps its last mode. Python rows while running (a
+    # list's copy is cheaper than an array's), arrays of str and bool in ``arrays``.
+    mode: list[list[str]] = field(default_factory=list)
+    mission_id: list[list[str]] = field(default_factory=list)  # "" without a mission
+    mission_done: list[list[bool]] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: np.asarray(v) for k, v in self.__dict__.items()}
-        for k in ("mode", "mission_id"):  # recorded as object rows (cheap), reported as str
-            if out[k].dtype == object:
-                out[k] = out[k].astype(str)
+        """The records as arrays, and ``active`` (T, N): the robots with a reference."""
+        kinds = {"mode": str, "mission_id": str, "mission_done": bool}
+        out = {k: np.asarray(v, kinds.get(k)) for k, v in self.__dict__.items()}
+        out["active"] = np.isfinite(out["ref_pos"][..., 0])
         return out
 
 
@@ -109,8 +109,7 @@ def run_scenario(
     drop_rate = scn.camera.drop_rate
     width, height = float(world.geometry.width), float(world.geometry.height)  # in_view's
     slot = {rid: i for i, rid in enumerate(ids)}
-    mode = np.full(n, "idle", dtype=object)
-    mission_id = np.full(n, "", dtype=object)
+    mode, mission_id = ["idle"] * n, [""] * n
     for k in range(steps + 1):
         t = k * scn.dt
         truth = world.truth(t, None if pixels else marker_side)
@@ -137,7 +136,7 @@ def run_scenario(
             j = slot[state.rid]
             mode[j], mission_id[j] = state.mode, state.mission_id or ""
             done[j] = done[j] or bool(state.mission_done)
-        world.command_many((c.rid, c.u_left, c.u_right) for c in (*out.commands, *guard.commands))
+        world.command_many([(c.rid, c.u_left, c.u_right) for c in (*out.commands, *guard.commands)])
         # --- record --------------------------------------------------------------------
         rec = out.record
         hist.t.append(t)
@@ -152,12 +151,11 @@ def run_scenario(
         hist.jw_true.append(truth.jw)
         hist.psi.append(rec.psi)
         hist.force.append(rec.force)
-        hist.active.append(np.isfinite(rec.ref_p[:, 0]))
         hist.floor_xy.append(truth.floor[:, :2].copy())
         hist.u.append(world.u.copy())
         hist.mode.append(mode.copy())
         hist.mission_id.append(mission_id.copy())
-        hist.mission_done.append(np.array(done))
+        hist.mission_done.append(done)
         if progress is not None and k % 20 == 0:
             progress(t, scn.duration)
         if k < steps:
