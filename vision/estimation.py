@@ -142,11 +142,9 @@ class PoseEstimator:
             np.ascontiguousarray(detected, np.bool_), pos, phi, self.initialised, self.t,
             self.pos, self.vel, self.phi, self.omega, float(t),
         )  # fmt: skip
-        # Measurement heading unwrapped next to the prediction (numpy's exp and arctan2:
-        # the compiled ones differ from them in the last bits).
-        pred_phi = pred[3]
-        turn = np.exp(1j * (phi - pred_phi))
-        z_phi = pred_phi + np.arctan2(turn.imag, turn.real)  # np.angle, without its wrapper
+        # Measurement heading unwrapped next to the prediction (numpy's arctan2: the
+        # compiled one differs from it in the last bits)
+        z_phi = pred[3] + np.arctan2(pred[5], pred[4])
         self.measured = detected
         motion, rest, self.shape, flags = _correct(
             detected, pred, z_phi, pos, phi, size, no_size, shape, no_shape, self.vel,
@@ -168,12 +166,14 @@ def _f64(x) -> np.ndarray:
 
 @njit(cache=True)
 def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t):
-    """The usable detections (finite position and heading), and (4, N) rows: the time
+    """The usable detections (finite position and heading), and (6, N) rows: the time
     since each filter's state (1 us at least; 0 where never initialised or without a
-    time), and the predictions there, x, y and heading. (Few arrays out: numba boxes each
+    time), the predictions there, x, y and heading, and the measured heading's turn from
+    the predicted one as cos, sin (``np.exp(1j * (phi - pred))``'s parts to the bit: its
+    imaginary part is ``0.0 + d``, so -0.0 turns 0.0). (Few arrays out: numba boxes each
     one it returns at a cost.)"""
     n = len(t_state)
-    ok, pred = np.empty(n, np.bool_), np.empty((4, n))
+    ok, pred = np.empty(n, np.bool_), np.empty((6, n))
     for i in range(n):
         finite = abs(pos[i, 0]) < math.inf and abs(pos[i, 1]) < math.inf
         ok[i] = detected[i] and finite and abs(phi[i]) < math.inf
@@ -184,6 +184,8 @@ def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t
         pred[1, i] = x[i, 0] + vel[i, 0] * d
         pred[2, i] = x[i, 1] + vel[i, 1] * d
         pred[3, i] = heading[i] + omega[i] * d
+        turn = 0.0 + (phi[i] - pred[3, i])
+        pred[4, i], pred[5, i] = math.cos(turn), math.sin(turn)
     return ok, pred
 
 

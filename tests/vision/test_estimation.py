@@ -68,3 +68,23 @@ def test_shape_is_smoothed_like_size_and_kept_while_unseen():
     assert np.isnan(est.shape[1]).all()  # a shape without a detection is not a measurement
     est.update(0.1, np.array([True, True]), pos, phi)  # a detector without shapes
     np.testing.assert_allclose(est.shape[0], [120.0, 2.0, 30.0])
+
+
+def test_predicted_turn_is_numpys_complex_exponential():
+    """``_predict``'s cos, sin of the measured heading's turn are ``np.exp(1j * d)``'s
+    parts to the bit (the unwrapping's arctan2 sees what it saw), -0.0 and NaN included."""
+    from vision.estimation import _predict
+
+    rng = np.random.default_rng(11)
+    n = 64
+    phi, heading = rng.normal(0, 3, n), rng.normal(0, 3, n)
+    heading[:4] = phi[:4]  # zero turns: 0.0 - 0.0 and -0.0
+    phi[1], heading[1] = -0.0, 0.0
+    phi[4], phi[5] = np.nan, np.inf
+    _, pred = _predict(np.ones(n, bool), rng.normal(0, 100, (n, 2)), phi, np.ones(n, bool),
+                        np.zeros(n), np.zeros((n, 2)), np.zeros((n, 2)), heading, np.zeros(n),
+                        0.0)  # fmt: skip
+    with np.errstate(invalid="ignore"):  # inf's turn: NaN
+        turn = np.exp(1j * (phi - pred[3]))
+    assert [v.hex() for v in pred[4]] == [v.hex() for v in turn.real]
+    assert [v.hex() for v in pred[5]] == [v.hex() for v in turn.imag]
