@@ -102,12 +102,13 @@ class PoseEstimator:
 
     @property
     def lost(self) -> np.ndarray:
-        """Tracks without a detection for too long (or never seen)."""
-        return ~self.initialised | ((self.t - self.t_seen) > self.cfg.lost_after_s)
+        """Tracks without a detection for too long (or never seen): ``track_lost``."""
+        return _lost_tracks(self.initialised, self.t, self.t_seen, self.cfg.lost_after_s)
 
     @property
     def phi_wrapped(self) -> np.ndarray:
-        return np.pi - np.mod(np.pi - self.phi, 2.0 * np.pi)
+        """Headings within (-π, π]: ``wrap_angle``."""
+        return _wrapped(self.phi)
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Predicted positions and headings at ``t`` (without changing the state)."""
@@ -157,6 +158,36 @@ class PoseEstimator:
 
 
 _NONE1, _NONE3 = np.zeros(0), np.zeros((0, 3))
+
+
+@njit(cache=True, inline="always")
+def track_lost(initialised, t, t_seen, lost_after):
+    """A track is lost when never seen, or not seen for more than ``lost_after`` s at the
+    time of its state (the one rule: the properties and the publishing kernel call it)."""
+    return not initialised or (t - t_seen) > lost_after
+
+
+@njit(cache=True, inline="always")
+def wrap_angle(phi):
+    """An unwrapped heading within (-π, π], as ``np.pi - np.mod(np.pi - phi, 2 np.pi)``
+    (numba's mod is numpy's)."""
+    return np.pi - np.mod(np.pi - phi, 2.0 * np.pi)
+
+
+@njit(cache=True)
+def _lost_tracks(initialised, t, t_seen, lost_after):
+    out = np.empty(t.shape[0], np.bool_)
+    for i in range(t.shape[0]):
+        out[i] = track_lost(initialised[i], t[i], t_seen[i], lost_after)
+    return out
+
+
+@njit(cache=True)
+def _wrapped(phi):
+    out = np.empty(phi.shape[0])
+    for i in range(phi.shape[0]):
+        out[i] = wrap_angle(phi[i])
+    return out
 
 
 def _f64(x) -> np.ndarray:
@@ -254,4 +285,5 @@ def warm_up() -> None:
             0.0, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1), np.ones(1), np.ones((1, 3))
         )
         est.update(0.05, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1))
+        _lost_tracks(est.initialised, est.t, est.t_seen, 0.5), _wrapped(est.phi)
         _warm = True

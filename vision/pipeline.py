@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from control.messages import Pose
-from vision.estimation import EstimatorConfig, PoseEstimator
+from vision.estimation import EstimatorConfig, PoseEstimator, track_lost, wrap_angle
 
 if TYPE_CHECKING:  # the tracker pulls in scipy and OpenCV: only where frames are tracked
     from vision.tracker import Tracker
@@ -132,23 +132,29 @@ class VisionStep:
         est = self.est
         est.update(t, s.found, s.pos, s.phi, s.size, s.shape)
         self.found = est.measured  # what the filter took (it ignores non-finite sightings)
-        cols, every = _published(est.pos, est.vel, est.phi_wrapped, est.omega, est.size,
-                                 est.shape, est.fresh, self.found)  # fmt: skip
+        cols, every = _published(est.pos, est.vel, est.phi, est.omega, est.size, est.shape,
+                                 est.fresh, self.found, est.initialised, est.t, est.t_seen,
+                                 est.cfg.lost_after_s)  # fmt: skip
         # Python scalars in bulk (``tolist``): per-element float() of numpy scalars cost more
         # than the filters for a fleet (the lockstep runner does this every simulated frame).
-        x, y, phi, v, omega, size, quality, vx, vy, sxx, sxy, syy, state = cols.tolist()
+        x, y, phi, v, omega, size, quality, vx, vy, sxx, sxy, syy, state, lost = cols.tolist()
         shapes: list = list(zip(sxx, sxy, syy, strict=True))
         if not every:  # unknown shapes, or a value only Python rounds right
             shapes = [
                 sh if st == _ROUNDED else None if st == _UNKNOWN else _published_shape(*raw)
                 for sh, st, raw in zip(shapes, state, est.shape.tolist(), strict=True)
             ]
-        rows = zip(self.rids, est.lost.tolist(), x, y, phi, v, omega, size, quality, vx, vy,
-                   shapes, strict=True)  # fmt: skip
+        rows = zip(self.rids, lost, x, y, phi, v, omega, size, quality, vx, vy, shapes,
+                   strict=True)  # fmt: skip
         cam = self.cam
-        # Pose's fields in ``_POSE_FIELDS``'s order, positional: msgspec matches keyword
-        # arguments one by one, a cost per field that a fleet's poses pay every frame
-        return [Pose(rid, cam, seq, t, *pose) for rid, gone, *pose in rows if not gone]
+        # Pose's fields in ``_POSE_FIELDS``'s order, positional and named (msgspec matches
+        # keyword arguments one by one; a starred row costs a list): a cost per field that
+        # a fleet's poses pay every frame
+        return [
+            Pose(rid, cam, seq, t, px, py, ph, vv, om, sz, q, vel_x, vel_y, sh)
+            for rid, gone, px, py, ph, vv, om, sz, q, vel_x, vel_y, sh in rows
+            if not gone
+        ]
 
 
 _POSE_FIELDS = ("rid", "cam", "seq", "t", "x", "y", "phi", "v", "omega", "size", "quality",
@@ -172,20 +178,23 @@ _UNKNOWN, _ROUNDED, _BY_PYTHON = 0.0, 1.0, 2.0  # ``_published``'s shape states
 
 
 @njit(cache=True)
-def _published(pos, vel, phi, omega, size, shape, fresh, found):
-    """What ``observe`` publishes of each filter, rows (13, N): ``x, y, phi, v, omega,
-    size, quality, vx, vy`` (v along the heading, size at least 0), the shape rounded as
+def _published(pos, vel, phi_unwrapped, omega, size, shape, fresh, found, initialised, t,
+               t_seen, lost_after):  # fmt: skip
+    """What ``observe`` publishes of each filter, rows (14, N): ``x, y, phi, v, omega,
+    size, quality, vx, vy`` (phi wrapped, v along it, size at least 0), the shape rounded as
     ``_published_shape`` (``round(s, 2)`` as ``rint(100 s) / 100``: the correctly rounded
     decimal wherever ``100 s`` is neither within rounding of a half, where the exact value
     decides, nor huge) and its state: ``_UNKNOWN`` (a non-finite value), ``_ROUNDED``, or
-    ``_BY_PYTHON`` (left to ``_published_shape``); and whether every shape is ``_ROUNDED``.
+    ``_BY_PYTHON`` (left to ``_published_shape``), 1.0 where the track is lost; and whether
+    every shape is ``_ROUNDED``.
     One loop for what took forty numpy calls on a fleet's few rows."""
-    n = phi.shape[0]
-    out = np.empty((13, n))
+    n = phi_unwrapped.shape[0]
+    out = np.empty((14, n))
     every = True
     for i in range(n):
-        out[0, i], out[1, i], out[2, i] = pos[i, 0], pos[i, 1], phi[i]
-        out[3, i] = vel[i, 0] * math.cos(phi[i]) + vel[i, 1] * -math.sin(phi[i])
+        phi = wrap_angle(phi_unwrapped[i])
+        out[0, i], out[1, i], out[2, i] = pos[i, 0], pos[i, 1], phi
+        out[3, i] = vel[i, 0] * math.cos(phi) + vel[i, 1] * -math.sin(phi)
         out[4, i] = omega[i]
         out[5, i] = size[i] if size[i] > 0.0 or size[i] != size[i] else 0.0  # np.maximum
         restart = RESTART_QUALITY if found[i] else PREDICTED_QUALITY
@@ -208,6 +217,7 @@ def _published(pos, vel, phi, omega, size, shape, fresh, found):
         sxy = -bound if -bound > sxy else sxy
         out[10, i] = bound if bound < sxy else sxy
         out[12, i] = state
+        out[13, i] = track_lost(initialised[i], t[i], t_seen[i], lost_after)
         every = every and state == _ROUNDED
     return out, every
 
@@ -222,5 +232,5 @@ def warm_up() -> None:
     if not _warm:
         one, two = np.zeros(1), np.zeros((1, 2))
         flag = np.zeros(1, np.bool_)
-        _published(two, two, one, one, one, np.zeros((1, 3)), flag, flag)
+        _published(two, two, one, one, one, np.zeros((1, 3)), flag, flag, flag, one, one, 0.5)
         _warm = True

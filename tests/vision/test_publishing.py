@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from vision.estimation import PoseEstimator
 from vision.pipeline import _BY_PYTHON, _published, _published_shape
 
 
@@ -40,10 +41,11 @@ def _numpy_shapes(shape: np.ndarray) -> list:
 def _shapes(shape: np.ndarray) -> list:
     """``observe``'s use of the kernel: its rounding, ``_published_shape`` where it defers."""
     n = len(shape)
+    no = np.zeros(n, bool)
     cols, _ = _published(np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n), np.zeros(n),
-                         np.zeros(n), shape, np.zeros(n, bool), np.zeros(n, bool))  # fmt: skip
+                         np.zeros(n), shape, no, no, no, np.zeros(n), np.zeros(n), 0.5)  # fmt: skip
     out = []
-    for i, (sxx, sxy, syy, state) in enumerate(cols[9:].T.tolist()):
+    for i, (sxx, sxy, syy, state) in enumerate(cols[9:13].T.tolist()):
         if state == _BY_PYTHON:
             out.append(_published_shape(*shape[i].tolist()))
         else:
@@ -70,16 +72,25 @@ def test_published_shapes_are_the_numpy_form() -> None:
     assert _same(_shapes(shape), _numpy_shapes(shape))
 
 
-def test_publishing_quality_speed_and_size() -> None:
-    phi = np.array([0.3, -2.0, 3.1])
+def test_publishing_quality_speed_size_and_lost_tracks() -> None:
+    est = PoseEstimator(3)
+    est.phi = np.array([0.3, -8.0, 3.0 * np.pi])
+    est.initialised = np.array([True, True, False])
+    est.t, est.t_seen = np.array([2.0, 2.0, np.nan]), np.array([1.9, 1.0, -np.inf])
+    phi = est.phi_wrapped
+    np.testing.assert_array_equal(phi, np.pi - np.mod(np.pi - est.phi, 2.0 * np.pi))
+    np.testing.assert_array_equal(est.lost, [False, True, True])
     vel = np.array([[3.0, -1.0], [0.0, 2.0], [-1.0, -1.0]])
-    size = np.array([-1.0, np.nan, 20.0])
+    size = np.array([-0.0, np.nan, 20.0])
     fresh, found = np.array([True, False, False]), np.array([True, True, False])
-    cols, every = _published(np.ones((3, 2)), vel, phi, np.zeros(3), size,
-                             np.ones((3, 3)), fresh, found)  # fmt: skip
+    cols, every = _published(np.ones((3, 2)), vel, est.phi, np.zeros(3), size,
+                             np.ones((3, 3)), fresh, found, est.initialised, est.t, est.t_seen,
+                             0.5)  # fmt: skip
+    np.testing.assert_array_equal(cols[2], phi)
     v = vel[:, 0] * np.cos(phi) + vel[:, 1] * -np.sin(phi)
     np.testing.assert_array_equal(cols[3], v)
-    np.testing.assert_array_equal(cols[5], np.maximum(size, 0.0))
+    assert [v.hex() for v in cols[5]] == [v.hex() for v in np.maximum(size, 0.0)]
     np.testing.assert_array_equal(cols[6], [1.0, 0.75, 0.5])
     np.testing.assert_array_equal(cols[7:9], vel.T)
+    np.testing.assert_array_equal(cols[13], [0.0, 1.0, 1.0])
     assert every
