@@ -137,7 +137,8 @@ class PinholeCamera:
             raise ValueError(f"x, y: shapes differ ({x.shape} vs {y.shape})")
         if theta.size != x.size:
             raise ValueError("theta: one heading per pose")
-        rows = _project_poses(self.H, _flat(x), _flat(y), _flat(theta), side_m * side_m)
+        # flattened C-contiguous (ravel: a view when they are): the kernel's one layout
+        rows = _project_poses(self.H, x.ravel(), y.ravel(), theta.ravel(), side_m * side_m)
         np.arctan2(rows[2], rows[5], out=rows[2])
         return rows, x.shape
 
@@ -168,11 +169,6 @@ class PinholeCamera:
             & (uv[..., 1] >= margin)
             & (uv[..., 1] <= g.height - margin)
         )
-
-
-def _flat(a: np.ndarray) -> np.ndarray:
-    """1-D C-contiguous float64 (the one layout ``_project_poses`` is compiled for)."""
-    return np.ascontiguousarray(a, np.float64).reshape(-1)
 
 
 @njit(cache=True)
