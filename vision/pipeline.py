@@ -186,8 +186,8 @@ def _published(pos, vel, phi_unwrapped, omega, size, shape, fresh, found, initia
     decimal wherever ``100 s`` is neither within rounding of a half, where the exact value
     decides, nor huge) and its state: ``_UNKNOWN`` (a non-finite value), ``_ROUNDED``, or
     ``_BY_PYTHON`` (left to ``_published_shape``), 1.0 where the track is lost; and whether
-    every shape is ``_ROUNDED``.
-    One loop for what took forty numpy calls on a fleet's few rows."""
+    every shape is ``_ROUNDED``. One loop for what took forty numpy calls on a fleet's few
+    rows."""
     n = phi_unwrapped.shape[0]
     out = np.empty((14, n))
     every = True
