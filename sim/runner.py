@@ -21,6 +21,7 @@ from common.errors import BadInput
 from control.fleet_core import FleetCore, ReceivedPose
 from control.messages import MissionState
 from control.missions import MissionManager
+from sim.camera import ideal_sightings
 from sim.scenario import Scenario
 from sim.world import SimWorld
 from vision.pipeline import Sightings, VisionStep, tracker_for
@@ -42,20 +43,20 @@ class History:
     jw_true: list[np.ndarray] = field(default_factory=list)
     psi: list[np.ndarray] = field(default_factory=list)
     force: list[np.ndarray] = field(default_factory=list)
-    active: list[np.ndarray] = field(default_factory=list)
     floor_xy: list[np.ndarray] = field(default_factory=list)
     u: list[np.ndarray] = field(default_factory=list)
     # The robot states the core reported (the report's blocked robots and times to goal); a
-    # robot without a state this step keeps its last mode.
-    mode: list[np.ndarray] = field(default_factory=list)  # str (object rows while running)
-    mission_id: list[np.ndarray] = field(default_factory=list)  # str, "" without a mission
-    mission_done: list[np.ndarray] = field(default_factory=list)  # bool
+    # robot without a state this step keeps its last mode. Python rows while running (a
+    # list's copy is cheaper than an array's), arrays of str and bool in ``arrays``.
+    mode: list[list[str]] = field(default_factory=list)
+    mission_id: list[list[str]] = field(default_factory=list)  # "" without a mission
+    mission_done: list[list[bool]] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        out = {k: np.asarray(v) for k, v in self.__dict__.items()}
-        for k in ("mode", "mission_id"):  # recorded as object rows (cheap), reported as str
-            if out[k].dtype == object:
-                out[k] = out[k].astype(str)
+        """The records as arrays, and ``active`` (T, N): the robots with a reference."""
+        kinds = {"mode": str, "mission_id": str, "mission_done": bool}
+        out = {k: np.asarray(v, kinds.get(k)) for k, v in self.__dict__.items()}
+        out["active"] = np.isfinite(out["ref_pos"][..., 0])
         return out
 
 
@@ -105,22 +106,24 @@ def run_scenario(
     noise_h = np.radians(scn.camera.heading_noise_deg)
     marker_side = scn.camera.marker_side_m
     k_v = scn.dynamics.K_v
+    drop_rate = scn.camera.drop_rate
+    width, height = float(world.geometry.width), float(world.geometry.height)  # in_view's
     slot = {rid: i for i, rid in enumerate(ids)}
-    mode = np.full(n, "idle", dtype=object)
-    mission_id = np.full(n, "", dtype=object)
+    mode, mission_id = ["idle"] * n, [""] * n
     for k in range(steps + 1):
         t = k * scn.dt
         truth = world.truth(t, None if pixels else marker_side)
-        true_pos = np.column_stack([truth.u, truth.v])
         # --- camera + vision: the driver's one difference is where sightings come from ----
         if pixels:
+            true_pos = np.column_stack([truth.u, truth.v])
             sightings = vision.track(world.frame(t), t)  # None: unusable, skipped as live
         else:
-            seen = (rng.random(n) >= scn.camera.drop_rate) & world.camera.in_view(true_pos)
-            pos = np.where(seen[:, None], true_pos + rng.normal(0.0, noise_px, (n, 2)), np.nan)
-            phi = truth.phi + rng.normal(0.0, noise_h, n)
-            shape = np.where(seen[:, None], truth.shape, np.nan)
-            sightings = Sightings(seen, pos, phi, truth.jv / k_v * marker_side, shape=shape)
+            draw, pos_noise = rng.random(n), rng.normal(0.0, noise_px, (n, 2))
+            seen, true_pos, pos, phi, size, shape = ideal_sightings(
+                truth.u, truth.v, truth.phi, truth.jv, truth.shape, draw, drop_rate, pos_noise,
+                rng.normal(0.0, noise_h, n), width, height, k_v, marker_side,
+            )  # fmt: skip
+            sightings = Sightings(seen, pos, phi, size, shape=shape)
         for pose in vision.observe(t, sightings, k) if sightings is not None else ():
             latest[pose.rid] = ReceivedPose(pose, t)
         # --- missions -> assignments, then the fleet step -----------------------------
@@ -133,7 +136,7 @@ def run_scenario(
             j = slot[state.rid]
             mode[j], mission_id[j] = state.mode, state.mission_id or ""
             done[j] = done[j] or bool(state.mission_done)
-        world.command_many((c.rid, c.u_left, c.u_right) for c in (*out.commands, *guard.commands))
+        world.command_many([(c.rid, c.u_left, c.u_right) for c in (*out.commands, *guard.commands)])
         # --- record --------------------------------------------------------------------
         rec = out.record
         hist.t.append(t)
@@ -148,12 +151,11 @@ def run_scenario(
         hist.jw_true.append(truth.jw)
         hist.psi.append(rec.psi)
         hist.force.append(rec.force)
-        hist.active.append(np.isfinite(rec.ref_p[:, 0]))
         hist.floor_xy.append(truth.floor[:, :2].copy())
         hist.u.append(world.u.copy())
         hist.mode.append(mode.copy())
         hist.mission_id.append(mission_id.copy())
-        hist.mission_done.append(np.array(done))
+        hist.mission_done.append(done)
         if progress is not None and k % 20 == 0:
             progress(t, scn.duration)
         if k < steps:

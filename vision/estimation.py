@@ -102,12 +102,13 @@ class PoseEstimator:
 
     @property
     def lost(self) -> np.ndarray:
-        """Tracks without a detection for too long (or never seen)."""
-        return ~self.initialised | ((self.t - self.t_seen) > self.cfg.lost_after_s)
+        """Tracks without a detection for too long (or never seen): ``track_lost``."""
+        return _lost_tracks(self.initialised, self.t, self.t_seen, self.cfg.lost_after_s)
 
     @property
     def phi_wrapped(self) -> np.ndarray:
-        return np.pi - np.mod(np.pi - self.phi, 2.0 * np.pi)
+        """Headings within (-π, π]: ``wrap_angle``."""
+        return _wrapped(self.phi)
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Predicted positions and headings at ``t`` (without changing the state)."""
@@ -142,11 +143,9 @@ class PoseEstimator:
             np.ascontiguousarray(detected, np.bool_), pos, phi, self.initialised, self.t,
             self.pos, self.vel, self.phi, self.omega, float(t),
         )  # fmt: skip
-        # Measurement heading unwrapped next to the prediction (numpy's exp and arctan2:
-        # the compiled ones differ from them in the last bits).
-        pred_phi = pred[3]
-        turn = np.exp(1j * (phi - pred_phi))
-        z_phi = pred_phi + np.arctan2(turn.imag, turn.real)  # np.angle, without its wrapper
+        # Measurement heading unwrapped next to the prediction (numpy's arctan2: the
+        # compiled one differs from it in the last bits)
+        z_phi = pred[3] + np.arctan2(pred[5], pred[4])
         self.measured = detected
         motion, rest, self.shape, flags = _correct(
             detected, pred, z_phi, pos, phi, size, no_size, shape, no_shape, self.vel,
@@ -161,6 +160,36 @@ class PoseEstimator:
 _NONE1, _NONE3 = np.zeros(0), np.zeros((0, 3))
 
 
+@njit(cache=True, inline="always")
+def track_lost(initialised, t, t_seen, lost_after):
+    """A track is lost when never seen, or not seen for more than ``lost_after`` s at the
+    time of its state (the one rule: the properties and the publishing kernel call it)."""
+    return not initialised or (t - t_seen) > lost_after
+
+
+@njit(cache=True, inline="always")
+def wrap_angle(phi):
+    """An unwrapped heading within (-π, π], as ``np.pi - np.mod(np.pi - phi, 2 np.pi)``
+    (numba's mod is numpy's)."""
+    return np.pi - np.mod(np.pi - phi, 2.0 * np.pi)
+
+
+@njit(cache=True)
+def _lost_tracks(initialised, t, t_seen, lost_after):
+    out = np.empty(t.shape[0], np.bool_)
+    for i in range(t.shape[0]):
+        out[i] = track_lost(initialised[i], t[i], t_seen[i], lost_after)
+    return out
+
+
+@njit(cache=True)
+def _wrapped(phi):
+    out = np.empty(phi.shape[0])
+    for i in range(phi.shape[0]):
+        out[i] = wrap_angle(phi[i])
+    return out
+
+
 def _f64(x) -> np.ndarray:
     """C-contiguous float64 (the one layout the kernels are compiled for)."""
     return np.ascontiguousarray(x, np.float64)
@@ -168,12 +197,14 @@ def _f64(x) -> np.ndarray:
 
 @njit(cache=True)
 def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t):
-    """The usable detections (finite position and heading), and (4, N) rows: the time
+    """The usable detections (finite position and heading), and (6, N) rows: the time
     since each filter's state (1 us at least; 0 where never initialised or without a
-    time), and the predictions there, x, y and heading. (Few arrays out: numba boxes each
+    time), the predictions there, x, y and heading, and the measured heading's turn from
+    the predicted one as cos, sin (``np.exp(1j * (phi - pred))``'s parts to the bit: its
+    imaginary part is ``0.0 + d``, so -0.0 turns 0.0). (Few arrays out: numba boxes each
     one it returns at a cost.)"""
     n = len(t_state)
-    ok, pred = np.empty(n, np.bool_), np.empty((4, n))
+    ok, pred = np.empty(n, np.bool_), np.empty((6, n))
     for i in range(n):
         finite = abs(pos[i, 0]) < math.inf and abs(pos[i, 1]) < math.inf
         ok[i] = detected[i] and finite and abs(phi[i]) < math.inf
@@ -184,6 +215,8 @@ def _predict(detected, pos, phi, initialised, t_state, x, vel, heading, omega, t
         pred[1, i] = x[i, 0] + vel[i, 0] * d
         pred[2, i] = x[i, 1] + vel[i, 1] * d
         pred[3, i] = heading[i] + omega[i] * d
+        turn = 0.0 + (phi[i] - pred[3, i])
+        pred[4, i], pred[5, i] = math.cos(turn), math.sin(turn)
     return ok, pred
 
 
@@ -252,4 +285,5 @@ def warm_up() -> None:
             0.0, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1), np.ones(1), np.ones((1, 3))
         )
         est.update(0.05, np.ones(1, bool), np.zeros((1, 2)), np.zeros(1))
+        _lost_tracks(est.initialised, est.t, est.t_seen, 0.5), _wrapped(est.phi)
         _warm = True
