@@ -17,9 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 
 @dataclass(frozen=True, slots=True)
@@ -177,29 +175,22 @@ def _project_poses(H, x, y, theta, side2):
     (the caller turns it into phi = atan2(-dv, du)), ``jv, jw``, ``du``, and the marker
     shape ``sxx, sxy, syy`` (side² m mᵀ, m = d(u, v)/d(x, y)), with (du, dv) = m (cos θ,
     sin θ) the heading's image direction. One loop for what took thirty numpy calls on a
-    fleet's few rows; the multiply-adds fused where numpy's matrix products fuse them
-    (OpenBLAS's kernels on an FMA machine), so the values are numpy's to the bit there."""
+    fleet's few rows (numpy's matrix products may fuse a multiply-add where this does not:
+    the values agree to the last bit or two)."""
     n = x.shape[0]
     out = np.empty((9, n))
     for i in range(n):
-        # (x, y) @ H[:, :2].T + H[:, 2]: numpy's product of one point fuses the x term (a
-        # matrix-vector kernel), of several points the y term (a matrix-matrix kernel)
-        xi, yi = x[i], y[i]
-        if n == 1:
-            p0 = _fma(xi, H[0, 0], yi * H[0, 1]) + H[0, 2]
-            p1 = _fma(xi, H[1, 0], yi * H[1, 1]) + H[1, 2]
-            w = _fma(xi, H[2, 0], yi * H[2, 1]) + H[2, 2]
-        else:
-            p0 = _fma(yi, H[0, 1], xi * H[0, 0]) + H[0, 2]
-            p1 = _fma(yi, H[1, 1], xi * H[1, 0]) + H[1, 2]
-            w = _fma(yi, H[2, 1], xi * H[2, 0]) + H[2, 2]
+        xi, yi = x[i], y[i]  # (x, y) @ H[:, :2].T + H[:, 2]
+        p0 = xi * H[0, 0] + yi * H[0, 1] + H[0, 2]
+        p1 = xi * H[1, 0] + yi * H[1, 1] + H[1, 2]
+        w = xi * H[2, 0] + yi * H[2, 1] + H[2, 2]
         u, v = p0 / w, p1 / w
         # d(u, v)/d(x, y) = (H[:2, :2] - (u, v) H[2, :2]) / w
         m00, m01 = (H[0, 0] - u * H[2, 0]) / w, (H[0, 1] - u * H[2, 1]) / w
         m10, m11 = (H[1, 0] - v * H[2, 0]) / w, (H[1, 1] - v * H[2, 1]) / w
         c, s = math.cos(theta[i]), math.sin(theta[i])
-        du, dv = _fma(m00, c, m01 * s), _fma(m10, c, m11 * s)
-        dup, dvp = _fma(m00, -s, m01 * c), _fma(m10, -s, m11 * c)
+        du, dv = m00 * c + m01 * s, m10 * c + m11 * s
+        dup, dvp = m00 * -s + m01 * c, m10 * -s + m11 * c
         n2 = du * du + dv * dv
         out[0, i], out[1, i], out[2, i], out[5, i] = u, v, -dv, du
         out[3, i] = math.sqrt(n2)
@@ -235,19 +226,6 @@ def ideal_sightings(u, v, phi, jv, shape, draw, drop_rate, pos_noise, phi_noise,
         for c in range(3):
             shape_out[i, c] = shape[i, c] if ok else math.nan
     return seen, true_pos, pos, phi_out, size, shape_out
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """a * b + c rounded once (LLVM's fma): what OpenBLAS's kernels compute."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        f64 = ir.DoubleType()
-        fn = builder.module.declare_intrinsic("llvm.fma", [f64], ir.FunctionType(f64, [f64] * 3))
-        return builder.call(fn, args)
-
-    return sig, codegen
 
 
 _warm = False
