@@ -94,8 +94,6 @@ class ImpedanceAvoidance:
         # ``return_speed_clear`` however slowly the reference moves). Other robots move on
         # and the safety layer keeps the gaps, so an offset they caused never holds a robot
         # away from its path for good.
-        if self._prm is None:
-            self._prm = kernels.impedance_params(self.p)
         if heading is None:
             heading = heading_vector(phi)
         f64, none2 = kernels.f64, _NONE2
@@ -104,6 +102,18 @@ class ImpedanceAvoidance:
             f64(obstacles).reshape(-1, 3), float(dt), none2 if vel is None else f64(vel),
             vel is not None, _NO_IGNORE if ignore is None else kernels.flags(ignore),
             ignore is not None, none2 if near is None else f64(near[2]), near is not None,
-            self.x_a, self.x_a_dot, self.psi, self.offset, self._prm,
+            self.x_a, self.x_a_dot, self.psi, self.offset, self.constants(),
         )  # fmt: skip
         return self.offset, rate
+
+    def constants(self) -> np.ndarray:
+        """The parameters as the impedance kernel takes them (built once)."""
+        if self._prm is None:
+            self._prm = kernels.impedance_params(self.p)
+        return self._prm
+
+    def keep(self, x_a, x_a_dot, psi, force, clearance) -> None:
+        """The state :meth:`step` leaves, from a step worked out in one kernel
+        (``FleetController.step``, ``kernels.control_plan``: ``offset`` advanced in place)."""
+        self.x_a, self.x_a_dot, self.psi, self.force, self.clearance = (
+            x_a, x_a_dot, psi, force, clearance)  # fmt: skip

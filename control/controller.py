@@ -17,11 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from control import kernels
-from control.angles import heading_vector
 from control.avoidance import ImpedanceAvoidance
 from control.observer import MatchedRate, VelocityObserver
 from control.params import ControllerParams, Gains
 from control.safety import Bodies, SafetyLayer
+
+_NO_SHAPE = np.zeros((0, 3))  # no marker shapes given: isotropic ones (safety.isotropic)
+_NO_IGNORE = np.zeros((0, 0), bool)  # no pairs left out of the impedance
 
 
 @dataclass(slots=True)
@@ -86,10 +88,10 @@ class FleetController:
         self._primed = np.zeros(n, bool)
         self.u_plus = np.zeros(n)
         self.u_minus = np.zeros(n)
-        self._law_prm: np.ndarray | None = None  # _law's constants, as the kernel takes them
-        self._est_prm: np.ndarray | None = None  # and _estimate's
+        # the constants of the laws, the estimator and the detour, as the kernels take them
+        self._law_prm, self._est_prm, self._detour_prm = self._constants()
         self._no_matched = np.zeros((2, n))  # (no matched filter: the kernel's unused state)
-        self._no_matched_gains = self._matched_gains = np.ones((2, 2))
+        self._matched_gains = np.ones((2, 2))  # (and its unused gains)
 
     def set_gains(self, slot: int, gains: Gains) -> None:
         self.gains[slot] = _gain_row(gains)
@@ -118,115 +120,91 @@ class FleetController:
     ) -> Command:
         """One step for every robot; ``others``: robots this controller does not drive;
         ``avoid_ignore`` (N, N + M): robot-robot and robot-obstacle pairs the impedance leaves
-        out (never the safety layer)."""
-        usable = ~meas.lost
-        go = usable & ref.active
-        heading = heading_vector(meas.phi)
-        vel = meas.vel  # signed along the heading (einsum's floats, by components)
-        v_meas = vel[:, 0] * heading[:, 0] + vel[:, 1] * heading[:, 1]
+        out (never the safety layer).
 
-        # Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only.
-        learn = self.adapt & usable & meas.fresh
-        self.jv, self.jw = self._estimate(v_meas, meas.omega, learn, dt)
+        The whole step is two compiled calls (``kernels.control_plan``, then
+        ``kernels.control_command``) around numpy's arctan2, in this order:
 
-        # The barrier's constraints first: its distances serve the impedance too.
-        self.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
-                            others or self._no_bodies, obstacles, meas.shape)  # fmt: skip
-        # Avoidance (3.34–3.38): a rotated desired velocity, integrated into an offset.
-        offset, offset_rate = self.avoid.step(
-            meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
-            heading, self.safety.near,
+        - Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only;
+          both estimates in one update (``jacobian.update_jacobian``, rows v and omega, each
+          with its own constants), the observer's rates seen through the measurement's
+          filter first where it is known (``observer.MatchedRate``).
+        - The barrier's constraints (``SafetyLayer``): its distances serve the impedance too.
+        - Avoidance (3.34–3.38, ``ImpedanceAvoidance``): a rotated desired velocity,
+          integrated into an offset of the reference.
+        - The kinematic law (3.1–3.2) and its exact time derivative, towards the shifted
+          reference.
+        - The detour: where the barrier would hold a robot back along the way it wants to
+          go, it takes the first way to its right that is open: one passing side for
+          everyone, so a jam unwinds as a roundabout instead of a standstill. The barrier
+          is asked about straight on, each right turn of ``_turns`` (30°, 60°, …
+          ``detour_max``) and the turn now taken; the smallest turn along which it allows
+          a useful speed is taken (the widest when none does). A turn that still works is
+          kept, relaxing towards the first open one at ``detour_decay``, so the choice does
+          not chatter from frame to frame.
+        - The heading law (3.18) and the speed law (3.25), inverse dynamics with Ĵ (K = 1):
+          the reference heading is held while the reference velocity is below ``v_r_min``;
+          ``phi_r''`` needs a third derivative of the pose: a filtered derivative of
+          ``phi_r'``, restarted for a robot that was stopped.
+        - The safety layer bounds the speed along the heading; turning stays free.
+        - Saturation with heading priority (``control.mixing.saturate``, ``u_minus`` zero
+          where the robot does not go), the wheels (``to_wheels``), and the observer driven
+          by what was sent.
+        """
+        f64, flags = kernels.f64, kernels.flags
+        n = len(meas.pos)
+        sf, av, ob, m = self.safety, self.avoid, self.observer, self.matched
+        o = self._no_bodies if others is None else others
+        safety_on = sf.p.enabled and n > 0
+        obstacles = f64(obstacles).reshape(-1, 3)
+        state = (False, *(self._no_matched,) * 4) if m is None else (True, *m.arrays())
+        dt = float(dt)
+        plan, near, probed, starts, nrm, rhs, bits = kernels.control_plan(
+            f64(meas.pos), f64(meas.vel), f64(meas.phi), f64(meas.omega), f64(meas.size),
+            flags(meas.fresh), flags(meas.lost),
+            _NO_SHAPE if meas.shape is None else f64(meas.shape), meas.shape is not None,
+            f64(ref.p), f64(ref.v), f64(ref.a), flags(ref.active), obstacles, dt,
+            f64(o.pos), f64(o.vel), f64(o.size), _NO_SHAPE if o.shape is None else f64(o.shape),
+            o.shape is not None, f64(o.rank), flags(o.yields),
+            _NO_IGNORE if avoid_ignore is None else flags(avoid_ignore), avoid_ignore is not None,
+            f64(self.jv), f64(self.jw), ob.v_w, ob.w_w, flags(self.adapt), self._est_prm,
+            *state, self._matched_gains,
+            f64(self.gains), safety_on, f64(sf.rank), np.ascontiguousarray(sf.group, np.int64),
+            sf.constants(), f64(av.x_a), f64(av.x_a_dot), f64(av.psi), av.offset,
+            av.constants(), f64(self.detour), self._turns, self._detour_prm,
         )  # fmt: skip
-        # Kinematic law (3.1–3.2) and its exact time derivative, towards the shifted reference.
-        f64 = kernels.f64
-        v_cr, a_cr = kernels.reference_velocity(
-            f64(ref.p), f64(ref.v), f64(ref.a), f64(offset), f64(offset_rate), f64(meas.pos),
-            f64(meas.vel), f64(self.gains),
+        k = kernels
+        phi_new = np.arctan2(plan[k.PLAN_NEG_VY], plan[k.PLAN_VX])
+        cmd, out_bits = kernels.control_command(
+            plan, bits, phi_new, f64(meas.phi), f64(meas.omega), flags(self._primed),
+            f64(self.phi_r), f64(self.phi_r_rate_lp), f64(self.gains), self._law_prm, dt,
+            self.params.model.u_max, ob.v_w, ob.w_w, *ob.gains(dt), f64(ref.p), f64(meas.pos),
+            av.offset,
         )  # fmt: skip
-        # Where the barrier would hold a robot back along the way it wants to go, it takes
-        # the first way to its right that is open: one passing side for everyone, so a jam
-        # unwinds as a roundabout instead of a standstill.
-        speed, probes = self._detour_probes(v_cr)
-        self.safety.judge(heading, probes)
-        self.detour = self._detour(speed, self.safety.probed, go, dt)
-        # rotate_image(v_cr, -detour) and the same of a_cr: one rotation, by components
-        vx, vy, ax, ay, v_r = kernels.turn_right(v_cr, a_cr, f64(self.detour))
-        phi_new = np.arctan2(-vy, vx)
-        # phi_r'' needs a third derivative of the pose: a filtered derivative of phi_r'.
-        # Heading law (3.18) and speed law (3.25), inverse dynamics with Ĵ (K = 1).
-        phi_r, self.phi_r_rate_lp, self.phi_r_acc, u_plus, u_minus = self._law(
-            vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt)  # fmt: skip
-        # The safety layer bounds the speed along the heading; turning stays free.
-        u_plus = np.where(go, self.safety.apply(u_plus * self.jv) / self.jv, 0.0)
-        u_plus, u_minus, u_left, u_right = self._mix(u_plus, u_minus, go)
-        self.u_plus, self.u_minus = u_plus, u_minus
-        self.observer.advance(u_plus, u_minus, dt)
-        self.phi_r = np.where(usable, phi_r, self.phi_r)
-        self._primed = go.copy()  # a robot that stops restarts its filtered derivative
-        err = np.hypot(*(ref.p - meas.pos).T)
-        off = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])  # |offset|
-        avoiding = (np.abs(self.avoid.psi) > 1e-3) | (off > 1.0)
-        return Command(u_left, u_right, err, avoiding & go)
+        self.jv, self.jw = plan[k.PLAN_JV], plan[k.PLAN_JW]
+        av.keep(plan[k.PLAN_X_A], plan[k.PLAN_X_A_DOT], plan[k.PLAN_PSI], plan[k.PLAN_FORCE],
+                plan[k.PLAN_CLEARANCE])  # fmt: skip
+        binding = out_bits[k.CMD_BINDING]
+        sf.keep(n, near if safety_on else None, starts, nrm, rhs, plan[k.PLAN_MIN_GAP],
+                plan[k.PLAN_LO], plan[k.PLAN_HI], probed, binding)  # fmt: skip
+        self.detour = plan[k.PLAN_DETOUR]
+        self.phi_r, self.phi_r_rate_lp = cmd[k.CMD_PHI_R], cmd[k.CMD_RATE_LP]
+        self.phi_r_acc = cmd[k.CMD_ACC]
+        self.u_plus, self.u_minus = cmd[k.CMD_U_PLUS], cmd[k.CMD_U_MINUS]
+        self._primed = bits[k.PLAN_GO]  # a robot that stops restarts its filtered derivative
+        return Command(cmd[k.CMD_LEFT], cmd[k.CMD_RIGHT], cmd[k.CMD_ERR],
+                       out_bits[k.CMD_AVOIDING])  # fmt: skip
 
-    def _estimate(self, v_meas: np.ndarray, omega: np.ndarray, learn: np.ndarray, dt: float):
-        """The new ``(jv, jw)``: both estimates in one update (``jacobian.update_jacobian``,
-        rows v and omega, each with its own constants), the observer's rates seen through
-        the measurement's filter first where it is known (``observer.MatchedRate``)."""
-        f64, m = kernels.f64, self.matched
-        if self._est_prm is None:
-            alpha, eps, excite, (lo, hi) = self._estimator_rows
-            self._est_prm = np.hstack([alpha, eps, excite, lo, hi]).astype(float)
-        if m is None:
-            state = (False, *(self._no_matched,) * 4, self._no_matched_gains)
-        else:  # the kernel updates the filter's arrays in place
-            state = (True, *m.arrays(), self._matched_gains)
-        return kernels.jacobian_update(
-            f64(self.jv), f64(self.jw), f64(v_meas), f64(omega), f64(self.observer.v_w),
-            f64(self.observer.w_w), kernels.flags(learn), self._est_prm, *state, float(dt),
-        )  # fmt: skip
-
-    def _law(self, vx, vy, ax, ay, v_r, phi_new, meas: Measurement, v_meas, dt: float):
-        """``(phi_r, phi_r_rate_lp, phi_r_acc, u_plus, u_minus)``: the reference heading
-        (held while the reference velocity is below ``v_r_min``), its rate's filtered
-        derivative (restarted for a robot that was stopped) and the inverse-dynamics
-        heading and speed laws (3.18, 3.25) with the estimated Jacobians, unsaturated."""
+    def _constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The constants of the laws (v_r_min, phi_r_rate_max, phi_dd_tau, T_w, T_v), of the
+        estimator (rows v, omega: alpha, eps, excite, bounds) and of the detour (min_ratio,
+        min_speed, decay), as the kernels take them."""
         p = self.params
-        if self._law_prm is None:
-            m = p.model
-            self._law_prm = np.array([p.v_r_min, p.phi_r_rate_max, p.phi_dd_tau, m.T_w, m.T_v])
-        f64 = kernels.f64
-        return kernels.heading_speed_law(
-            f64(vx), f64(vy), f64(ax), f64(ay), f64(v_r), f64(phi_new), f64(self.phi_r),
-            f64(meas.phi), f64(meas.omega), f64(v_meas), kernels.flags(self._primed),
-            f64(self.phi_r_rate_lp), f64(self.jv), f64(self.jw), f64(self.gains),
-            self._law_prm, float(dt),
-        )  # fmt: skip
-
-    def _mix(self, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
-        """``(u_plus, u_minus, u_left, u_right)``: saturated with heading priority
-        (``control.mixing.saturate``, ``u_minus`` zero where the robot does not go) and
-        mixed to the wheels (``to_wheels``)."""
-        return kernels.wheel_commands(
-            kernels.f64(u_plus), kernels.f64(u_minus), kernels.flags(go), self.params.model.u_max
-        )
-
-    def _detour_probes(self, v_cr: np.ndarray):
-        """``(speed, probes)`` of the desired velocities: the directions the detour
-        asks the barrier about (N, K + 2, 2): straight on, each right turn of ``_turns``,
-        and the turn now taken; judged in the safety layer's own pass over its pairs."""
-        return kernels.detour_probes(kernels.f64(v_cr), self._turns, self.detour)
-
-    def _detour(self, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
-        """Right turn (rad) of each robot's desired velocity: the smallest of 0, 30°, 60°, …
-        ``detour_max`` along which the barrier allows a useful speed (the widest when none
-        does). A turn that still works is kept, relaxing towards the first open one at
-        ``detour_decay``, so the choice does not chatter from frame to frame. ``allowed``
-        (N, K + 2): the barrier's highest speeds along the probes of ``_detour_probes``."""
-        sp = self.params.safety
-        return kernels.detour_choice(
-            speed, kernels.f64(allowed), kernels.flags(go), self.detour, self._turns,
-            sp.detour_min_ratio, sp.detour_min_speed, sp.detour_decay, float(dt),
-        )  # fmt: skip
+        m, sp = p.model, p.safety
+        alpha, eps, excite, (lo, hi) = self._estimator_rows
+        return (np.array([p.v_r_min, p.phi_r_rate_max, p.phi_dd_tau, m.T_w, m.T_v]),
+                np.hstack([alpha, eps, excite, lo, hi]).astype(float),
+                np.array([sp.detour_min_ratio, sp.detour_min_speed, sp.detour_decay]))  # fmt: skip
 
 
 def _column(v: float, w: float) -> np.ndarray:

@@ -2,7 +2,9 @@
 
 One job: the loops that would otherwise be hundreds of small numpy calls per frame (the
 safety layer's pairs and its judgement of directions, the impedance's forces and update,
-the controller's detour probes and choice).
+the controller's detour probes and choice, its laws). The controller's whole step is two
+kernels (``control_plan``, ``control_command``) that call the others: a call from compiled
+code costs nothing, one from Python a few microseconds.
 The laws, their meaning and their documentation live with their classes
 (``control.safety``, ``control.avoidance``, ``control.controller``); these kernels only do the arithmetic, in the
 same order of operations as the vectorised form they replaced (sums may run in another
@@ -289,7 +291,7 @@ def judge(starts, nrm, rhs, dirs):
 def detour_probes(v_cr, turns, detour):
     """``(speed, probes)``: each robot's desired speed and the directions (N, K + 2, 2) the
     detour asks the barrier about: straight on, each right turn of ``turns`` (K,), and the
-    turn ``detour`` (N,) now taken (``FleetController._detour_probes``)."""
+    turn ``detour`` (N,) now taken (the detour of ``FleetController.step``)."""
     n, k = len(v_cr), len(turns)
     speed = np.empty(n)
     probes = np.empty((n, k + 2, 2))
@@ -309,7 +311,7 @@ def detour_probes(v_cr, turns, detour):
 
 @njit(cache=True)
 def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, dt):
-    """Each robot's right turn (``FleetController._detour``): 0 where the way ahead is
+    """Each robot's right turn (the detour of ``FleetController.step``): 0 where the way ahead is
     open, else the first open one of ``turns`` (the widest when none is), the current one
     kept while it still works, relaxing towards the first open one at ``decay``."""
     n, k = len(speed), len(turns)
@@ -593,6 +595,147 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
     return new_xa, new_xd, new_psi, force, clearance, rate
 
 
+# -- the whole control step ---------------------------------------------------------------
+
+# rows of ``control_plan``'s float output (N,) each, and of its flags
+(PLAN_JV, PLAN_JW, PLAN_V_MEAS, PLAN_X_A, PLAN_X_A_DOT, PLAN_PSI, PLAN_FORCE, PLAN_CLEARANCE,
+ PLAN_MIN_GAP, PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_VX, PLAN_NEG_VY, PLAN_VY, PLAN_AX,
+ PLAN_AY, PLAN_V_R) = range(18)  # fmt: skip
+PLAN_USABLE, PLAN_GO = range(2)
+# rows of ``control_command``'s float output, and of its flags
+(CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS, CMD_U_MINUS, CMD_LEFT, CMD_RIGHT,
+ CMD_ERR) = range(8)  # fmt: skip
+CMD_BINDING, CMD_AVOIDING = range(2)
+
+
+@njit(cache=True)
+def _isotropic(size):
+    """``control.safety.isotropic``."""
+    out = np.zeros((len(size), 3))
+    for i in range(len(size)):
+        s = _max(size[i], 1.0)
+        out[i, 0] = out[i, 2] = s * s
+    return out
+
+
+@njit(cache=True)
+def _widest(shape):
+    """``control.safety.widest``."""
+    out = np.empty(len(shape))
+    for i in range(len(shape)):
+        mid = 0.5 * (shape[i, 0] + shape[i, 2])
+        half = math.hypot(0.5 * (shape[i, 0] - shape[i, 2]), shape[i, 1])
+        out[i] = math.sqrt(_max(mid + half, 1.0))
+    return out
+
+
+@njit(cache=True)
+def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_p, ref_v,
+                 ref_a, active, obstacles, dt, opos, ovel, osize, oshape, has_oshape, orank,
+                 oyields, ignore, has_ignore, jv, jw, v_w, w_w, adapt, est, matched,
+                 integral, last, level, rate, m_gains, gains, safety_on, rank, group, s_prm,
+                 x_a, x_a_dot, psi, offset, i_prm, detour, turns, d_prm):  # fmt: skip
+    """The first part of ``FleetController.step``, up to the detoured reference velocity:
+    the Jacobians (``jacobian_update``, the matched filter's arrays stepped in place), the
+    barrier's constraints (``safety_pairs``, when ``safety_on``), the impedance
+    (``impedance``, ``offset`` advanced in place), the kinematic law
+    (``reference_velocity``), the detour (``detour_probes``, ``judge``, ``detour_choice``;
+    ``d_prm``: min_ratio, min_speed, decay) and the turn (``turn_right``). Returns the rows
+    ``PLAN_*`` (18, N), ``near`` (3, N, N + K + M), ``probed`` (N, K + 2), the constraints
+    ``starts``, ``nrm``, ``rhs`` and the flags ``PLAN_USABLE``, ``PLAN_GO`` (2, N)."""
+    n, k = len(pos), len(opos)
+    out = np.empty((18, n))
+    bits = np.empty((2, n), np.bool_)
+    usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
+    heading = np.empty((n, 2))
+    v_meas, learn = out[PLAN_V_MEAS], np.empty(n, np.bool_)
+    for i in range(n):
+        usable[i] = not lost[i]
+        go[i] = usable[i] and active[i]
+        heading[i, 0], heading[i, 1] = math.cos(phi[i]), -math.sin(phi[i])
+        v_meas[i] = vel[i, 0] * heading[i, 0] + vel[i, 1] * heading[i, 1]
+        learn[i] = adapt[i] and usable[i] and fresh[i]
+    out[PLAN_JV:PLAN_JW + 1] = jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est,
+                                               matched, integral, last, level, rate, m_gains,
+                                               dt)  # fmt: skip
+    nb = n + k + len(obstacles)
+    if safety_on:
+        own = shape if has_shape else _isotropic(size)
+        if k:
+            o_shape = oshape if has_oshape else _isotropic(osize)
+            o_wide = _widest(o_shape)
+        else:
+            o_shape, o_wide = np.zeros((0, 3)), np.zeros(0)
+        dx, dy, d2, starts, nrm, rhs, min_gap = safety_pairs(
+            pos, vel, own, _widest(own), rank, go, group, usable, opos, ovel, o_shape, o_wide,
+            orank, oyields, obstacles, s_prm)  # fmt: skip
+        near = np.empty((3, n, nb))
+        near[0], near[1], near[2] = dx, dy, d2
+    else:
+        near, min_gap = np.empty((3, 0, 0)), np.full(n, np.inf)
+        starts, nrm, rhs = np.zeros(n + 1, np.int64), np.empty((0, 2)), np.empty(0)
+    x_a, x_a_dot, psi, force, clearance, offset_rate = impedance(
+        pos, heading, size, ref_v, go, obstacles, dt, vel, True, ignore, has_ignore,
+        near[2], safety_on, x_a, x_a_dot, psi, offset, i_prm)  # fmt: skip
+    out[PLAN_X_A], out[PLAN_X_A_DOT], out[PLAN_PSI] = x_a, x_a_dot, psi
+    out[PLAN_FORCE], out[PLAN_CLEARANCE], out[PLAN_MIN_GAP] = force, clearance, min_gap
+    v_cr, a_cr = reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains)
+    speed, probes = detour_probes(v_cr, turns, detour)
+    r = probes.shape[1]
+    if safety_on:
+        dirs = np.empty((n, r + 1, 2))
+        dirs[:, 0] = heading
+        dirs[:, 1:] = probes
+        out[PLAN_LO], out[PLAN_HI], probed = judge(starts, nrm, rhs, dirs)
+    else:
+        out[PLAN_LO], out[PLAN_HI], probed = -np.inf, np.inf, np.full((n, r), np.inf)
+    out[PLAN_DETOUR] = detour_choice(speed, probed, go, detour, turns, d_prm[0], d_prm[1],
+                                     d_prm[2], dt)  # fmt: skip
+    turned = turn_right(v_cr, a_cr, out[PLAN_DETOUR])
+    out[PLAN_VX], out[PLAN_VY] = turned[0], turned[1]
+    out[PLAN_AX], out[PLAN_AY], out[PLAN_V_R] = turned[2], turned[3], turned[4]
+    out[PLAN_NEG_VY] = -turned[1]
+    return out, near, probed, starts, nrm, rhs, bits
+
+
+@njit(cache=True)
+def control_command(plan, bits, phi_new, phi, omega, primed, phi_r, rate_lp, gains, l_prm,
+                    dt, u_max, v_w, w_w, v_gain, w_gain, ref_p, pos, offset):  # fmt: skip
+    """The second part of ``FleetController.step``, from ``control_plan``'s rows and flags
+    and the reference heading ``phi_new`` (numpy's arctan2 of its velocity): the heading
+    and speed laws (``heading_speed_law``), the barrier's clip of the speed along the
+    heading (``SafetyLayer.apply``), the saturation and the wheels (``wheel_commands``),
+    the observer's update by ``v_gain``, ``w_gain`` (``VelocityObserver.advance``, in place)
+    and the tracking error. Returns the rows ``CMD_*`` (8, N) and the flags ``CMD_BINDING``,
+    ``CMD_AVOIDING`` (2, N)."""
+    n = len(phi)
+    usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
+    jv, jw, lo, hi = plan[PLAN_JV], plan[PLAN_JW], plan[PLAN_LO], plan[PLAN_HI]
+    law = heading_speed_law(plan[PLAN_VX], plan[PLAN_VY], plan[PLAN_AX], plan[PLAN_AY],
+                            plan[PLAN_V_R], phi_new, phi_r, phi, omega, plan[PLAN_V_MEAS],
+                            primed, rate_lp, jv, jw, gains, l_prm, dt)  # fmt: skip
+    out = np.empty((8, n))
+    flag = np.empty((2, n), np.bool_)
+    u_plus = np.empty(n)
+    for i in range(n):
+        speed = law[3, i] * jv[i]
+        safe = _min(_max(speed, lo[i]), hi[i])
+        flag[CMD_BINDING, i] = abs(safe - speed) > 1e-6
+        u_plus[i] = safe / jv[i] if go[i] else 0.0
+    out[CMD_U_PLUS:CMD_RIGHT + 1] = wheel_commands(u_plus, law[4], go, u_max)
+    psi = plan[PLAN_PSI]
+    for i in range(n):
+        v_w[i] += v_gain * (out[CMD_U_PLUS, i] - v_w[i])
+        w_w[i] += w_gain * (out[CMD_U_MINUS, i] - w_w[i])
+        out[CMD_PHI_R, i] = law[0, i] if usable[i] else phi_r[i]
+        out[CMD_ERR, i] = math.hypot(ref_p[i, 0] - pos[i, 0], ref_p[i, 1] - pos[i, 1])
+        ox, oy = offset[i, 0], offset[i, 1]
+        off = math.sqrt(ox * ox + oy * oy)
+        flag[CMD_AVOIDING, i] = (abs(psi[i]) > 1e-3 or off > 1.0) and go[i]
+    out[CMD_RATE_LP], out[CMD_ACC] = law[1], law[2]
+    return out, flag
+
+
 _warm = False
 
 
@@ -629,4 +772,15 @@ def warm_up() -> None:
     m2 = np.zeros((2, 1))
     jacobian_update(z1, z1, z1, z1, z1, z1, one, np.ones((2, 5)), True, m2, m2.copy(),
                     m2.copy(), m2.copy(), np.ones((2, 2)), 0.05)  # fmt: skip
+    for on in (True, False):  # the whole step, with the safety layer and without
+        plan, _, _, _, _, _, bits = control_plan(
+            z2, z2, z1, z1, z1 + 15.0, one, ~one, sh, True, z2, z2, z2, one,
+            np.array([[1.0, 1.0, 1.0]]), 0.05, z2, z2, z1 + 15.0, sh, True, z1 + 1.0, one,
+            np.zeros((1, 2), np.bool_), True, z1 + 1.0, z1 + 1.0, z1.copy(), z1.copy(), one,
+            np.ones((2, 5)), True, m2, m2.copy(), m2.copy(), m2.copy(), np.ones((2, 2)),
+            np.ones((1, 5)), on, z1, np.full(1, -1, np.int64),
+            safety_params(Safety(), (10.0, 10.0)), z1, z1, z1, z2.copy(),
+            impedance_params(Avoidance()), z1, z1 + 0.5, np.ones(3))  # fmt: skip
+        control_command(plan, bits, z1, z1, z1, one, z1, z1, np.ones((1, 5)), np.ones(5),
+                        0.05, 1.0, z1.copy(), z1.copy(), 0.5, 0.5, z2, z2, z2)  # fmt: skip
     _warm = True

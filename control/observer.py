@@ -16,11 +16,21 @@ class VelocityObserver:
         self.t_w = t_w
         self.v_w = np.zeros(n)
         self.w_w = np.zeros(n)
+        self._gains: tuple[tuple[float, float, float], tuple[float, float]] | None = None
 
     def advance(self, u_plus: np.ndarray, u_minus: np.ndarray, dt: float) -> None:
         """Advances by ``dt`` with the saturated common/differential commands held."""
-        self.v_w += (1.0 - np.exp(-dt / self.t_v)) * (u_plus - self.v_w)
-        self.w_w += (1.0 - np.exp(-dt / self.t_w)) * (u_minus - self.w_w)
+        g_v, g_w = self.gains(dt)
+        self.v_w += g_v * (u_plus - self.v_w)
+        self.w_w += g_w * (u_minus - self.w_w)
+
+    def gains(self, dt: float) -> tuple[float, float]:
+        """The step's blend ``1 - exp(-dt / T)`` of each lag (``v_w`` and ``w_w``), kept for
+        the next step with the same ``dt`` (a controller at a steady frame rate)."""
+        key = (dt, self.t_v, self.t_w)
+        if self._gains is None or self._gains[0] != key:
+            self._gains = key, (1.0 - np.exp(-dt / self.t_v), 1.0 - np.exp(-dt / self.t_w))
+        return self._gains[1]
 
     def reset(self, mask: np.ndarray) -> None:
         self.v_w[mask] = 0.0

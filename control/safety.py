@@ -154,8 +154,6 @@ class SafetyLayer:
             o_wide = widest(o_shape)
         else:  # (the common case: its few numpy calls saved)
             o_shape, o_wide = _NO_SHAPE, _NO_SIZE
-        if self._prm is None or self._prm_image != self.image:
-            self._prm, self._prm_image = kernels.safety_params(p, self.image), self.image
         # Every body in one table: the fleet itself, other robots, static obstacles. The
         # share of a closing gap robot i takes against body j: all of it when j does not
         # yield (parked, stale, an obstacle); against another moving robot it is split by
@@ -184,10 +182,26 @@ class SafetyLayer:
             f64(pos), f64(vel), own_shape, widest(own_shape), f64(self.rank),
             flags(moving), np.ascontiguousarray(self.group, np.int64), flags(present),
             f64(others.pos), f64(others.vel), o_shape, o_wide, f64(others.rank),
-            flags(others.yields), f64(obstacles).reshape(-1, 3), self._prm,
+            flags(others.yields), f64(obstacles).reshape(-1, 3), self.constants(),
         )  # fmt: skip
         self.near = (dx, dy, d2)
         self._starts, self._nrm, self._rhs, self._min_gap = starts, nrm, rhs, min_gap
+
+    def constants(self) -> np.ndarray:
+        """The parameters and the picture's size as the pair kernel takes them (built again
+        only when ``image`` changes)."""
+        if self._prm is None or self._prm_image != self.image:
+            self._prm, self._prm_image = kernels.safety_params(self.p, self.image), self.image
+        return self._prm
+
+    def keep(self, n: int, near, starts, nrm, rhs, min_gap, lo, hi, probed, binding) -> None:
+        """The state :meth:`prepare`, :meth:`judge` and :meth:`apply` leave, from a step
+        worked out in one kernel (``FleetController.step``, ``kernels.control_plan``):
+        ``near`` (3, N, N + K + M) or None where the layer is off."""
+        self._n, self._off = n, near is None
+        self.near = None if near is None else (near[0], near[1], near[2])
+        self._starts, self._nrm, self._rhs, self._min_gap = starts, nrm, rhs, min_gap
+        self.min_gap, self.lo, self.hi, self.probed, self.binding = min_gap, lo, hi, probed, binding
 
     def judge(self, heading: np.ndarray, probes: np.ndarray | None = None):
         """The second half of :meth:`bounds` (its ``heading`` and ``probes``): ``(lo, hi)``

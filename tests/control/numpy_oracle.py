@@ -481,7 +481,7 @@ class NumpyImpedance:
 
 
 def detour_probes(ctrl, v_cr: np.ndarray):
-    """``FleetController._detour_probes`` of controller ``ctrl``, as numpy."""
+    """``kernels.detour_probes`` of controller ``ctrl``'s state, as numpy."""
     speed = np.hypot(v_cr[:, 0], v_cr[:, 1])
     unit = v_cr / np.maximum(speed, 1e-9)[:, None]
     k = len(ctrl._turns)
@@ -498,7 +498,7 @@ def detour_probes(ctrl, v_cr: np.ndarray):
 
 
 def detour(ctrl, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: float):
-    """``FleetController._detour`` of controller ``ctrl``, as numpy."""
+    """``kernels.detour_choice`` of controller ``ctrl``'s state, as numpy."""
     sp = ctrl.params.safety
     want = np.maximum(sp.detour_min_ratio * speed, sp.detour_min_speed)
     cur = ctrl.detour
@@ -519,8 +519,8 @@ def detour(ctrl, speed: np.ndarray, allowed: np.ndarray, go: np.ndarray, dt: flo
 
 
 def law(ctrl, vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt: float):
-    """``FleetController._law`` of controller ``ctrl``, as numpy (the vectorised heading
-    and speed laws the kernel replaced)."""
+    """``kernels.heading_speed_law`` of controller ``ctrl``'s state, as numpy (the
+    vectorised heading and speed laws the kernel replaced)."""
     p, m = ctrl.params, ctrl.params.model
     k1, k2, k3 = ctrl.gains[:, 0], ctrl.gains[:, 1], ctrl.gains[:, 2]
     moving = v_r > p.v_r_min
@@ -540,7 +540,7 @@ def law(ctrl, vx, vy, ax, ay, v_r, phi_new, meas, v_meas, dt: float):
 
 
 def mix(ctrl, u_plus: np.ndarray, u_minus: np.ndarray, go: np.ndarray):
-    """``FleetController._mix`` of controller ``ctrl``, as numpy."""
+    """``kernels.wheel_commands`` with controller ``ctrl``'s limit, as numpy."""
     u_plus, u_minus = saturate(u_plus, np.where(go, u_minus, 0.0), ctrl.params.model.u_max)
     return (u_plus, u_minus, *to_wheels(u_plus, u_minus))
 
