@@ -78,7 +78,7 @@ class FleetController:
         )  # fmt: skip
         self.avoid = ImpedanceAvoidance(n, p.avoidance)
         self.safety = SafetyLayer(n, p.safety)
-        self._no_bodies = Bodies.none()  # others, when there are none (not rebuilt per step)
+        self._no_others = _bodies(Bodies.none())  # others, when there are none (built once)
         self.detour = np.zeros(n)  # rad, right turn added while the barrier holds a robot
         sp = self.params.safety  # the right turns tried, 30° apart up to detour_max
         self._turns = np.radians(np.arange(30.0, np.degrees(sp.detour_max) + 1.0, 30.0))
@@ -154,46 +154,37 @@ class FleetController:
         f64, flags = kernels.f64, kernels.flags
         n = len(meas.pos)
         sf, av, ob, m = self.safety, self.avoid, self.observer, self.matched
-        o = self._no_bodies if others is None else others
         safety_on = sf.p.enabled and n > 0
         obstacles = f64(obstacles).reshape(-1, 3)
         state = (False, *(self._no_matched,) * 4) if m is None else (True, *m.arrays())
         dt = float(dt)
+        pos, phi, omega, ref_p, gains = (f64(meas.pos), f64(meas.phi), f64(meas.omega),
+                                         f64(ref.p), f64(self.gains))  # fmt: skip
+        # (the state only the kernels write goes in as it is: their own float64 arrays)
         plan, near, probed, starts, nrm, rhs, bits = kernels.control_plan(
-            f64(meas.pos), f64(meas.vel), f64(meas.phi), f64(meas.omega), f64(meas.size),
-            flags(meas.fresh), flags(meas.lost),
+            pos, f64(meas.vel), phi, omega, f64(meas.size), flags(meas.fresh), flags(meas.lost),
             _NO_SHAPE if meas.shape is None else f64(meas.shape), meas.shape is not None,
-            f64(ref.p), f64(ref.v), f64(ref.a), flags(ref.active), obstacles, dt,
-            f64(o.pos), f64(o.vel), f64(o.size), _NO_SHAPE if o.shape is None else f64(o.shape),
-            o.shape is not None, f64(o.rank), flags(o.yields),
+            ref_p, f64(ref.v), f64(ref.a), flags(ref.active), obstacles, dt,
+            *(self._no_others if others is None else _bodies(others)),
             _NO_IGNORE if avoid_ignore is None else flags(avoid_ignore), avoid_ignore is not None,
             f64(self.jv), f64(self.jw), ob.v_w, ob.w_w, flags(self.adapt), self._est_prm,
-            *state, self._matched_gains,
-            f64(self.gains), safety_on, f64(sf.rank), np.ascontiguousarray(sf.group, np.int64),
-            sf.constants(), f64(av.x_a), f64(av.x_a_dot), f64(av.psi), av.offset,
-            av.constants(), f64(self.detour), self._turns, self._detour_prm,
+            *state, self._matched_gains, gains, safety_on, f64(sf.rank),
+            np.ascontiguousarray(sf.group, np.int64), sf.constants(), av.x_a, av.x_a_dot,
+            av.psi, av.offset, av.constants(), self.detour, self._turns, self._detour_prm,
         )  # fmt: skip
-        k = kernels
-        phi_new = np.arctan2(plan[k.PLAN_NEG_VY], plan[k.PLAN_VX])
-        cmd, out_bits = kernels.control_command(
-            plan, bits, phi_new, f64(meas.phi), f64(meas.omega), flags(self._primed),
-            f64(self.phi_r), f64(self.phi_r_rate_lp), f64(self.gains), self._law_prm, dt,
-            self.params.model.u_max, ob.v_w, ob.w_w, *ob.gains(dt), f64(ref.p), f64(meas.pos),
-            av.offset,
+        phi_new = np.arctan2(plan[kernels.PLAN_NEG_VY], plan[kernels.PLAN_VX])
+        kernels.control_command(
+            plan, bits, phi_new, phi, omega, self._primed, self.phi_r, self.phi_r_rate_lp,
+            gains, self._law_prm, dt, self.params.model.u_max, ob.v_w, ob.w_w, *ob.gains(dt),
         )  # fmt: skip
-        self.jv, self.jw = plan[k.PLAN_JV], plan[k.PLAN_JW]
-        av.keep(plan[k.PLAN_X_A], plan[k.PLAN_X_A_DOT], plan[k.PLAN_PSI], plan[k.PLAN_FORCE],
-                plan[k.PLAN_CLEARANCE])  # fmt: skip
-        binding = out_bits[k.CMD_BINDING]
-        sf.keep(n, near if safety_on else None, starts, nrm, rhs, plan[k.PLAN_MIN_GAP],
-                plan[k.PLAN_LO], plan[k.PLAN_HI], probed, binding)  # fmt: skip
-        self.detour = plan[k.PLAN_DETOUR]
-        self.phi_r, self.phi_r_rate_lp = cmd[k.CMD_PHI_R], cmd[k.CMD_RATE_LP]
-        self.phi_r_acc = cmd[k.CMD_ACC]
-        self.u_plus, self.u_minus = cmd[k.CMD_U_PLUS], cmd[k.CMD_U_MINUS]
-        self._primed = bits[k.PLAN_GO]  # a robot that stops restarts its filtered derivative
-        return Command(cmd[k.CMD_LEFT], cmd[k.CMD_RIGHT], cmd[k.CMD_ERR],
-                       out_bits[k.CMD_AVOIDING])  # fmt: skip
+        (self.jv, self.jw, _, x_a, x_a_dot, psi, force, clearance, min_gap, lo, hi,
+         self.detour, err, _, _, _, _, _, _, self.phi_r, self.phi_r_rate_lp, self.phi_r_acc,
+         self.u_plus, self.u_minus, u_left, u_right) = plan  # the rows of kernels.PLAN_*, CMD_*
+        _, self._primed, avoiding, binding = bits  # (a stopped robot restarts its filter)
+        av.keep(x_a, x_a_dot, psi, force, clearance)
+        sf.keep(n, near if safety_on else None, starts, nrm, rhs, min_gap, lo, hi, probed,
+                binding)  # fmt: skip
+        return Command(u_left, u_right, err, avoiding)
 
     def _constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The constants of the laws (v_r_min, phi_r_rate_max, phi_dd_tau, T_w, T_v), of the
@@ -205,6 +196,15 @@ class FleetController:
         return (np.array([p.v_r_min, p.phi_r_rate_max, p.phi_dd_tau, m.T_w, m.T_v]),
                 np.hstack([alpha, eps, excite, lo, hi]).astype(float),
                 np.array([sp.detour_min_ratio, sp.detour_min_speed, sp.detour_decay]))  # fmt: skip
+
+
+def _bodies(b: Bodies) -> tuple:
+    """``b`` as ``kernels.control_plan`` takes other robots: pos, vel, size, shape, whether
+    the shape is given, rank, yields."""
+    f64 = kernels.f64
+    shape = _NO_SHAPE if b.shape is None else f64(b.shape)
+    return (f64(b.pos), f64(b.vel), f64(b.size), shape, b.shape is not None, f64(b.rank),
+            kernels.flags(b.yields))  # fmt: skip
 
 
 def _column(v: float, w: float) -> np.ndarray:

@@ -128,16 +128,17 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     lead = prm[_LEAD]
     horizon = prm[_HORIZON]
     own_reach = max(gap_half, prm[_OBS_S]) + horizon
-    # every body's properties, as columns
-    bx, by = np.empty(nb), np.empty(nb)
-    bvx, bvy = np.zeros(nb), np.zeros(nb)
-    s0, s1, s2 = np.ones(nb), np.ones(nb), np.ones(nb)
-    bwide, brank = np.zeros(nb), np.full(nb, -np.inf)
-    yields = np.zeros(nb, np.bool_)
-    bgroup = np.full(nb, -1.0)
-    radius, robot = np.zeros(nb), np.zeros(nb, np.bool_)
-    valid = np.ones(nb, np.bool_)
-    bgap, reach, speed = np.empty(nb), np.empty(nb), np.empty(nb)
+    # every body's properties, as columns (rows of two tables: one allocation each)
+    table = np.empty((14, nb))
+    bx, by, bvx, bvy = table[0], table[1], table[2], table[3]
+    s0, s1, s2 = table[4], table[5], table[6]
+    bwide, brank, bgroup, radius = table[7], table[8], table[9], table[10]
+    bgap, reach, speed = table[11], table[12], table[13]
+    bvx[:], bvy[:], s0[:], s1[:], s2[:] = 0.0, 0.0, 1.0, 1.0, 1.0
+    bwide[:], brank[:], bgroup[:], radius[:] = 0.0, -np.inf, -1.0, 0.0
+    marks = np.empty((3, nb), np.bool_)
+    yields, robot, valid = marks[0], marks[1], marks[2]
+    yields[:], robot[:], valid[:] = False, False, True
     for j in range(n):
         bx[j], by[j], bvx[j], bvy[j] = pos[j, 0], pos[j, 1], vel[j, 0], vel[j, 1]
         s0[j], s1[j], s2[j] = shape[j, 0], shape[j, 1], shape[j, 2]
@@ -295,15 +296,18 @@ def detour_probes(v_cr, turns, detour):
     n, k = len(v_cr), len(turns)
     speed = np.empty(n)
     probes = np.empty((n, k + 2, 2))
+    cos_t, sin_t = np.empty(k + 1), np.empty(k + 1)  # rotate_image's rotations
+    for q in range(k):  # (the turns are the same for every robot)
+        cos_t[q], sin_t[q] = math.cos(-turns[q]), math.sin(-turns[q])
     for i in range(n):
         s = math.hypot(v_cr[i, 0], v_cr[i, 1])
         speed[i] = s
         ls = max(s, 1e-9)
         x, y = v_cr[i, 0] / ls, v_cr[i, 1] / ls
         probes[i, 0, 0], probes[i, 0, 1] = x, y
+        cos_t[k], sin_t[k] = math.cos(-detour[i]), math.sin(-detour[i])
         for q in range(k + 1):
-            psi = -turns[q] if q < k else -detour[i]
-            c, sn = math.cos(psi), math.sin(psi)  # rotate_image's rotation
+            c, sn = cos_t[q], sin_t[q]
             probes[i, q + 1, 0] = c * x + sn * y
             probes[i, q + 1, 1] = -sn * x + c * y
     return speed, probes
@@ -497,7 +501,10 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
     enabled = prm[_ENABLED] > 0.5
     fa, fn = prm[_A], prm[_N]
     d_max = prm[_DMAX]
-    speed, tx, ty = np.empty(n), np.empty(n), np.empty(n)
+    work = np.empty((6, n))  # the robots' columns (one allocation)
+    speed, tx, ty, total_t, total_r, static_t = work[0], work[1], work[2], work[3], work[4], work[5]
+    out = np.empty((5, n))
+    new_xa, new_xd, new_psi, force, clearance = out[0], out[1], out[2], out[3], out[4]
     for i in range(n):
         vx, vy = v_d[i, 0], v_d[i, 1]
         s = math.sqrt(vx * vx + vy * vy)
@@ -507,8 +514,7 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
             tx[i], ty[i] = vx / ls, vy / ls
         else:
             tx[i], ty[i] = heading[i, 0], heading[i, 1]
-    total_t, total_r = np.zeros(n), np.zeros(n)
-    clearance = np.full(n, np.inf)
+    total_t[:], total_r[:], clearance[:] = 0.0, 0.0, np.inf
     if enabled and m:
         dist = np.empty((n, m))
         pushed = False  # beyond d_max every force is 0: nothing to add
@@ -536,7 +542,7 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
                 ft += f * _max(cos_b, 0.0)
                 fr += f * sin_b * (1.0 if cos_b > 0.0 else 0.0)
             total_t[i], total_r[i] = ft, fr
-    static_t = total_t.copy()
+    static_t[:] = total_t
     if enabled and n > 1:
         rdmax = prm[_RDMAX]
         for i in range(n):
@@ -559,8 +565,6 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
                 closing = (rel_x * ux + rel_y * uy) / dist
                 acc += f * _min(_max(closing / max(speed[i], 1e-6), 0.0), 1.0)
             total_t[i] = total_t[i] + acc
-    new_xa, new_xd, new_psi = np.empty(n), np.empty(n), np.empty(n)
-    force = np.empty(n)
     rate = np.zeros((n, 2))
     for i in range(n):
         t_i = total_t[i] if active[i] else 0.0
@@ -597,15 +601,15 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
 
 # -- the whole control step ---------------------------------------------------------------
 
-# rows of ``control_plan``'s float output (N,) each, and of its flags
+# rows of the step's float output (N,) each (``control_plan`` fills them up to PLAN_V_R,
+# ``control_command`` the rest; ``FleetController.step`` unpacks them in this order), and of
+# its flags
 (PLAN_JV, PLAN_JW, PLAN_V_MEAS, PLAN_X_A, PLAN_X_A_DOT, PLAN_PSI, PLAN_FORCE, PLAN_CLEARANCE,
- PLAN_MIN_GAP, PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_VX, PLAN_NEG_VY, PLAN_VY, PLAN_AX,
- PLAN_AY, PLAN_V_R) = range(18)  # fmt: skip
-PLAN_USABLE, PLAN_GO = range(2)
-# rows of ``control_command``'s float output, and of its flags
-(CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS, CMD_U_MINUS, CMD_LEFT, CMD_RIGHT,
- CMD_ERR) = range(8)  # fmt: skip
-CMD_BINDING, CMD_AVOIDING = range(2)
+ PLAN_MIN_GAP, PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_ERR, PLAN_VX, PLAN_NEG_VY, PLAN_VY,
+ PLAN_AX, PLAN_AY, PLAN_V_R, CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS, CMD_U_MINUS,
+ CMD_LEFT, CMD_RIGHT) = range(26)  # fmt: skip
+STEP_ROWS = 26
+PLAN_USABLE, PLAN_GO, PLAN_AVOIDING, CMD_BINDING = range(4)
 
 
 @njit(cache=True)
@@ -640,12 +644,13 @@ def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_
     barrier's constraints (``safety_pairs``, when ``safety_on``), the impedance
     (``impedance``, ``offset`` advanced in place), the kinematic law
     (``reference_velocity``), the detour (``detour_probes``, ``judge``, ``detour_choice``;
-    ``d_prm``: min_ratio, min_speed, decay) and the turn (``turn_right``). Returns the rows
-    ``PLAN_*`` (18, N), ``near`` (3, N, N + K + M), ``probed`` (N, K + 2), the constraints
-    ``starts``, ``nrm``, ``rhs`` and the flags ``PLAN_USABLE``, ``PLAN_GO`` (2, N)."""
+    ``d_prm``: min_ratio, min_speed, decay), the turn (``turn_right``) and the tracking
+    error. Returns the rows (STEP_ROWS, N) with ``PLAN_*`` filled, ``near`` (3, N, N + K +
+    M), ``probed`` (N, K + 2), the constraints ``starts``, ``nrm``, ``rhs`` and the flags
+    (4, N) with ``PLAN_*`` filled."""
     n, k = len(pos), len(opos)
-    out = np.empty((18, n))
-    bits = np.empty((2, n), np.bool_)
+    out = np.empty((STEP_ROWS, n))
+    bits = np.empty((4, n), np.bool_)
     usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
     heading = np.empty((n, 2))
     v_meas, learn = out[PLAN_V_MEAS], np.empty(n, np.bool_)
@@ -695,46 +700,41 @@ def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_
     out[PLAN_VX], out[PLAN_VY] = turned[0], turned[1]
     out[PLAN_AX], out[PLAN_AY], out[PLAN_V_R] = turned[2], turned[3], turned[4]
     out[PLAN_NEG_VY] = -turned[1]
+    for i in range(n):
+        out[PLAN_ERR, i] = math.hypot(ref_p[i, 0] - pos[i, 0], ref_p[i, 1] - pos[i, 1])
+        ox, oy = offset[i, 0], offset[i, 1]
+        off = math.sqrt(ox * ox + oy * oy)
+        bits[PLAN_AVOIDING, i] = (abs(psi[i]) > 1e-3 or off > 1.0) and go[i]
     return out, near, probed, starts, nrm, rhs, bits
 
 
 @njit(cache=True)
-def control_command(plan, bits, phi_new, phi, omega, primed, phi_r, rate_lp, gains, l_prm,
-                    dt, u_max, v_w, w_w, v_gain, w_gain, ref_p, pos, offset):  # fmt: skip
+def control_command(out, bits, phi_new, phi, omega, primed, phi_r, rate_lp, gains, l_prm, dt,
+                    u_max, v_w, w_w, v_gain, w_gain):  # fmt: skip
     """The second part of ``FleetController.step``, from ``control_plan``'s rows and flags
     and the reference heading ``phi_new`` (numpy's arctan2 of its velocity): the heading
     and speed laws (``heading_speed_law``), the barrier's clip of the speed along the
-    heading (``SafetyLayer.apply``), the saturation and the wheels (``wheel_commands``),
-    the observer's update by ``v_gain``, ``w_gain`` (``VelocityObserver.advance``, in place)
-    and the tracking error. Returns the rows ``CMD_*`` (8, N) and the flags ``CMD_BINDING``,
-    ``CMD_AVOIDING`` (2, N)."""
+    heading (``SafetyLayer.apply``), the saturation and the wheels (``wheel_commands``) and
+    the observer's update by ``v_gain``, ``w_gain`` (``VelocityObserver.advance``, in
+    place). Fills the rows ``CMD_*`` of ``out`` and the flag ``CMD_BINDING`` of ``bits``."""
     n = len(phi)
     usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
-    jv, jw, lo, hi = plan[PLAN_JV], plan[PLAN_JW], plan[PLAN_LO], plan[PLAN_HI]
-    law = heading_speed_law(plan[PLAN_VX], plan[PLAN_VY], plan[PLAN_AX], plan[PLAN_AY],
-                            plan[PLAN_V_R], phi_new, phi_r, phi, omega, plan[PLAN_V_MEAS],
+    jv, jw, lo, hi = out[PLAN_JV], out[PLAN_JW], out[PLAN_LO], out[PLAN_HI]
+    law = heading_speed_law(out[PLAN_VX], out[PLAN_VY], out[PLAN_AX], out[PLAN_AY],
+                            out[PLAN_V_R], phi_new, phi_r, phi, omega, out[PLAN_V_MEAS],
                             primed, rate_lp, jv, jw, gains, l_prm, dt)  # fmt: skip
-    out = np.empty((8, n))
-    flag = np.empty((2, n), np.bool_)
     u_plus = np.empty(n)
     for i in range(n):
         speed = law[3, i] * jv[i]
         safe = _min(_max(speed, lo[i]), hi[i])
-        flag[CMD_BINDING, i] = abs(safe - speed) > 1e-6
+        bits[CMD_BINDING, i] = abs(safe - speed) > 1e-6
         u_plus[i] = safe / jv[i] if go[i] else 0.0
     out[CMD_U_PLUS:CMD_RIGHT + 1] = wheel_commands(u_plus, law[4], go, u_max)
-    psi = plan[PLAN_PSI]
     for i in range(n):
         v_w[i] += v_gain * (out[CMD_U_PLUS, i] - v_w[i])
         w_w[i] += w_gain * (out[CMD_U_MINUS, i] - w_w[i])
         out[CMD_PHI_R, i] = law[0, i] if usable[i] else phi_r[i]
-        out[CMD_ERR, i] = math.hypot(ref_p[i, 0] - pos[i, 0], ref_p[i, 1] - pos[i, 1])
-        ox, oy = offset[i, 0], offset[i, 1]
-        off = math.sqrt(ox * ox + oy * oy)
-        flag[CMD_AVOIDING, i] = (abs(psi[i]) > 1e-3 or off > 1.0) and go[i]
     out[CMD_RATE_LP], out[CMD_ACC] = law[1], law[2]
-    return out, flag
-
 
 _warm = False
 
@@ -782,5 +782,5 @@ def warm_up() -> None:
             safety_params(Safety(), (10.0, 10.0)), z1, z1, z1, z2.copy(),
             impedance_params(Avoidance()), z1, z1 + 0.5, np.ones(3))  # fmt: skip
         control_command(plan, bits, z1, z1, z1, one, z1, z1, np.ones((1, 5)), np.ones(5),
-                        0.05, 1.0, z1.copy(), z1.copy(), 0.5, 0.5, z2, z2, z2)  # fmt: skip
+                        0.05, 1.0, z1.copy(), z1.copy(), 0.5, 0.5)  # fmt: skip
     _warm = True

@@ -184,7 +184,7 @@ def separate_step(ctrl, parts, meas, ref, obstacles, dt, others=None, avoid_igno
     learn = ctrl.adapt & usable & meas.fresh
     ctrl.jv, ctrl.jw = estimate(ctrl, v_meas, meas.omega, learn, dt)
     ctrl.safety.prepare(meas.pos, meas.size, meas.vel, usable, go,
-                        others or ctrl._no_bodies, obstacles, meas.shape)  # fmt: skip
+                        others or Bodies.none(), obstacles, meas.shape)  # fmt: skip
     offset, offset_rate = ctrl.avoid.step(
         meas.pos, meas.phi, meas.size, ref.v, go, obstacles, dt, meas.vel, avoid_ignore,
         heading, ctrl.safety.near,
