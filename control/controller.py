@@ -24,6 +24,7 @@ from control.safety import Bodies, SafetyLayer
 
 _NO_SHAPE = np.zeros((0, 3))  # no marker shapes given: isotropic ones (safety.isotropic)
 _NO_IGNORE = np.zeros((0, 0), bool)  # no pairs left out of the impedance
+_I64 = np.dtype(np.int64)  # the safety layer's groups, as the kernel takes them
 
 
 @dataclass(slots=True)
@@ -151,25 +152,26 @@ class FleetController:
           where the robot does not go), the wheels (``to_wheels``), and the observer driven
           by what was sent.
         """
-        f64, flags = kernels.f64, kernels.flags
+        asc, f8, b1 = np.ascontiguousarray, kernels.F64, kernels.BOOL  # kernels.f64, flags
         n = len(meas.pos)
         sf, av, ob, m = self.safety, self.avoid, self.observer, self.matched
         safety_on = sf.p.enabled and n > 0
-        obstacles = f64(obstacles).reshape(-1, 3)
+        obstacles = asc(obstacles, f8).reshape(-1, 3)
         state = (False, *(self._no_matched,) * 4) if m is None else (True, *m.arrays())
         dt = float(dt)
-        pos, phi, omega, ref_p, gains = (f64(meas.pos), f64(meas.phi), f64(meas.omega),
-                                         f64(ref.p), f64(self.gains))  # fmt: skip
+        pos, phi, omega = asc(meas.pos, f8), asc(meas.phi, f8), asc(meas.omega, f8)
+        gains = asc(self.gains, f8)
         # (the state only the kernels write goes in as it is: their own float64 arrays)
         plan, near, probed, starts, nrm, rhs, bits = kernels.control_plan(
-            pos, f64(meas.vel), phi, omega, f64(meas.size), flags(meas.fresh), flags(meas.lost),
-            _NO_SHAPE if meas.shape is None else f64(meas.shape), meas.shape is not None,
-            ref_p, f64(ref.v), f64(ref.a), flags(ref.active), obstacles, dt,
+            pos, asc(meas.vel, f8), phi, omega, asc(meas.size, f8), asc(meas.fresh, b1),
+            asc(meas.lost, b1), _NO_SHAPE if meas.shape is None else asc(meas.shape, f8),
+            meas.shape is not None, asc(ref.p, f8), asc(ref.v, f8), asc(ref.a, f8),
+            asc(ref.active, b1), obstacles, dt,
             *(self._no_others if others is None else _bodies(others)),
-            _NO_IGNORE if avoid_ignore is None else flags(avoid_ignore), avoid_ignore is not None,
-            f64(self.jv), f64(self.jw), ob.v_w, ob.w_w, flags(self.adapt), self._est_prm,
-            *state, self._matched_gains, gains, safety_on, f64(sf.rank),
-            np.ascontiguousarray(sf.group, np.int64), sf.constants(), av.x_a, av.x_a_dot,
+            _NO_IGNORE if avoid_ignore is None else asc(avoid_ignore, b1),
+            avoid_ignore is not None, asc(self.jv, f8), asc(self.jw, f8), ob.v_w, ob.w_w,
+            asc(self.adapt, b1), self._est_prm, *state, self._matched_gains, gains, safety_on,
+            asc(sf.rank, f8), asc(sf.group, _I64), sf.constants(), av.x_a, av.x_a_dot,
             av.psi, av.offset, av.constants(), self.detour, self._turns, self._detour_prm,
         )  # fmt: skip
         phi_new = np.arctan2(plan[kernels.PLAN_NEG_VY], plan[kernels.PLAN_VX])

@@ -49,16 +49,20 @@ def impedance_params(p) -> np.ndarray:
                      p.return_speed_clear, p.robot_d_min, p.robot_d_max], float)  # fmt: skip
 
 
+F64, BOOL = np.dtype(np.float64), np.dtype(np.bool_)  # (dtype objects: the fastest to pass)
+
+
 def f64(x) -> np.ndarray:
     """``x`` as the kernels take arrays: C-contiguous float64 (the same array where it
     already is). One layout and dtype per argument, so warm_up's compile serves every call;
-    another one would compile anew in the middle of a run."""
-    return np.ascontiguousarray(x, np.float64)
+    another one would compile anew in the middle of a run. (A caller on the hot path may
+    call ``np.ascontiguousarray(x, F64)`` itself: the same, without this call's cost.)"""
+    return np.ascontiguousarray(x, F64)
 
 
 def flags(x) -> np.ndarray:
     """``x`` as a C-contiguous bool array (see :func:`f64`)."""
-    return np.ascontiguousarray(x, np.bool_)
+    return np.ascontiguousarray(x, BOOL)
 
 
 # -- scalar helpers: numpy's semantics (NaN propagates through minimum and maximum) ----------
