@@ -179,9 +179,9 @@ class FleetController:
             plan, bits, phi_new, phi, omega, self._primed, self.phi_r, self.phi_r_rate_lp,
             gains, self._law_prm, dt, self.params.model.u_max, ob.v_w, ob.w_w, *ob.gains(dt),
         )  # fmt: skip
-        (self.jv, self.jw, _, x_a, x_a_dot, psi, force, clearance, min_gap, lo, hi,
-         self.detour, err, _, _, _, _, _, _, self.phi_r, self.phi_r_rate_lp, self.phi_r_acc,
-         self.u_plus, self.u_minus, u_left, u_right) = plan  # the rows of kernels.PLAN_*, CMD_*
+        (self.jv, self.jw, x_a, x_a_dot, psi, force, clearance, min_gap, lo, hi, self.detour,
+         err, self.phi_r, self.phi_r_rate_lp, self.phi_r_acc, self.u_plus, self.u_minus, u_left,
+         u_right) = plan[: kernels.STEP_KEPT]  # the rows of kernels.PLAN_*, CMD_*
         _, self._primed, avoiding, binding = bits  # (a stopped robot restarts its filter)
         av.keep(x_a, x_a_dot, psi, force, clearance)
         sf.keep(n, near if safety_on else None, starts, nrm, rhs, min_gap, lo, hi, probed,

@@ -605,14 +605,14 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
 
 # -- the whole control step ---------------------------------------------------------------
 
-# rows of the step's float output (N,) each (``control_plan`` fills them up to PLAN_V_R,
-# ``control_command`` the rest; ``FleetController.step`` unpacks them in this order), and of
-# its flags
-(PLAN_JV, PLAN_JW, PLAN_V_MEAS, PLAN_X_A, PLAN_X_A_DOT, PLAN_PSI, PLAN_FORCE, PLAN_CLEARANCE,
- PLAN_MIN_GAP, PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_ERR, PLAN_VX, PLAN_NEG_VY, PLAN_VY,
- PLAN_AX, PLAN_AY, PLAN_V_R, CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS, CMD_U_MINUS,
- CMD_LEFT, CMD_RIGHT) = range(26)  # fmt: skip
-STEP_ROWS = 26
+# rows of the step's float output (N,) each (``control_plan`` fills the PLAN_ ones,
+# ``control_command`` the CMD_ ones; ``FleetController.step`` unpacks the first STEP_KEPT in
+# this order, the rest only pass from one kernel to the other), and of its flags
+(PLAN_JV, PLAN_JW, PLAN_X_A, PLAN_X_A_DOT, PLAN_PSI, PLAN_FORCE, PLAN_CLEARANCE, PLAN_MIN_GAP,
+ PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_ERR, CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS,
+ CMD_U_MINUS, CMD_LEFT, CMD_RIGHT, PLAN_V_MEAS, PLAN_VX, PLAN_NEG_VY, PLAN_VY, PLAN_AX,
+ PLAN_AY, PLAN_V_R) = range(26)  # fmt: skip
+STEP_ROWS, STEP_KEPT = 26, 19
 PLAN_USABLE, PLAN_GO, PLAN_AVOIDING, CMD_BINDING = range(4)
 
 
