@@ -122,8 +122,8 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     """Every constraint of the fleet's robots (``SafetyLayer.prepare``).
 
     Bodies are the fleet (``pos``… ``present``, N), other robots (``opos``… ``oyields``, K)
-    and obstacles (M, 3), in that order. Returns ``(dx, dy, d2)`` (N, N + K + M), robot
-    minus body, and the kept constraints sorted by robot (its pairs in body order, then the
+    and obstacles (M, 3), in that order. Returns ``near``: dx, dy, d2 (3, N, N + K + M),
+    robot minus body, and the kept constraints sorted by robot (its pairs in body order, then the
     picture's edges left, right, top, bottom): ``starts`` (N + 1) the segment of each robot,
     ``nrm`` (P, 2) and ``rhs`` (P,); and ``min_gap`` (N,), each robot's smallest gap ``h``."""
     n, k, m = len(pos), len(opos), len(obstacles)
@@ -164,7 +164,8 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     for j in range(nb):
         speed[j] = math.sqrt(bvx[j] * bvx[j] + bvy[j] * bvy[j])
         reach[j] = bgap[j] * bwide[j] if robot[j] else radius[j]
-    dxs, dys, d2s = np.empty((n, nb)), np.empty((n, nb)), np.empty((n, nb))
+    near = np.empty((3, n, nb))
+    dxs, dys, d2s = near[0], near[1], near[2]
     cap = 8 * n + 16
     nrm = np.empty((cap, 2))
     rhs = np.empty(cap)
@@ -234,7 +235,7 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
                 min_gap[i] = _min(min_gap[i], he)
                 p += 1
     starts[n] = p
-    return dxs, dys, d2s, starts, nrm[:p].copy(), rhs[:p].copy(), min_gap
+    return near, starts, nrm[:p].copy(), rhs[:p].copy(), min_gap
 
 
 @njit(cache=True)
@@ -667,7 +668,6 @@ def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_
     out[PLAN_JV:PLAN_JW + 1] = jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est,
                                                matched, integral, last, level, rate, m_gains,
                                                dt)  # fmt: skip
-    nb = n + k + len(obstacles)
     if safety_on:
         own = shape if has_shape else _isotropic(size)
         if k:
@@ -675,11 +675,9 @@ def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_
             o_wide = _widest(o_shape)
         else:
             o_shape, o_wide = np.zeros((0, 3)), np.zeros(0)
-        dx, dy, d2, starts, nrm, rhs, min_gap = safety_pairs(
+        near, starts, nrm, rhs, min_gap = safety_pairs(
             pos, vel, own, _widest(own), rank, go, group, usable, opos, ovel, o_shape, o_wide,
             orank, oyields, obstacles, s_prm)  # fmt: skip
-        near = np.empty((3, n, nb))
-        near[0], near[1], near[2] = dx, dy, d2
     else:
         near, min_gap = np.empty((3, 0, 0)), np.full(n, np.inf)
         starts, nrm, rhs = np.zeros(n + 1, np.int64), np.empty((0, 2)), np.empty(0)
@@ -757,7 +755,7 @@ def warm_up() -> None:
     out = safety_pairs(z2, z2, sh, z1 + 1.0, z1, one, np.full(1, -1, np.int64), one,
                        z2[:0], z2[:0], sh[:0], z1[:0], z1[:0], one[:0],
                        np.array([[1.0, 1.0, 1.0]]), safety_params(Safety(), (10.0, 10.0)))
-    starts, nrm, rhs = out[3], out[4], out[5]
+    starts, nrm, rhs = out[1], out[2], out[3]
     judge(starts, nrm, rhs, np.zeros((1, 3, 2)))
     bounds_along(starts, nrm, rhs, np.zeros((1, 2, 2)), False)
     impedance(z2, z2, z1, z2, one, np.array([[1.0, 1.0, 1.0]]), 0.05, z2, True,

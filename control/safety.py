@@ -178,13 +178,13 @@ class SafetyLayer:
         # The picture's edges, when known (``image``), are walls nobody yields: a robot that
         # leaves the picture is lost to the camera, so its centre keeps at least
         # ``edge_sizes`` (half a marker: all of it in view) plus ``obstacle_margin_px`` inside.
-        dx, dy, d2, starts, nrm, rhs, min_gap = kernels.safety_pairs(
+        near, starts, nrm, rhs, min_gap = kernels.safety_pairs(
             f64(pos), f64(vel), own_shape, widest(own_shape), f64(self.rank),
             flags(moving), np.ascontiguousarray(self.group, np.int64), flags(present),
             f64(others.pos), f64(others.vel), o_shape, o_wide, f64(others.rank),
             flags(others.yields), f64(obstacles).reshape(-1, 3), self.constants(),
         )  # fmt: skip
-        self.near = (dx, dy, d2)
+        self.near = (near[0], near[1], near[2])
         self._starts, self._nrm, self._rhs, self._min_gap = starts, nrm, rhs, min_gap
 
     def constants(self) -> np.ndarray:
