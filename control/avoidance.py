@@ -112,7 +112,14 @@ class ImpedanceAvoidance:
             self._prm = kernels.impedance_params(self.p)
         return self._prm
 
-    def keep(self, x_a, x_a_dot, psi, force, clearance) -> None:
+    def keep(
+        self,
+        x_a: np.ndarray,
+        x_a_dot: np.ndarray,
+        psi: np.ndarray,
+        force: np.ndarray,
+        clearance: np.ndarray,
+    ) -> None:
         """The state :meth:`step` leaves, from a step worked out in one kernel
         (``FleetController.step``, ``kernels.control_plan``: ``offset`` advanced in place)."""
         self.x_a, self.x_a_dot, self.psi, self.force, self.clearance = (

@@ -124,7 +124,9 @@ class FleetController:
         out (never the safety layer).
 
         The whole step is two compiled calls (``kernels.control_plan``, then
-        ``kernels.control_command``) around numpy's arctan2, in this order:
+        ``kernels.control_command``) around numpy's arctan2 of the reference velocity
+        (numba's atan2 differs from numpy's vectorised one in the last bit now and then; in
+        the kernel's object mode it costs more than the second call). In this order:
 
         - Jacobian estimation (3.15, 3.17): image velocities vs the model's, fresh data only;
           both estimates in one update (``jacobian.update_jacobian``, rows v and omega, each

@@ -194,14 +194,27 @@ class SafetyLayer:
             self._prm, self._prm_image = kernels.safety_params(self.p, self.image), self.image
         return self._prm
 
-    def keep(self, n: int, near, starts, nrm, rhs, min_gap, lo, hi, probed, binding) -> None:
+    def keep(
+        self,
+        n: int,
+        near: np.ndarray | None,
+        starts: np.ndarray,
+        nrm: np.ndarray,
+        rhs: np.ndarray,
+        min_gap: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        probed: np.ndarray,
+        binding: np.ndarray,
+    ) -> None:
         """The state :meth:`prepare`, :meth:`judge` and :meth:`apply` leave, from a step
         worked out in one kernel (``FleetController.step``, ``kernels.control_plan``):
         ``near`` (3, N, N + K + M) or None where the layer is off."""
         self._n, self._off = n, near is None
         self.near = None if near is None else (near[0], near[1], near[2])
         self._starts, self._nrm, self._rhs, self._min_gap = starts, nrm, rhs, min_gap
-        self.min_gap, self.lo, self.hi, self.probed, self.binding = min_gap, lo, hi, probed, binding
+        self.min_gap, self.lo, self.hi = min_gap, lo, hi
+        self.probed, self.binding = probed, binding
 
     def judge(self, heading: np.ndarray, probes: np.ndarray | None = None):
         """The second half of :meth:`bounds` (its ``heading`` and ``probes``): ``(lo, hi)``
