@@ -184,7 +184,9 @@ class FleetController:
         (self.jv, self.jw, x_a, x_a_dot, psi, force, clearance, min_gap, lo, hi, self.detour,
          err, self.phi_r, self.phi_r_rate_lp, self.phi_r_acc, self.u_plus, self.u_minus, u_left,
          u_right) = plan[: kernels.STEP_KEPT]  # the rows of kernels.PLAN_*, CMD_*
-        _, self._primed, avoiding, binding = bits  # (a stopped robot restarts its filter)
+        # the flags PLAN_GO (primed: a robot that stops restarts its filtered derivative),
+        # PLAN_AVOIDING and CMD_BINDING
+        self._primed, avoiding, binding = bits[kernels.PLAN_GO :]
         av.keep(x_a, x_a_dot, psi, force, clearance)
         sf.keep(n, near if safety_on else None, starts, nrm, rhs, min_gap, lo, hi, probed,
                 binding)  # fmt: skip
