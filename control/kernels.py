@@ -2,7 +2,9 @@
 
 One job: the loops that would otherwise be hundreds of small numpy calls per frame (the
 safety layer's pairs and its judgement of directions, the impedance's forces and update,
-the controller's detour probes and choice).
+the controller's detour probes and choice, its laws). The controller's whole step is two
+kernels (``control_plan``, ``control_command``) that call the others: a call from compiled
+code costs nothing, one from Python a few microseconds.
 The laws, their meaning and their documentation live with their classes
 (``control.safety``, ``control.avoidance``, ``control.controller``); these kernels only do the arithmetic, in the
 same order of operations as the vectorised form they replaced (sums may run in another
@@ -47,16 +49,20 @@ def impedance_params(p) -> np.ndarray:
                      p.return_speed_clear, p.robot_d_min, p.robot_d_max], float)  # fmt: skip
 
 
+F64, BOOL = np.dtype(np.float64), np.dtype(np.bool_)  # (dtype objects: the fastest to pass)
+
+
 def f64(x) -> np.ndarray:
     """``x`` as the kernels take arrays: C-contiguous float64 (the same array where it
     already is). One layout and dtype per argument, so warm_up's compile serves every call;
-    another one would compile anew in the middle of a run."""
-    return np.ascontiguousarray(x, np.float64)
+    another one would compile anew in the middle of a run. (A caller on the hot path may
+    call ``np.ascontiguousarray(x, F64)`` itself: the same, without this call's cost.)"""
+    return np.ascontiguousarray(x, F64)
 
 
 def flags(x) -> np.ndarray:
     """``x`` as a C-contiguous bool array (see :func:`f64`)."""
-    return np.ascontiguousarray(x, np.bool_)
+    return np.ascontiguousarray(x, BOOL)
 
 
 # -- scalar helpers: numpy's semantics (NaN propagates through minimum and maximum) ----------
@@ -116,8 +122,8 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     """Every constraint of the fleet's robots (``SafetyLayer.prepare``).
 
     Bodies are the fleet (``pos``… ``present``, N), other robots (``opos``… ``oyields``, K)
-    and obstacles (M, 3), in that order. Returns ``(dx, dy, d2)`` (N, N + K + M), robot
-    minus body, and the kept constraints sorted by robot (its pairs in body order, then the
+    and obstacles (M, 3), in that order. Returns ``near``: dx, dy, d2 (3, N, N + K + M),
+    robot minus body, and the kept constraints sorted by robot (its pairs in body order, then the
     picture's edges left, right, top, bottom): ``starts`` (N + 1) the segment of each robot,
     ``nrm`` (P, 2) and ``rhs`` (P,); and ``min_gap`` (N,), each robot's smallest gap ``h``."""
     n, k, m = len(pos), len(opos), len(obstacles)
@@ -126,16 +132,17 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     lead = prm[_LEAD]
     horizon = prm[_HORIZON]
     own_reach = max(gap_half, prm[_OBS_S]) + horizon
-    # every body's properties, as columns
-    bx, by = np.empty(nb), np.empty(nb)
-    bvx, bvy = np.zeros(nb), np.zeros(nb)
-    s0, s1, s2 = np.ones(nb), np.ones(nb), np.ones(nb)
-    bwide, brank = np.zeros(nb), np.full(nb, -np.inf)
-    yields = np.zeros(nb, np.bool_)
-    bgroup = np.full(nb, -1.0)
-    radius, robot = np.zeros(nb), np.zeros(nb, np.bool_)
-    valid = np.ones(nb, np.bool_)
-    bgap, reach, speed = np.empty(nb), np.empty(nb), np.empty(nb)
+    # every body's properties, as columns (rows of two tables: one allocation each)
+    table = np.empty((14, nb))
+    bx, by, bvx, bvy = table[0], table[1], table[2], table[3]
+    s0, s1, s2 = table[4], table[5], table[6]
+    bwide, brank, bgroup, radius = table[7], table[8], table[9], table[10]
+    bgap, reach, speed = table[11], table[12], table[13]
+    bvx[:], bvy[:], s0[:], s1[:], s2[:] = 0.0, 0.0, 1.0, 1.0, 1.0
+    bwide[:], brank[:], bgroup[:], radius[:] = 0.0, -np.inf, -1.0, 0.0
+    marks = np.empty((3, nb), np.bool_)
+    yields, robot, valid = marks[0], marks[1], marks[2]
+    yields[:], robot[:], valid[:] = False, False, True
     for j in range(n):
         bx[j], by[j], bvx[j], bvy[j] = pos[j, 0], pos[j, 1], vel[j, 0], vel[j, 1]
         s0[j], s1[j], s2[j] = shape[j, 0], shape[j, 1], shape[j, 2]
@@ -157,7 +164,8 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
     for j in range(nb):
         speed[j] = math.sqrt(bvx[j] * bvx[j] + bvy[j] * bvy[j])
         reach[j] = bgap[j] * bwide[j] if robot[j] else radius[j]
-    dxs, dys, d2s = np.empty((n, nb)), np.empty((n, nb)), np.empty((n, nb))
+    near = np.empty((3, n, nb))
+    dxs, dys, d2s = near[0], near[1], near[2]
     cap = 8 * n + 16
     nrm = np.empty((cap, 2))
     rhs = np.empty(cap)
@@ -227,7 +235,7 @@ def safety_pairs(pos, vel, shape, wide, rank, moving, group, present,
                 min_gap[i] = _min(min_gap[i], he)
                 p += 1
     starts[n] = p
-    return dxs, dys, d2s, starts, nrm[:p].copy(), rhs[:p].copy(), min_gap
+    return near, starts, nrm[:p].copy(), rhs[:p].copy(), min_gap
 
 
 @njit(cache=True)
@@ -289,19 +297,22 @@ def judge(starts, nrm, rhs, dirs):
 def detour_probes(v_cr, turns, detour):
     """``(speed, probes)``: each robot's desired speed and the directions (N, K + 2, 2) the
     detour asks the barrier about: straight on, each right turn of ``turns`` (K,), and the
-    turn ``detour`` (N,) now taken (``FleetController._detour_probes``)."""
+    turn ``detour`` (N,) now taken (the detour of ``FleetController.step``)."""
     n, k = len(v_cr), len(turns)
     speed = np.empty(n)
     probes = np.empty((n, k + 2, 2))
+    cos_t, sin_t = np.empty(k + 1), np.empty(k + 1)  # rotate_image's rotations
+    for q in range(k):  # (the turns are the same for every robot)
+        cos_t[q], sin_t[q] = math.cos(-turns[q]), math.sin(-turns[q])
     for i in range(n):
         s = math.hypot(v_cr[i, 0], v_cr[i, 1])
         speed[i] = s
         ls = max(s, 1e-9)
         x, y = v_cr[i, 0] / ls, v_cr[i, 1] / ls
         probes[i, 0, 0], probes[i, 0, 1] = x, y
+        cos_t[k], sin_t[k] = math.cos(-detour[i]), math.sin(-detour[i])
         for q in range(k + 1):
-            psi = -turns[q] if q < k else -detour[i]
-            c, sn = math.cos(psi), math.sin(psi)  # rotate_image's rotation
+            c, sn = cos_t[q], sin_t[q]
             probes[i, q + 1, 0] = c * x + sn * y
             probes[i, q + 1, 1] = -sn * x + c * y
     return speed, probes
@@ -309,7 +320,7 @@ def detour_probes(v_cr, turns, detour):
 
 @njit(cache=True)
 def detour_choice(speed, allowed, go, cur, turns, min_ratio, min_speed, decay, dt):
-    """Each robot's right turn (``FleetController._detour``): 0 where the way ahead is
+    """Each robot's right turn (the detour of ``FleetController.step``): 0 where the way ahead is
     open, else the first open one of ``turns`` (the widest when none is), the current one
     kept while it still works, relaxing towards the first open one at ``decay``."""
     n, k = len(speed), len(turns)
@@ -495,7 +506,10 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
     enabled = prm[_ENABLED] > 0.5
     fa, fn = prm[_A], prm[_N]
     d_max = prm[_DMAX]
-    speed, tx, ty = np.empty(n), np.empty(n), np.empty(n)
+    work = np.empty((6, n))  # the robots' columns (one allocation)
+    speed, tx, ty, total_t, total_r, static_t = work[0], work[1], work[2], work[3], work[4], work[5]
+    out = np.empty((5, n))
+    new_xa, new_xd, new_psi, force, clearance = out[0], out[1], out[2], out[3], out[4]
     for i in range(n):
         vx, vy = v_d[i, 0], v_d[i, 1]
         s = math.sqrt(vx * vx + vy * vy)
@@ -505,8 +519,7 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
             tx[i], ty[i] = vx / ls, vy / ls
         else:
             tx[i], ty[i] = heading[i, 0], heading[i, 1]
-    total_t, total_r = np.zeros(n), np.zeros(n)
-    clearance = np.full(n, np.inf)
+    total_t[:], total_r[:], clearance[:] = 0.0, 0.0, np.inf
     if enabled and m:
         dist = np.empty((n, m))
         pushed = False  # beyond d_max every force is 0: nothing to add
@@ -534,7 +547,7 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
                 ft += f * _max(cos_b, 0.0)
                 fr += f * sin_b * (1.0 if cos_b > 0.0 else 0.0)
             total_t[i], total_r[i] = ft, fr
-    static_t = total_t.copy()
+    static_t[:] = total_t
     if enabled and n > 1:
         rdmax = prm[_RDMAX]
         for i in range(n):
@@ -557,8 +570,6 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
                 closing = (rel_x * ux + rel_y * uy) / dist
                 acc += f * _min(_max(closing / max(speed[i], 1e-6), 0.0), 1.0)
             total_t[i] = total_t[i] + acc
-    new_xa, new_xd, new_psi = np.empty(n), np.empty(n), np.empty(n)
-    force = np.empty(n)
     rate = np.zeros((n, 2))
     for i in range(n):
         t_i = total_t[i] if active[i] else 0.0
@@ -593,6 +604,140 @@ def impedance(pos, heading, size, v_d, active, obstacles, dt, vel, has_vel, igno
     return new_xa, new_xd, new_psi, force, clearance, rate
 
 
+# -- the whole control step ---------------------------------------------------------------
+
+# rows of the step's float output (N,) each (``control_plan`` fills the PLAN_ ones,
+# ``control_command`` the CMD_ ones; ``FleetController.step`` unpacks the first STEP_KEPT in
+# this order, the rest only pass from one kernel to the other), and of its flags
+(PLAN_JV, PLAN_JW, PLAN_X_A, PLAN_X_A_DOT, PLAN_PSI, PLAN_FORCE, PLAN_CLEARANCE, PLAN_MIN_GAP,
+ PLAN_LO, PLAN_HI, PLAN_DETOUR, PLAN_ERR, CMD_PHI_R, CMD_RATE_LP, CMD_ACC, CMD_U_PLUS,
+ CMD_U_MINUS, CMD_LEFT, CMD_RIGHT, PLAN_V_MEAS, PLAN_VX, PLAN_NEG_VY, PLAN_VY, PLAN_AX,
+ PLAN_AY, PLAN_V_R) = range(26)  # fmt: skip
+STEP_ROWS, STEP_KEPT = 26, 19
+PLAN_USABLE, PLAN_GO, PLAN_AVOIDING, CMD_BINDING = range(4)
+
+
+@njit(cache=True)
+def _isotropic(size):
+    """``control.safety.isotropic``."""
+    out = np.zeros((len(size), 3))
+    for i in range(len(size)):
+        s = _max(size[i], 1.0)
+        out[i, 0] = out[i, 2] = s * s
+    return out
+
+
+@njit(cache=True)
+def _widest(shape):
+    """``control.safety.widest``."""
+    out = np.empty(len(shape))
+    for i in range(len(shape)):
+        mid = 0.5 * (shape[i, 0] + shape[i, 2])
+        half = math.hypot(0.5 * (shape[i, 0] - shape[i, 2]), shape[i, 1])
+        out[i] = math.sqrt(_max(mid + half, 1.0))
+    return out
+
+
+@njit(cache=True)
+def control_plan(pos, vel, phi, omega, size, fresh, lost, shape, has_shape, ref_p, ref_v,
+                 ref_a, active, obstacles, dt, opos, ovel, osize, oshape, has_oshape, orank,
+                 oyields, ignore, has_ignore, jv, jw, v_w, w_w, adapt, est, matched,
+                 integral, last, level, rate, m_gains, gains, safety_on, rank, group, s_prm,
+                 x_a, x_a_dot, psi, offset, i_prm, detour, turns, d_prm):  # fmt: skip
+    """The first part of ``FleetController.step``, up to the detoured reference velocity:
+    the Jacobians (``jacobian_update``, the matched filter's arrays stepped in place), the
+    barrier's constraints (``safety_pairs``, when ``safety_on``), the impedance
+    (``impedance``, ``offset`` advanced in place), the kinematic law
+    (``reference_velocity``), the detour (``detour_probes``, ``judge``, ``detour_choice``;
+    ``d_prm``: min_ratio, min_speed, decay), the turn (``turn_right``) and the tracking
+    error. Returns the rows (STEP_ROWS, N) with ``PLAN_*`` filled, ``near`` (3, N, N + K +
+    M), ``probed`` (N, K + 2), the constraints ``starts``, ``nrm``, ``rhs`` and the flags
+    (4, N) with ``PLAN_*`` filled."""
+    n, k = len(pos), len(opos)
+    out = np.empty((STEP_ROWS, n))
+    bits = np.empty((4, n), np.bool_)
+    usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
+    heading = np.empty((n, 2))
+    v_meas, learn = out[PLAN_V_MEAS], np.empty(n, np.bool_)
+    for i in range(n):
+        usable[i] = not lost[i]
+        go[i] = usable[i] and active[i]
+        heading[i, 0], heading[i, 1] = math.cos(phi[i]), -math.sin(phi[i])
+        v_meas[i] = vel[i, 0] * heading[i, 0] + vel[i, 1] * heading[i, 1]
+        learn[i] = adapt[i] and usable[i] and fresh[i]
+    out[PLAN_JV:PLAN_JW + 1] = jacobian_update(jv, jw, v_meas, omega, v_w, w_w, learn, est,
+                                               matched, integral, last, level, rate, m_gains,
+                                               dt)  # fmt: skip
+    if safety_on:
+        own = shape if has_shape else _isotropic(size)
+        if k:
+            o_shape = oshape if has_oshape else _isotropic(osize)
+            o_wide = _widest(o_shape)
+        else:
+            o_shape, o_wide = np.zeros((0, 3)), np.zeros(0)
+        near, starts, nrm, rhs, min_gap = safety_pairs(
+            pos, vel, own, _widest(own), rank, go, group, usable, opos, ovel, o_shape, o_wide,
+            orank, oyields, obstacles, s_prm)  # fmt: skip
+    else:
+        near, min_gap = np.empty((3, 0, 0)), np.full(n, np.inf)
+        starts, nrm, rhs = np.zeros(n + 1, np.int64), np.empty((0, 2)), np.empty(0)
+    x_a, x_a_dot, psi, force, clearance, offset_rate = impedance(
+        pos, heading, size, ref_v, go, obstacles, dt, vel, True, ignore, has_ignore,
+        near[2], safety_on, x_a, x_a_dot, psi, offset, i_prm)  # fmt: skip
+    out[PLAN_X_A], out[PLAN_X_A_DOT], out[PLAN_PSI] = x_a, x_a_dot, psi
+    out[PLAN_FORCE], out[PLAN_CLEARANCE], out[PLAN_MIN_GAP] = force, clearance, min_gap
+    v_cr, a_cr = reference_velocity(ref_p, ref_v, ref_a, offset, offset_rate, pos, vel, gains)
+    speed, probes = detour_probes(v_cr, turns, detour)
+    r = probes.shape[1]
+    if safety_on:
+        dirs = np.empty((n, r + 1, 2))
+        dirs[:, 0] = heading
+        dirs[:, 1:] = probes
+        out[PLAN_LO], out[PLAN_HI], probed = judge(starts, nrm, rhs, dirs)
+    else:
+        out[PLAN_LO], out[PLAN_HI], probed = -np.inf, np.inf, np.full((n, r), np.inf)
+    out[PLAN_DETOUR] = detour_choice(speed, probed, go, detour, turns, d_prm[0], d_prm[1],
+                                     d_prm[2], dt)  # fmt: skip
+    turned = turn_right(v_cr, a_cr, out[PLAN_DETOUR])
+    out[PLAN_VX], out[PLAN_VY] = turned[0], turned[1]
+    out[PLAN_AX], out[PLAN_AY], out[PLAN_V_R] = turned[2], turned[3], turned[4]
+    out[PLAN_NEG_VY] = -turned[1]
+    for i in range(n):
+        out[PLAN_ERR, i] = math.hypot(ref_p[i, 0] - pos[i, 0], ref_p[i, 1] - pos[i, 1])
+        ox, oy = offset[i, 0], offset[i, 1]
+        off = math.sqrt(ox * ox + oy * oy)
+        bits[PLAN_AVOIDING, i] = (abs(psi[i]) > 1e-3 or off > 1.0) and go[i]
+    return out, near, probed, starts, nrm, rhs, bits
+
+
+@njit(cache=True)
+def control_command(out, bits, phi_new, phi, omega, primed, phi_r, rate_lp, gains, l_prm, dt,
+                    u_max, v_w, w_w, v_gain, w_gain):  # fmt: skip
+    """The second part of ``FleetController.step``, from ``control_plan``'s rows and flags
+    and the reference heading ``phi_new`` (numpy's arctan2 of its velocity): the heading
+    and speed laws (``heading_speed_law``), the barrier's clip of the speed along the
+    heading (``SafetyLayer.apply``), the saturation and the wheels (``wheel_commands``) and
+    the observer's update by ``v_gain``, ``w_gain`` (``VelocityObserver.advance``, in
+    place). Fills the rows ``CMD_*`` of ``out`` and the flag ``CMD_BINDING`` of ``bits``."""
+    n = len(phi)
+    usable, go = bits[PLAN_USABLE], bits[PLAN_GO]
+    jv, jw, lo, hi = out[PLAN_JV], out[PLAN_JW], out[PLAN_LO], out[PLAN_HI]
+    law = heading_speed_law(out[PLAN_VX], out[PLAN_VY], out[PLAN_AX], out[PLAN_AY],
+                            out[PLAN_V_R], phi_new, phi_r, phi, omega, out[PLAN_V_MEAS],
+                            primed, rate_lp, jv, jw, gains, l_prm, dt)  # fmt: skip
+    u_plus = np.empty(n)
+    for i in range(n):
+        speed = law[3, i] * jv[i]
+        safe = _min(_max(speed, lo[i]), hi[i])
+        bits[CMD_BINDING, i] = abs(safe - speed) > 1e-6
+        u_plus[i] = safe / jv[i] if go[i] else 0.0
+    out[CMD_U_PLUS:CMD_RIGHT + 1] = wheel_commands(u_plus, law[4], go, u_max)
+    for i in range(n):
+        v_w[i] += v_gain * (out[CMD_U_PLUS, i] - v_w[i])
+        w_w[i] += w_gain * (out[CMD_U_MINUS, i] - w_w[i])
+        out[CMD_PHI_R, i] = law[0, i] if usable[i] else phi_r[i]
+    out[CMD_RATE_LP], out[CMD_ACC] = law[1], law[2]
+
 _warm = False
 
 
@@ -610,7 +755,7 @@ def warm_up() -> None:
     out = safety_pairs(z2, z2, sh, z1 + 1.0, z1, one, np.full(1, -1, np.int64), one,
                        z2[:0], z2[:0], sh[:0], z1[:0], z1[:0], one[:0],
                        np.array([[1.0, 1.0, 1.0]]), safety_params(Safety(), (10.0, 10.0)))
-    starts, nrm, rhs = out[3], out[4], out[5]
+    starts, nrm, rhs = out[1], out[2], out[3]
     judge(starts, nrm, rhs, np.zeros((1, 3, 2)))
     bounds_along(starts, nrm, rhs, np.zeros((1, 2, 2)), False)
     impedance(z2, z2, z1, z2, one, np.array([[1.0, 1.0, 1.0]]), 0.05, z2, True,
@@ -629,4 +774,15 @@ def warm_up() -> None:
     m2 = np.zeros((2, 1))
     jacobian_update(z1, z1, z1, z1, z1, z1, one, np.ones((2, 5)), True, m2, m2.copy(),
                     m2.copy(), m2.copy(), np.ones((2, 2)), 0.05)  # fmt: skip
+    for on in (True, False):  # the whole step, with the safety layer and without
+        plan, _, _, _, _, _, bits = control_plan(
+            z2, z2, z1, z1, z1 + 15.0, one, ~one, sh, True, z2, z2, z2, one,
+            np.array([[1.0, 1.0, 1.0]]), 0.05, z2, z2, z1 + 15.0, sh, True, z1 + 1.0, one,
+            np.zeros((1, 2), np.bool_), True, z1 + 1.0, z1 + 1.0, z1.copy(), z1.copy(), one,
+            np.ones((2, 5)), True, m2, m2.copy(), m2.copy(), m2.copy(), np.ones((2, 2)),
+            np.ones((1, 5)), on, z1, np.full(1, -1, np.int64),
+            safety_params(Safety(), (10.0, 10.0)), z1, z1, z1, z2.copy(),
+            impedance_params(Avoidance()), z1, z1 + 0.5, np.ones(3))  # fmt: skip
+        control_command(plan, bits, z1, z1, z1, one, z1, z1, np.ones((1, 5)), np.ones(5),
+                        0.05, 1.0, z1.copy(), z1.copy(), 0.5, 0.5)  # fmt: skip
     _warm = True
