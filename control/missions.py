@@ -541,15 +541,23 @@ class MissionManager:
 
     def on_robot_state(self, state: RobotState, now: float) -> None:
         """Records a controller's state (``now`` = arrival time on this manager's clock)."""
-        if state.rid not in self.robots:
-            self.ignored_states += 1
-            return
-        self._last[state.rid] = state
-        self._heard[state.rid] = now
-        if state.mode in ("lost", "error"):
-            self._trouble.setdefault(state.rid, now)
-        else:
-            self._trouble.pop(state.rid, None)
+        self.on_robot_states((state,), now)
+
+    def on_robot_states(self, states: Iterable[RobotState], now: float) -> None:
+        """:meth:`on_robot_state` of several states that arrived at ``now``, in order (a
+        lockstep step's: one call for the fleet)."""
+        robots, last, heard, trouble = self.robots, self._last, self._heard, self._trouble
+        for state in states:
+            rid = state.rid
+            if rid not in robots:
+                self.ignored_states += 1
+                continue
+            last[rid] = state
+            heard[rid] = now
+            if state.mode in ("lost", "error"):
+                trouble.setdefault(rid, now)
+            else:
+                trouble.pop(rid, None)
 
     def tick(self, now: float) -> Outbox:
         """Applies time (durations, failures, start times) and drains the outbox."""

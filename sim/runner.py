@@ -131,8 +131,9 @@ def run_scenario(
         out = core.update(latest, k, t)
         guard = core.watchdog(latest, t)
         done = [False] * n
-        for state in (*out.states, *guard.states):
-            manager.on_robot_state(state, t)
+        states = (*out.states, *guard.states)
+        manager.on_robot_states(states, t)
+        for state in states:
             j = slot[state.rid]
             mode[j], mission_id[j] = state.mode, state.mission_id or ""
             done[j] = done[j] or bool(state.mission_done)
