@@ -12,7 +12,8 @@ baud. Both processes stamp with this host's ``time.time()``.
 Keys (README, benchmarks): ``p50_ms``, ``p99_ms``, ``max_ms``: capture -> radio bytes written
 (the gateway's hand-over to the port, published on ``P/radio/<radio>/state``);
 ``publish_p50_ms``/``publish_p99_ms``: capture -> command published (the controller's,
-from ``P/robot/<rid>/state``); ``dropped``: camera frames that no command answered.
+from ``P/robot/<rid>/state``); ``dropped``: frames the camera captured in the timed window
+that no command (to the first robot) answered.
 
 On the air (the gateways' UART model: a command is on the air when the last byte of the frame
 carrying it leaves the wire), per control step (one camera frame, all radios): the median
@@ -132,9 +133,10 @@ async def _bench(
                 (pty.robot_port, {a: r for r, a in addresses.items()})
                 for pty, addresses in zip(ptys[1:], radios[1:], strict=True)
             ])  # fmt: skip
+            camera = AttachedCamera(world, fps)
             vision = VisionService(
                 bus, {r: r for r in ids}, fps=fps, width=geom.width, height=geom.height,
-                source=AttachedCamera(world, fps),
+                source=camera,
                 estimator=scn.tracking.config(1.0 / fps),
             )  # fmt: skip
             service = Service(
@@ -147,7 +149,9 @@ async def _bench(
             )
             radio_states = bus.inbox(bus.keys.radio_state("*"), RadioState, maxsize=10_000)
             robot_states = bus.inbox(bus.keys.robot_state("*"), RobotState, maxsize=100_000)
-            cmds = bus.inbox(bus.keys.robot_cmd(ids[0]), WheelCommand)
+            # every frame of the window answered or not: room for all its commands
+            cmds = bus.inbox(bus.keys.robot_cmd(ids[0]), WheelCommand,
+                             maxsize=int(fps * (duration + 10.0)) + 100)  # fmt: skip
             try:
                 alive = [("controller", "0"), ("missions", "0")] + [("radio", r) for r in names]
                 for comp, name in alive:
@@ -161,11 +165,14 @@ async def _bench(
                 for box in (radio_states, robot_states, cmds):
                     while box.get_nowait() is not None:
                         pass
-                frames0 = vision.frames
+                # the window: frames the camera captured in it, and the commands that
+                # answered those (the last ones' answers still on their way at its end)
+                t0, frames0 = time.time(), camera.stats.frames
                 await asyncio.sleep(duration)
-                frames = vision.frames - frames0
-                answered = {c.value.t_frame for c in _drain(cmds) if c.ok and c.value.u_left != 0}
+                t1, frames = time.time(), camera.stats.frames - frames0
                 await asyncio.sleep(1.2)  # the gateway's next stats carry the last samples
+                answered = {c.value.t_frame for c in _drain(cmds) if c.ok
+                            and t0 <= c.value.t_frame <= t1 and c.value.u_left != 0}  # fmt: skip
             finally:
                 service.handle_exit()
                 await serve
