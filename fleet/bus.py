@@ -279,10 +279,14 @@ class Bus:
         deliver: Callable[[Received[Any]], None],
         *,
         skip: Callable[[str], bool] | None = None,
+        on_thread: bool = False,
     ) -> zenoh.Subscriber[Any]:
         """Low level: ``deliver(received)`` runs on the loop for every sample that passes
         :meth:`screen`. ``skip(key)``, asked on zenoh's thread before anything is decoded,
-        drops samples the reader gets otherwise (cheaply: no decode, no hop to the loop)."""
+        drops samples the reader gets otherwise (cheaply: no decode, no hop to the loop).
+        ``on_thread``: ``deliver`` runs on zenoh's thread instead, at once (no wake-up of
+        the loop, ~0.3 ms on this kind of machine); it must be thread-safe, return soon
+        and make no blocking zenoh call (a put is not one)."""
         fresh = self.freshness()
 
         def callback(sample: zenoh.Sample) -> None:
@@ -295,7 +299,13 @@ class Bus:
             except Exception:  # never raise into zenoh's thread
                 log.exception("undecodable sample on %s", keyexpr)
                 return
-            self.post(deliver, item)
+            if not on_thread:
+                self.post(deliver, item)
+                return
+            try:
+                deliver(item)
+            except Exception:  # never raise into zenoh's thread
+                log.exception("delivering a sample on %s failed", keyexpr)
 
         return self._track(self.session.declare_subscriber(keyexpr, direct(callback)))
 

@@ -7,10 +7,14 @@ wins), ``P/robot/*/assign`` (the mission manager's assignments, latched), ``P/ob
 
 Everything the fleet decides is in the core (references, gains, modes, arrival, the stops
 of stale robots); this shell subscribes, hands the core the latest values with the wall
-clock, and publishes what it returns. It steps as soon as a camera's pose batch arrives.
-Only where no batches come (a vision that publishes per-robot poses alone) does it wait for
-a frame's burst of per-robot poses (a few milliseconds at most) before it steps. A watchdog task asks the core between
+clock, and publishes what it returns. It steps as soon as a camera's pose batch arrives, on
+the zenoh thread that received it: waking the loop first would cost ~0.3 ms a frame, and a
+busy loop (a dashboard, the mission manager in the same process) would delay the robots. The
+loop publishes the step's states a moment later. Only where no batches come (a vision that
+publishes per-robot poses alone) does it wait, on the loop, for a frame's burst of per-robot
+poses (a few milliseconds at most) before it steps. A watchdog task asks the core between
 frames which robots must stop, and shutdown commands stop to all: any doubt ends in a stop.
+The core has one owner at a time (``_core``, a lock): the thread of a batch, or the loop.
 With ``log`` every call into the core and its outputs are written as JSON lines
 (``control.replay``), so a run can be replayed through the core exactly.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import BinaryIO
@@ -38,9 +43,16 @@ from control.fleet_core import (
     RobotSetup,
     StepRecord,
 )
-from control.messages import Assignment, CommandBatch, Obstacle, RobotState, WheelCommand
+from control.messages import (
+    Assignment,
+    CommandBatch,
+    Obstacle,
+    PoseBatch,
+    RobotState,
+    WheelCommand,
+)
 from control.params import ControllerParams
-from fleet.bus import Bus, WaitTimeout
+from fleet.bus import Bus, Received, WaitTimeout
 from fleet.poses import PoseBoard
 from fleet.stops import on_fleet_stop
 
@@ -90,6 +102,9 @@ class ControllerService:
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
+        # the core, its gates and the pose board: one owner at a time (a batch's zenoh
+        # thread, or the loop); reentrant, as the per-robot path's checks nest
+        self._core = threading.RLock()
         # frame numbers a camera's batches skipped (a step still running when newer came)
         self.frames_skipped = 0
 
@@ -102,7 +117,8 @@ class ControllerService:
         k = self.bus.keys
         self._pose_key = {r: k.robot_pose(r) for r in self.robots}  # built once: hot path
         self._assign_key = {r: k.robot_assign(r) for r in self.robots}
-        self.board = PoseBoard(self.bus, self.core.settings.pose_stale_s)
+        self.board = PoseBoard(self.bus, self.core.settings.pose_stale_s,
+                               on_batch=self._on_batch)  # fmt: skip
         self.poses = self.board.per_robot
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
@@ -112,14 +128,15 @@ class ControllerService:
         self.state_pub = {
             r: self.bus.publisher(k.robot_state(r), RobotState, latched=True) for r in self.robots
         }
-        for state in self.core.idle_states(self.clock()):
+        with self._core:
+            idle = self.core.idle_states(self.clock())
+        for state in idle:
             self._publish_state(state, force=True)
         on_fleet_stop(self.bus, self.name, self._halt)
         self.bus.token("controller", self.instance)
 
     async def run(self) -> None:
-        tasks = [asyncio.create_task(c) for c in (self._watchdog(), self._watch_vision(),
-                                                  self._on_batches())]  # fmt: skip
+        tasks = [asyncio.create_task(c) for c in (self._watchdog(), self._watch_vision())]
         try:
             while True:
                 await self.poses.updated.wait()
@@ -137,21 +154,21 @@ class ControllerService:
                 t.cancel()
 
     # -- pose batches -------------------------------------------------------------------
-    async def _on_batches(self) -> None:
-        """Steps as soon as a camera's batch of a new frame arrives: one message per frame,
-        no burst to wait for. Each camera numbers its own frames (a gate per camera)."""
-        batches = self.board.batches
-        while True:
-            await batches.updated.wait()
-            batches.updated.clear()
-            for batch in self.board.take_batches():
-                gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
-                if gate.newest((batch.seq,), self.clock()) is None:
-                    continue  # an old or unbelievable frame number
-                if gate.last is not None:
-                    self.frames_skipped += max(batch.seq - gate.last - 1, 0)
-                gate.stepped(batch.seq, self.clock())
-                self._step(batch.seq)
+    def _on_batch(self, item: Received[PoseBatch]) -> None:
+        """zenoh thread: a camera's batch of a new frame; the step runs now, here (one
+        message per frame, no burst to wait for, no loop to wake). Each camera numbers its
+        own frames (a gate per camera)."""
+        with self._core:
+            batch = self.board.take(item)
+            if batch is None:
+                return
+            gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
+            if gate.newest((batch.seq,), self.clock()) is None:
+                return  # an old or unbelievable frame number
+            if gate.last is not None:
+                self.frames_skipped += max(batch.seq - gate.last - 1, 0)
+            gate.stepped(batch.seq, self.clock())
+            self._step(batch.seq)
 
     async def _watch_vision(self) -> None:
         """A vision process that (re)starts numbers its frames afresh: believe it at once."""
@@ -163,26 +180,29 @@ class ControllerService:
                 alive.updated.clear()
                 if alive.present - seen:
                     log.info("vision (re)started: frame numbering reset")
-                    self.gate.reset()
-                    for gate in self._gates.values():
-                        gate.reset()
+                    with self._core:
+                        self.gate.reset()
+                        for gate in self._gates.values():
+                            gate.reset()
                 seen = set(alive.present)
         finally:
             alive.close()
 
     async def shutdown(self) -> None:
         """Commands stop to every robot and reports ``stopped``."""
-        now = self.clock()
-        out = self.core.stop_all(now)
-        self._log_step("stop_all", now, out)
-        self._publish(out, force=True)
+        with self._core:
+            now = self.clock()
+            out = self.core.stop_all(now)
+            self._log_step("stop_all", now, out)
+            self._publish(out, force=True)
 
     def _halt(self, reason: str) -> None:
         """An operator's stop-all: stop now, and ``stopped`` until a mission after it."""
-        now = self.clock()
-        out = self.core.halt(now)
-        self._log_step("halt", now, out)
-        self._publish(out, force=True)
+        with self._core:
+            now = self.clock()
+            out = self.core.halt(now)
+            self._log_step("halt", now, out)
+            self._publish(out, force=True)
 
     # -- frame handling ---------------------------------------------------------------
     def _pose(self, rid: int):
@@ -210,23 +230,28 @@ class ControllerService:
         return newest
 
     def _frame_pending(self) -> bool:
-        return self._newest_seq() is not None and not self._frame_complete()
+        with self._core:
+            return self._newest_seq() is not None and not self._frame_complete()
 
     def _frame_complete(self) -> bool:
         """Every robot seen recently has reported the newest frame."""
-        newest = self._newest_seq()
-        return newest is None or all(seq >= newest for seq in self._fresh_seqs())
+        with self._core:
+            newest = self._newest_seq()
+            return newest is None or all(seq >= newest for seq in self._fresh_seqs())
 
     def _maybe_step(self, force: bool = False) -> None:
         """The per-robot path (a vision that publishes no batches): once the burst of a
         frame is complete, or was waited for long enough."""
-        newest = self._newest_seq()
-        if newest is None or not (force or self._frame_complete()):
-            return
-        self.gate.stepped(newest, self.clock())
-        self._step(newest)
+        with self._core:
+            newest = self._newest_seq()
+            if newest is None or not (force or self._frame_complete()):
+                return
+            self.gate.stepped(newest, self.clock())
+            self._step(newest)
 
     def _step(self, newest: int) -> None:
+        """One frame step (the caller holds ``_core``): on a batch's zenoh thread or on the
+        loop; what must run on the loop is posted there."""
         self._sync_inputs()
         now = self.clock()
         poses = self._received(now)
@@ -234,13 +259,13 @@ class ControllerService:
         t_sent = self.clock()
         self._send(out.commands, t_sent)  # commands first: the states can wait, not the robots
         self.frame_latency_ms.add((t_sent - cmd.t_frame) * 1e3 for cmd in out.commands)
-        # The states go a moment later: the loop idles meanwhile, so a radio gateway in this
-        # process takes the commands on zenoh's threads without waiting for the GIL.
-        self.bus.loop.call_later(STATE_DEFER_S, self._publish_states, out.states, now, t_sent,
-                                 self._epoch)  # fmt: skip
+        # The states go a moment later, from the loop: a radio gateway on another zenoh
+        # thread takes the commands meanwhile without waiting for the interpreter's lock.
+        self.bus.post(self.bus.loop.call_later, STATE_DEFER_S, self._publish_states,
+                      out.states, now, t_sent, self._epoch)  # fmt: skip
         self._log_step("update", now, out, poses, newest)
         if self.on_step is not None and out.record is not None:
-            self.on_step(out.record)
+            self.bus.post(self.on_step, out.record)  # (a recorder of the loop's)
 
     def _publish_states(
         self, states: list[RobotState], now: float, t_sent: float, epoch: int
@@ -275,7 +300,9 @@ class ControllerService:
                     self._log(replay.Assign(r, a))
         if self.obstacles.version != self._obstacles_version:
             self._obstacles_version = self.obstacles.version
-            obstacles = list(self.obstacles.values().values())
+            # (a snapshot at once: the loop may be adding one while a batch's thread reads)
+            items = list(self.obstacles.items.values())
+            obstacles = [it.value for it in items if it.value is not None]
             self.core.set_obstacles(obstacles)
             self._log(replay.Obstacles(obstacles))
 
@@ -283,12 +310,13 @@ class ControllerService:
     async def _watchdog(self) -> None:
         while True:
             await asyncio.sleep(0.02)
-            now = self.clock()
-            poses = self._received(now)
-            out = self.core.watchdog(poses, now)
-            if out.commands:
-                self._log_step("watchdog", now, out, poses)
-                self._publish(out, force=True)
+            with self._core:
+                now = self.clock()
+                poses = self._received(now)
+                out = self.core.watchdog(poses, now)
+                if out.commands:
+                    self._log_step("watchdog", now, out, poses)
+                    self._publish(out, force=True)
 
     # -- outputs -----------------------------------------------------------------------
     def _send(self, commands: list[WheelCommand], t: float) -> None:

@@ -14,15 +14,27 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 
 from control.messages import Pose, PoseBatch
-from fleet.bus import Bus
+from fleet.bus import Bus, Latest, Received
 
 
 class PoseBoard:
-    """The latest pose per robot id; ``stale_s``: how long a batch speaks for its robots."""
+    """The latest pose per robot id; ``stale_s``: how long a batch speaks for its robots.
 
-    def __init__(self, bus: Bus, stale_s: float) -> None:
+    ``on_batch(item)``: the batches are delivered on zenoh's thread as they arrive, for an
+    owner that acts on them there (the controller steps at once, without waking its loop);
+    it passes each to :meth:`take` under its own lock, the one it holds for :meth:`latest`.
+    Without it the batches collect in ``batches`` for :meth:`take_batches` on the loop."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        stale_s: float,
+        *,
+        on_batch: Callable[[Received[PoseBatch]], None] | None = None,
+    ) -> None:
         k = bus.keys
         self.bus, self.stale_s = bus, stale_s
         self._rid_of: dict[str, int | None] = {}  # per-robot key -> rid (None: not one)
@@ -30,27 +42,47 @@ class PoseBoard:
         self._taken: dict[str, float] = {}  # batch key -> t_recv of the last one taken
         self.t_batch = -math.inf  # monotonic time of the last batch taken
         self.per_robot = bus.latest(k.robot_pose("*"), Pose, skip=self._in_batches)
-        self.batches = bus.latest(k.camera_poses("*"), PoseBatch)
+        self.batches: Latest[PoseBatch] | None = None
+        if on_batch is None:
+            self.batches = bus.latest(k.camera_poses("*"), PoseBatch)
+        else:
+            bus.subscribe(k.camera_poses("*"), PoseBatch, on_batch, on_thread=True)
 
     def take_batches(self) -> list[PoseBatch]:
-        """The batches that arrived since the last call, their poses now on the board. A
-        batch on another camera's key (``camera/b/poses`` claiming ``cam = a``) is refused."""
+        """The batches that arrived since the last call (loop side), their poses now on the
+        board (see :meth:`take`)."""
+        if self.batches is None:
+            raise RuntimeError("PoseBoard: batches go to on_batch, not to take_batches")
         new = []
-        for key, item in list(self.batches.items.items()):
-            batch = item.value
-            if batch is None or self._taken.get(key) == item.t_recv:
-                continue
-            self._taken[key] = item.t_recv
-            if self.bus.keys.chunk(key, "camera_poses") != batch.cam:
-                self.bus.refuse(key, "cam_mismatch")  # camera/a/poses must not speak for b
-                continue
-            for pose in batch.poses:
-                self._batched[pose.rid] = (pose, item.t_recv)
-            self.t_batch = max(self.t_batch, item.t_recv)
-            new.append(batch)
-        if new and not self.per_robot.paused:
-            self.per_robot.pause()  # the batches bring them: vision's per-robot puts stop
+        for item in list(self.batches.items.values()):
+            if self._taken.get(item.key) != item.t_recv and (batch := self.take(item)):
+                new.append(batch)
         return new
+
+    def take(self, item: Received[PoseBatch]) -> PoseBatch | None:
+        """One batch's poses onto the board; the batch, or None for one not to act on: a
+        batch on another camera's key (``camera/b/poses`` claiming ``cam = a``) is refused."""
+        batch, key = item.value, item.key
+        if batch is None:
+            return None
+        self._taken[key] = item.t_recv
+        if self.bus.keys.chunk(key, "camera_poses") != batch.cam:
+            self.bus.refuse(key, "cam_mismatch")  # camera/a/poses must not speak for b
+            return None
+        for pose in batch.poses:
+            self._batched[pose.rid] = (pose, item.t_recv)
+        self.t_batch = max(self.t_batch, item.t_recv)
+        if not self.per_robot.paused:  # the batches bring them: vision's per-robot puts stop
+            self.bus.post(self._pause_per_robot)  # (on the loop: a zenoh call, not here)
+        return batch
+
+    def _pause_per_robot(self) -> None:
+        if self.batched():
+            self.per_robot.pause()
+
+    def _resume_per_robot(self) -> None:
+        if not self.batched():
+            self.per_robot.resume()
 
     def batched(self) -> bool:
         """Batches are arriving (one within ``stale_s``)."""
@@ -60,7 +92,8 @@ class PoseBoard:
         """rid -> (pose, monotonic arrival) of every robot seen, the newer of its batched
         and per-robot poses."""
         if self.per_robot.paused and not self.batched():
-            self.per_robot.resume()  # no batch lately: the per-robot keys are the source
+            # no batch lately: the per-robot keys are the source (declared on the loop)
+            self.bus.post(self._resume_per_robot)
         out: dict[int, tuple[Pose, float]] = {}
         for key, it in list(self.per_robot.items.items()):
             rid = self._rid_of.get(key, -1)

@@ -211,6 +211,34 @@ async def test_a_pose_batch_is_stepped_on_at_once_one_step_per_frame(rig):
     assert ctrl.bus.refused.get("cam_mismatch", 0) == refused + 1
 
 
+async def test_a_busy_loop_does_not_delay_the_commands_of_a_pose_batch(rig):
+    """The step runs on the zenoh thread that brings the batch: with the controller's loop
+    busy (here: blocked outright for 0.3 s, as a loaded dashboard or mission manager in the
+    same process would hold it), the commands still go out within milliseconds. Arrival
+    times are stamped on the receiving zenoh thread, so they show when they came."""
+    from control.messages import PoseBatch
+
+    test = rig["test"]
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    pub = test.publisher(test.keys.camera_poses("cam0"), PoseBatch)
+    await asyncio.sleep(0.3)
+    delays = []
+    for seq in range(1, 6):
+        t = time.time()
+        poses = [Pose(rid=r, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + r, phi=math.pi / 2,
+                      size=14.0) for r in (1, 2)]  # fmt: skip
+        t_put = time.monotonic()
+        pub.put(PoseBatch(cam="cam0", seq=seq, t=t, poses=poses))
+        time.sleep(0.3)  # the loop (the controller's too: one process) does nothing else
+        try:
+            t_recv, _ = await next_cmd(rig, lambda c, s=t: c.rid == 2 and c.t_frame == s, 1.0)
+            delays.append(t_recv - t_put)
+        except TimeoutError:  # never answered (a loop-driven step finds the pose stale)
+            delays.append(math.inf)
+    assert max(delays) < 0.15, delays  # (a loop-driven step: >= 0.3 s, the block, or never)
+
+
 async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(rig):
     """A step's states go out a moment after its commands; a stop-all (or a shutdown) in
     between must stay the robots' latched state."""
