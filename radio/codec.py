@@ -277,19 +277,35 @@ def _fleet_payload(frame: Fleet) -> bytes:
         raise FrameError("ttl_ms", "must be 1..65535 ms, got 0")
     if not isinstance(frame.wheels, tuple) or not frame.wheels:
         raise FrameError("wheels", "must be a non-empty tuple of (addr, left, right)")
-    mask, slots, last = 0, [], -1
+    mask, last, pwms = 0, -1, []
     for item in frame.wheels:
-        if not isinstance(item, tuple) or len(item) != 3:
-            raise FrameError("wheels", f"slot {item!r} is not (addr, left, right)")
-        addr, left, right = item
-        _check_byte("addr", addr, MAX_ADDRESS)
-        if addr <= last:
-            raise FrameError("wheels", "addresses must be strictly ascending")
-        _check_pwm("left", left)
-        _check_pwm("right", right)
+        # the usual slot (plain ints in range, ascending) checked in one expression; any
+        # other goes through _fleet_slot, which names what is wrong
+        if (type(item) is tuple and len(item) == 3 and type(item[0]) is int
+                and last < item[0] <= MAX_ADDRESS and type(item[1]) is int
+                and -PWM_MAX <= item[1] <= PWM_MAX and type(item[2]) is int
+                and -PWM_MAX <= item[2] <= PWM_MAX):  # fmt: skip
+            addr, left, right = item
+        else:
+            addr, left, right = _fleet_slot(item, last)
         last, mask = addr, mask | (1 << addr)
-        slots.append(FLEET_SLOT.pack(left, right))
-    return FLEET_HEAD.pack(frame.ttl_ms, mask) + b"".join(slots)
+        pwms += (left, right)
+    # the slots' (left, right) pairs packed at once: FLEET_SLOT after FLEET_SLOT
+    return FLEET_HEAD.pack(frame.ttl_ms, mask) + struct.pack(f"<{len(pwms)}h", *pwms)
+
+
+def _fleet_slot(item: object, last: int) -> tuple[int, int, int]:
+    """One fleet slot ``(addr, left, right)`` checked field by field (FrameError names the
+    first wrong one); ``last``: the address of the slot before (they must ascend)."""
+    if not isinstance(item, tuple) or len(item) != 3:
+        raise FrameError("wheels", f"slot {item!r} is not (addr, left, right)")
+    addr, left, right = item
+    _check_byte("addr", addr, MAX_ADDRESS)
+    if addr <= last:
+        raise FrameError("wheels", "addresses must be strictly ascending")
+    _check_pwm("left", left)
+    _check_pwm("right", right)
+    return addr, left, right
 
 
 def _decode_fleet(addr: int, seq: int, payload: bytes) -> Fleet:

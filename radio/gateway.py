@@ -325,10 +325,12 @@ class RadioGateway:
         """Caller holds _lock. Each command carried: capture -> its frame's last byte on the
         air (the UART model's ``ends``, monotonic, moved onto the commands' wall clock), and
         arrival here -> on the air (the gateway's own part, on its own clock)."""
+        air_ms, air_new = self.air_ms.append, self._air_new.append
         for index, _rid, command, received in self.scheduler.fresh_sent:
-            air = (wall + (ends[index] - now) - command.t_frame) * 1e3
-            self.air_ms.append(air)
-            self._air_new.append((command.t_frame, air, (ends[index] - received) * 1e3))
+            end = ends[index]
+            air = (wall + (end - now) - command.t_frame) * 1e3
+            air_ms(air)
+            air_new((command.t_frame, air, (end - received) * 1e3))
         del self._air_new[:-10_000]  # bounded if nobody reads stats
 
     def _sample(self, now: float) -> None:

@@ -21,6 +21,7 @@ import msgspec
 from common.errors import BadInput
 from radio.codec import (
     MAX_ADDRESS,
+    PWM_MAX,
     DownFrame,
     Fleet,
     FrameError,
@@ -578,9 +579,14 @@ class Scheduler:
         commands has left."""
         ttl_ms = math.inf
         wheels = []
+        max_ttl_ms = self.max_ttl_ms
         for robot, command in ready:
-            ttl_ms = min(ttl_ms, (self._ttl_s(command) - (now - robot.received)) * 1000.0)
-            wheels.append((robot.addr, pwm_from_u(command.u_left), pwm_from_u(command.u_right)))
+            # _ttl_s(command), and pwm_from_u of a u that parse_command made finite and
+            # within [-1, 1], written out: this runs for every robot of every step
+            left_s = min(command.ttl_ms, max_ttl_ms) / 1000.0 - (now - robot.received)
+            ttl_ms = min(ttl_ms, left_s * 1000.0)
+            wheels.append((robot.addr, round(command.u_left * PWM_MAX),
+                           round(command.u_right * PWM_MAX)))  # fmt: skip
             self._refill(robot, now)
             robot.credit -= 1.0
             robot.fresh = False

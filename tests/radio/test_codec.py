@@ -531,6 +531,13 @@ def test_fresh_command_goes_out_at_once_without_raising_the_load():
         (((1, 0),), 100, "wheels"),
         (((1, 0, 0),), 0, "ttl_ms"),
         (((1, 0, 0),), 65536, "ttl_ms"),
+        # what the slots' one-expression check sends on to the field-by-field one
+        (((True, 0, 0),), 100, "addr"),
+        (((-1, 0, 0),), 100, "addr"),
+        (((1, 0.5, 0),), 100, "left"),
+        (((1, 0, False),), 100, "right"),
+        (([1, 0, 0],), 100, "wheels"),
+        (((0, 0, 0), (2, 0, 0), (2, 1, 1)), 100, "wheels"),
     ],
 )
 def test_fleet_encode_refuses_bad_fields(wheels, ttl_ms, field):
