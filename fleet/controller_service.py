@@ -105,6 +105,7 @@ class ControllerService:
         # the core, its gates and the pose board: one owner at a time (a batch's zenoh
         # thread, or the loop); reentrant, as the per-robot path's checks nest
         self._core = threading.RLock()
+        self._shut = False  # shutdown's stops are the last commands: no step after them
         # frame numbers a camera's batches skipped (a step still running when newer came)
         self.frames_skipped = 0
 
@@ -159,6 +160,8 @@ class ControllerService:
         message per frame, no burst to wait for, no loop to wake). Each camera numbers its
         own frames (a gate per camera)."""
         with self._core:
+            if self._shut:
+                return  # (a batch still in flight on zenoh's thread after shutdown)
             batch = self.board.take(item)
             if batch is None:
                 return
@@ -189,8 +192,10 @@ class ControllerService:
             alive.close()
 
     async def shutdown(self) -> None:
-        """Commands stop to every robot and reports ``stopped``."""
+        """Commands stop to every robot and reports ``stopped``: the last commands it sends
+        (a batch still reaching zenoh's thread after it is not stepped)."""
         with self._core:
+            self._shut = True
             now = self.clock()
             out = self.core.stop_all(now)
             self._log_step("stop_all", now, out)
@@ -244,7 +249,7 @@ class ControllerService:
         frame is complete, or was waited for long enough."""
         with self._core:
             newest = self._newest_seq()
-            if newest is None or not (force or self._frame_complete()):
+            if self._shut or newest is None or not (force or self._frame_complete()):
                 return
             self.gate.stepped(newest, self.clock())
             self._step(newest)

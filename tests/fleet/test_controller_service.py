@@ -239,6 +239,41 @@ async def test_a_busy_loop_does_not_delay_the_commands_of_a_pose_batch(rig):
     assert max(delays) < 0.15, delays  # (a loop-driven step: >= 0.3 s, the block, or never)
 
 
+async def test_no_batch_is_stepped_after_shutdown_stopped_the_robots(rig):
+    """A batch can still reach zenoh's thread after shutdown commanded the stops (its
+    subscription goes only when the bus closes, and the step runs on that thread): it must
+    not drive a robot again. Nothing but stops after shutdown's."""
+    from control.messages import PoseBatch
+
+    test, ctrl = rig["test"], rig["ctrl"]
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    pub = test.publisher(test.keys.camera_poses("cam0"), PoseBatch)
+
+    def put(seq: int) -> float:
+        t = time.time()
+        poses = [Pose(rid=r, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + r, phi=math.pi / 2,
+                      size=14.0) for r in (1, 2)]  # fmt: skip
+        pub.put(PoseBatch(cam="cam0", seq=seq, t=t, poses=poses))
+        return t
+
+    await asyncio.sleep(0.3)
+    for seq in range(1, 11):  # the robots drive
+        t = put(seq)
+        await asyncio.sleep(0.03)
+    await next_cmd(rig, lambda c, s=t: c.rid == 1 and c.t_frame == s)
+    await ctrl.shutdown()
+    steps = ctrl.steps
+    drain(rig)
+    for seq in range(11, 21):  # batches still coming
+        put(seq)
+        await asyncio.sleep(0.03)
+    await asyncio.sleep(0.2)
+    after = drain(rig)
+    assert ctrl.steps == steps, ctrl.steps - steps
+    assert all(c.u_left == 0.0 and c.u_right == 0.0 for c in after), after
+
+
 async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(rig):
     """A step's states go out a moment after its commands; a stop-all (or a shutdown) in
     between must stay the robots' latched state."""
