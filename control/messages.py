@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
+import msgspec.inspect
 
 from common.errors import field_of
 from common.keys import Name
@@ -355,21 +356,54 @@ def json_depth_exceeds(data: bytes | bytearray | memoryview | str, limit: int = 
     return bool(text)
 
 
+_free_nesting: dict[Any, bool] = {}
+
+
+def _nests_freely(cls: Any) -> bool:
+    """Whether ``cls`` has an ``Any`` (or ``object``) somewhere: JSON of any depth decodes
+    there, one recursion per level. Asked once per type."""
+    known = _free_nesting.get(cls)
+    if known is None:
+        known = _free_nesting[cls] = _has_any(msgspec.inspect.type_info(cls), set())
+    return known
+
+
+def _has_any(t: Any, seen: set[int]) -> bool:
+    if isinstance(t, msgspec.inspect.AnyType):
+        return True
+    if id(t) in seen:
+        return False
+    seen.add(id(t))
+    inner: list[Any] = []
+    for attr in ("type", "item_type", "key_type", "value_type"):
+        if isinstance(getattr(t, attr, None), msgspec.inspect.Type):
+            inner.append(getattr(t, attr))
+    inner += getattr(t, "types", ()) or ()
+    inner += getattr(t, "item_types", ()) or ()
+    inner += [f.type for f in getattr(t, "fields", ()) or ()]
+    return any(_has_any(x, seen) for x in inner)
+
+
 def decode(cls: type[T], data: bytes | bytearray | memoryview | str) -> T | BadMessage:
     """Decodes JSON into ``cls``; never raises. Non-standard ``NaN``/``Infinity`` tokens are
     parsed leniently so that the rejection names the field they sit in. JSON nested more
-    than :data:`MAX_DEPTH` levels is refused before decoding (field ``<root>``)."""
-    if json_depth_exceeds(data):
-        detail = f"JSON nested more than {MAX_DEPTH} levels deep (or its brackets do not match)"
-        return BadMessage("<root>", detail, "too_deep")
+    than :data:`MAX_DEPTH` levels is refused (field ``<root>``, ``too_deep``): before
+    decoding for a type with an ``Any`` in it (msgspec would recurse once per level), only
+    once decoding failed for any other (msgspec stops at the first bracket its schema does
+    not expect, so a good message skips the scan: ~50 us for a 64-robot pose batch)."""
+    free = _nests_freely(cls)
+    if free and json_depth_exceeds(data):
+        return _too_deep()
     dec = _decoders.get(cls)
     if dec is None:
         dec = _decoders[cls] = msgspec.json.Decoder(cls)
     try:
         return dec.decode(data)
     except msgspec.ValidationError as exc:
-        return _bad(exc, "invalid")
+        return _too_deep() if not free and json_depth_exceeds(data) else _bad(exc, "invalid")
     except msgspec.DecodeError as exc:
+        if not free and json_depth_exceeds(data):
+            return _too_deep()
         first = _bad(exc, "bad_json")
     except RecursionError:  # cannot happen below MAX_DEPTH; "never raises" all the same
         return BadMessage("<root>", "JSON nested too deep", "too_deep")
@@ -384,6 +418,11 @@ def decode(cls: type[T], data: bytes | bytearray | memoryview | str) -> T | BadM
         return BadMessage(bad.field, f"{bad.detail} (NaN and infinity are not allowed)", bad.code)
     except RecursionError:
         return BadMessage("<root>", "JSON nested too deep", "too_deep")
+
+
+def _too_deep() -> BadMessage:
+    detail = f"JSON nested more than {MAX_DEPTH} levels deep (or its brackets do not match)"
+    return BadMessage("<root>", detail, "too_deep")
 
 
 def decode_assignment(data: bytes) -> Assignment | BadMessage | None:
