@@ -376,6 +376,20 @@ def _windows_full(gw: RadioGateway) -> bool:
     return all(len(d) == d.maxlen for d in (gw.air_ms, gw.latency_ms))
 
 
+async def settled(gw: RadioGateway):
+    """A tracemalloc snapshot with nothing in flight: the last step's frame written, the
+    samples kept for the next stats message handed over (``stats()``, as the 1 Hz publisher
+    does: up to ~80 kB of them wait between two messages, so a snapshot taken just before
+    one and another just after would differ by that) and the cyclic garbage collected."""
+    import gc
+    import tracemalloc
+
+    await asyncio.sleep(0.05)
+    gw.stats()
+    gc.collect()
+    return tracemalloc.take_snapshot()
+
+
 async def test_gateway_memory_stays_flat_per_step(tmp_path):
     """Nothing the gateway keeps grows with the number of control steps: after its bounded
     windows are full, 400 more steps of 16 robots allocate (net) almost nothing in radio/."""
@@ -406,9 +420,9 @@ async def test_gateway_memory_stays_flat_per_step(tmp_path):
                 await steps(k, 50)  # it went out carries no sample)
                 k += 50
             assert _windows_full(gw)
-            before = tracemalloc.take_snapshot()
+            before = await settled(gw)
             await steps(k, 400)
-            after = tracemalloc.take_snapshot()
+            after = await settled(gw)
             tracemalloc.stop()
         finally:
             stop.set()
@@ -420,4 +434,5 @@ async def test_gateway_memory_stays_flat_per_step(tmp_path):
     )
     assert gw.stats()["commands"]["fleet_frames"] >= 600
     print(f"\nradio/ net allocation over 400 steps: {grown} B")
-    assert grown < 64 * 1024, grown
+    top = after.filter_traces(ours).compare_to(before.filter_traces(ours), "lineno")[:5]
+    assert grown < 64 * 1024, (grown, [str(t) for t in top])
