@@ -643,7 +643,7 @@ class FleetCore:
         c = self.ctrl
         jv, jw, lag = c.jv[i], c.jw[i], self.lag_s[i]
         psi, force = c.avoid.psi[i], c.avoid.force[i]
-        return _robot_state(
+        return RobotState(  # positional, in _STATE_FIELDS order
             self.robots[i], now, mode, key[0] if key else None, _finite(err),
             _finite(ref[0]) if ref is not None else None,
             _finite(ref[1]) if ref is not None else None,
@@ -714,6 +714,9 @@ def _finite(x, lo: float | None = None) -> float | None:
     return max(x, lo) if lo is not None else x
 
 
+# RobotState is built positionally in this order (msgspec matches keyword arguments one by
+# one: ~1 us for twenty fields, positional ~0.15 us; one per robot per frame); the
+# import-time check below keeps the order honest.
 _STATE_FIELDS = (
     "rid", "t", "mode", "mission_id", "err_px", "x_d", "y_d", "jv", "jw", "u_left", "u_right",
     "pose_age_ms", "latency_ms", "mission_done", "x", "y", "detail", "lag_s", "psi", "force",
@@ -721,9 +724,3 @@ _STATE_FIELDS = (
 if RobotState.__struct_fields__[: len(_STATE_FIELDS)] != _STATE_FIELDS:  # pragma: no cover
     raise ImportError("control.messages.RobotState: fields moved; update _STATE_FIELDS")
 
-
-def _robot_state(*values) -> RobotState:
-    """A RobotState from the values of ``_STATE_FIELDS`` in order: msgspec matches keyword
-    arguments one by one (~1 us for twenty fields, positional ~0.15 us), and the core
-    builds one per robot per frame. The import-time check above keeps the order honest."""
-    return RobotState(*values)

@@ -399,11 +399,11 @@ def decode(cls: type[T], data: bytes | bytearray | memoryview | str) -> T | BadM
         dec = _decoders[cls] = msgspec.json.Decoder(cls)
     try:
         return dec.decode(data)
-    except msgspec.ValidationError as exc:
-        return _too_deep() if not free and json_depth_exceeds(data) else _bad(exc, "invalid")
-    except msgspec.DecodeError as exc:
+    except (msgspec.ValidationError, msgspec.DecodeError) as exc:
         if not free and json_depth_exceeds(data):
             return _too_deep()
+        if isinstance(exc, msgspec.ValidationError):
+            return _bad(exc, "invalid")
         first = _bad(exc, "bad_json")
     except RecursionError:  # cannot happen below MAX_DEPTH; "never raises" all the same
         return BadMessage("<root>", "JSON nested too deep", "too_deep")
