@@ -77,9 +77,9 @@ def _spec(kind, template, writer, rate_hz, stale_s, latched, encoding="applicati
 SERVICES: dict[str, KeySpec] = {
     s.kind: s
     for s in (
-        # frames carry {t, seq} as their attachment and come from the sim camera only
-        _spec("camera_frame", "camera/{cam}/frame", "sim camera", 30.0, 0.5, False, "image/jpeg",
-              sealed=False),
+        # frames carry {t, seq} in their attachment (after the seal) and come from the sim
+        # camera only
+        _spec("camera_frame", "camera/{cam}/frame", "sim camera", 30.0, 0.5, False, "image/jpeg"),
         _spec("camera_info", "camera/{cam}/info", "vision", None, None, True),
         _spec("camera_poses", "camera/{cam}/poses", "vision", 30.0, 0.25, False),
         _spec("robot_pose", "robot/{rid}/pose", "vision", 30.0, 0.25, False),
@@ -91,8 +91,11 @@ SERVICES: dict[str, KeySpec] = {
         _spec("obstacle", "obstacle/{oid}", "vision or config", None, None, True),
         _spec("mission", "mission/{mid}", "anyone", None, None, False, sealed=False),
         _spec("mission_state", "mission/{mid}/state", "mission manager", None, None, True),
-        _spec("missions", "missions", "mission manager (queryable)", None, None, False,
-              sealed=False),
+        # the queries are anyone's; the answers are sealed by the mission manager
+        _spec("missions", "missions", "mission manager (queryable)", None, None, False),
+        # extension: the manager's incarnation (drawn at start), every 1 s; assignments of
+        # another incarnation than the live one are never run
+        _spec("manager_heartbeat", "manager/heartbeat", "mission manager", 1.0, 3.0, True),
         _spec("fleet_state", "fleet/state", "mission manager", 5.0, 2.0, True),
         _spec("radio_state", "radio/{radio}/state", "radio gateway", 1.0, 3.0, True),
         # extension: an operator's stop-all; the manager, every controller and radio act on it
@@ -164,6 +167,10 @@ class Keys:
 
     def missions(self) -> str:
         return self._k("missions")
+
+    def manager_heartbeat(self) -> str:
+        """Extension of §3: the mission manager's incarnation and heartbeat (latched)."""
+        return self._k("manager_heartbeat")
 
     def fleet_state(self) -> str:
         return self._k("fleet_state")

@@ -275,6 +275,20 @@ class Assignment(_Msg):
     rid: Rid
     mission: Mission
     t_start: Time
+    # the manager incarnation that made it and its count there: a controller runs only the
+    # live incarnation's (ManagerHeartbeat); "" where no manager is involved (lockstep)
+    incarnation: Annotated[str, msgspec.Meta(max_length=64)] = ""
+    version: Seq = 0
+
+
+class ManagerHeartbeat(_Msg):
+    """The mission manager's incarnation, drawn at its start, put every second (extension,
+    ``P/manager/heartbeat``, latched and sealed): assignments of any other incarnation are
+    a previous life's, or someone's replay, and never run."""
+
+    incarnation: Annotated[str, msgspec.Meta(min_length=1, max_length=64)]
+    seq: Seq
+    t: Time
 
 
 # ------------------------------------------------------------------------------------ codec

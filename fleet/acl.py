@@ -119,14 +119,15 @@ ROLES: dict[str, Role] = {
             "publishes wheel commands and robot states",
             put=("robot_cmd", "controller_cmds", "robot_state"),
             # camera_poses: the per-frame batch it steps on; robot_pose: robots others drive
-            read=("robot_pose", "camera_poses", "robot_assign", "obstacle", "fleet_stop"),
-            get=("robot_assign", "obstacle"),
+            read=("robot_pose", "camera_poses", "robot_assign", "obstacle", "fleet_stop",
+                  "manager_heartbeat"),
+            get=("robot_assign", "obstacle", "manager_heartbeat"),
             token="controller",
         ),
         Role(
             "missions",
             "the mission manager: assignments, mission and fleet states, the missions query",
-            put=("robot_assign", "mission_state", "fleet_state"),
+            put=("robot_assign", "mission_state", "fleet_state", "manager_heartbeat"),
             serve=("missions",),
             read=("mission", "robot_state", "camera_info", "fleet_stop"),
             get=("camera_info",),

@@ -46,7 +46,8 @@ site = "{site}"
 [camera]
 fps = {fps}
 [security]
-key_file = "{key_file}"
+keys = "{keys}"
+private_keys = "{private_keys}"
 {radios}
 {robots}
 """
@@ -98,7 +99,7 @@ async def _bench(
     from fleet.bus import Bus
     from fleet.lifecycle import Service
     from fleet.realtime import FirmwareRadios, submit_missions
-    from fleet.seal import Sealer
+    from fleet.seal import new_site_keys, site_sealer
     from fleet.session import ZenohSettings, free_tcp_endpoint, session
     from fleet.vision_service import VisionService
     from fleet.world_service import AttachedCamera, WorldService
@@ -120,9 +121,9 @@ async def _bench(
     try:
         ptys.extend(PtyRadio(baud, name=name) for name in names)
         with session(settings) as s:
-            key = os.urandom(32)  # both hosts seal with the site key, as a lab runs
-            (Path(tmp.name) / "site.key").write_text(key.hex())
-            bus = Bus(s, site, sealer=Sealer(key))
+            # each host signs with its roles' keys and checks with the site's, as a lab runs
+            public = new_site_keys(Path(tmp.name) / "keys")
+            bus = Bus(s, site, sealer=site_sealer(public, public.parent, ("vision", "world")))
             world = SimWorld.from_scenario(scn)
             geom = world.geometry
             world_svc = WorldService(
@@ -288,7 +289,8 @@ def _spawn_controller(
     cfg = tmp / "controller.toml"
     cfg.write_text(
         CONTROLLER_CONFIG.format(
-            site=site, fps=fps, radios=entries, robots=robots, key_file=tmp / "site.key",
+            site=site, fps=fps, radios=entries, robots=robots, keys=tmp / "keys" / "site.pub",
+            private_keys=tmp / "keys",
         )
     )  # fmt: skip
     log = (tmp / "controller.log").open("wb")

@@ -36,6 +36,7 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import struct
 import threading
 import time
 from collections import deque
@@ -55,6 +56,8 @@ log = logging.getLogger("cellfleet.bus")
 T = TypeVar("T")
 JSON = zenoh.Encoding.APPLICATION_JSON
 RAW = bytes  # pass as the type to receive undecoded payload bytes as the value
+# What a latched answer's seal carries after it: "L" and when the value was put (s, wall).
+PUT_AT = struct.Struct("<1sd")
 
 
 class WaitTimeout(TimeoutError):
@@ -165,7 +168,102 @@ class _Watchable:
             self._waiters.remove(entry)
 
 
-class Bus:
+class Trust:
+    """What a reader believes: the site's keys and the seals (``fleet.seal``) of its samples.
+
+    The base of :class:`Bus`; a command-line tool with no loop uses it alone to check the
+    answers of :func:`get_sync`. ``sealer`` None: nothing sealed, nothing checked (a lab
+    without keys)."""
+
+    def __init__(self, keys: Keys, sealer: Sealer | None = None) -> None:
+        self.keys = keys
+        self.sealer = sealer
+        self.refused: dict[str, int] = {}  # samples not taken, by reason (wildcard, unsealed…)
+        self.superseded = 0  # fetched values a newer seal on the same key outranked
+        self._sealed_kinds: dict[str, str | None] = {}
+
+    def sealed_kind(self, key: str) -> str | None:
+        """The kind of ``key`` when it is one the components seal (and this bus has keys)."""
+        if self.sealer is None:
+            return None
+        try:
+            return self._sealed_kinds[key]
+        except KeyError:
+            pass
+        kind = self.keys.kind_of(key)
+        known = kind if kind is not None and SERVICES[kind].sealed else None
+        if len(self._sealed_kinds) < 65536:
+            self._sealed_kinds[key] = known
+        return known
+
+    def sealed(self, key: str) -> bool:
+        """True when ``key`` is one the components seal (and this bus has keys)."""
+        return self.sealed_kind(key) is not None
+
+    def seal(
+        self, key: str, payload: bytes, *, deleted: bool = False, extra: bytes = b""
+    ) -> bytes | None:
+        """The attachment a sample on ``key`` goes out with (None: not sealed); ``extra``
+        (an unsealed kind's metadata) follows the seal, covered by it."""
+        kind = self.sealed_kind(key)
+        if kind is None:
+            return None
+        return self.sealer.seal(kind, key, payload, deleted=deleted, extra=extra)
+
+    def refuse(self, key: str, reason: str) -> None:
+        """Counts (and logs, sparingly) a sample that is not acted on."""
+        n = self.refused[reason] = self.refused.get(reason, 0) + 1
+        if n <= 10 or n % 1000 == 0:
+            log.warning("refused a sample on %s: %s (%d so far)", key, reason, n)
+
+    def screen(self, key: str, item: Received[Any] | None, fresh: Freshness | None) -> bool:
+        """True when a live sample may be acted on: a concrete key (a put on a wildcard
+        reaches every matching subscriber, so it is dropped) and, on sealed keys, a seal
+        that is right, recent and not replayed."""
+        if "*" in key:
+            self.refuse(key, "wildcard")
+            return False
+        if fresh is not None and item is not None and (kind := self.sealed_kind(key)):
+            problem = fresh.accept(kind, key, item.payload, item.attachment,
+                                   deleted=item.deleted)  # fmt: skip
+            if problem is not None:
+                self.refuse(key, problem)
+                return False
+        return True
+
+    def freshness(self) -> Freshness | None:
+        """A replay guard for one subscription (None without a key)."""
+        return None if self.sealer is None else Freshness(self.sealer)
+
+    def vouched(self, key: str, item: Received[Any]) -> bool:
+        """A fetched (latched) value: a concrete key and, on sealed keys, a right seal."""
+        return self.vouch(key, item) is not None
+
+    def vouch(self, key: str, item: Received[Any]) -> float | None:
+        """A fetched value's rank, or None when it is not believed: a concrete key and, on
+        sealed keys, a right seal made within the window (queryables re-seal each answer,
+        so an old value served again is refused). The rank is when the value was put (the
+        answer's seal says it, :data:`PUT_AT`; else the seal's time; 0 unsealed): among
+        several answers for one key the newest value wins, whichever queryable answered
+        last."""
+        if "*" in key:
+            self.refuse(key, "wildcard")
+            return None
+        kind = self.sealed_kind(key)
+        if kind is None:
+            return 0.0
+        problem, info = self.sealer.check(kind, key, item.payload, item.attachment,
+                                          deleted=item.deleted)  # fmt: skip
+        if problem is None and not self.sealer.recent(info.t):
+            problem = "stale"
+        if problem is not None:
+            self.refuse(key, problem)
+            return None
+        if len(info.extra) == PUT_AT.size and info.extra[:1] == b"L":
+            return PUT_AT.unpack(info.extra)[1]
+        return info.t
+
+class Bus(Trust):
     """A process's handle on the bus: the session, the site's keys and the loop.
 
     Create it inside the running loop. Everything declared through it is undeclared by
@@ -180,17 +278,14 @@ class Bus:
         *,
         sealer: Sealer | None = None,
     ) -> None:
+        super().__init__(Keys(site), sealer)
         self.session = session
-        self.keys = Keys(site)
         self.loop = loop or asyncio.get_running_loop()
-        self.sealer = sealer  # None: nothing sealed, nothing checked (a lab without a key)
         self._declared: list[Any] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._closed = False
         self.bad_messages = 0  # payloads that failed to decode, all subscriptions
         self.dropped = 0  # samples dropped by full inboxes
-        self.refused: dict[str, int] = {}  # samples not taken, by reason (wildcard, unsealed…)
-        self._sealed_kinds: dict[str, bool] = {}
 
     # -- plumbing -----------------------------------------------------------------------
 
@@ -217,60 +312,6 @@ class Bus:
             log.warning(
                 "bad payload on %s: %s (%d so far)", item.key, item.error, self.bad_messages
             )
-
-    def sealed(self, key: str) -> bool:
-        """True when ``key`` is one the components seal (and this bus has a key)."""
-        if self.sealer is None:
-            return False
-        known = self._sealed_kinds.get(key)
-        if known is None:
-            kind = self.keys.kind_of(key)
-            known = kind is not None and SERVICES[kind].sealed
-            if len(self._sealed_kinds) < 65536:
-                self._sealed_kinds[key] = known
-        return known
-
-    def seal(self, key: str, payload: bytes, *, deleted: bool = False) -> bytes | None:
-        """The attachment a sample on ``key`` goes out with (None: not sealed)."""
-        if not self.sealed(key):
-            return None
-        return self.sealer.seal(key, payload, deleted=deleted)
-
-    def refuse(self, key: str, reason: str) -> None:
-        """Counts (and logs, sparingly) a sample that is not acted on."""
-        n = self.refused[reason] = self.refused.get(reason, 0) + 1
-        if n <= 10 or n % 1000 == 0:
-            log.warning("refused a sample on %s: %s (%d so far)", key, reason, n)
-
-    def screen(self, key: str, item: Received[Any] | None, fresh: Freshness | None) -> bool:
-        """True when a live sample may be acted on: a concrete key (a put on a wildcard
-        reaches every matching subscriber, so it is dropped) and, on sealed keys, a seal
-        that is right, recent and not replayed."""
-        if "*" in key:
-            self.refuse(key, "wildcard")
-            return False
-        if fresh is not None and item is not None and self.sealed(key):
-            problem = fresh.accept(key, item.payload, item.attachment, deleted=item.deleted)
-            if problem is not None:
-                self.refuse(key, problem)
-                return False
-        return True
-
-    def freshness(self) -> Freshness | None:
-        """A replay guard for one subscription (None without a key)."""
-        return None if self.sealer is None else Freshness(self.sealer)
-
-    def vouched(self, key: str, item: Received[Any]) -> bool:
-        """A fetched (latched) value: a concrete key and, on sealed keys, a right seal."""
-        if "*" in key:
-            self.refuse(key, "wildcard")
-            return False
-        if self.sealed(key):
-            problem, _ = self.sealer.check(key, item.payload, item.attachment, deleted=item.deleted)
-            if problem is not None:
-                self.refuse(key, problem)
-                return False
-        return True
 
     def subscribe(
         self,
@@ -389,7 +430,8 @@ class Bus:
             if inspect.isawaitable(result):
                 result = await result
             data = result if isinstance(result, bytes) else encode(result)
-            query.reply(query.key_expr, data, encoding=JSON)
+            key = str(query.key_expr)  # (a reader refuses an answer on a wildcard key)
+            query.reply(key, data, encoding=JSON, attachment=self.seal(key, data))
         except zenoh.ZError as exc:  # the querier or the session went away
             log.debug("reply on %s failed: %s", req.key, exc)
         except Exception as exc:
@@ -423,17 +465,13 @@ class Bus:
     ) -> list[Received[Any]]:
         """Every reply to ``get(selector)`` (no consolidation), decoded; errors as BadMessage."""
         done: asyncio.Future[None] = self.loop.create_future()
-        replies: list[Received[Any]] = []
+        picked = Newest(self)
 
         def on_reply(reply: zenoh.Reply) -> None:
             try:
-                item = _reply_item(type_, reply)
-                if item.key and not self.vouched(item.key, item):
-                    return
+                picked.offer(_reply_item(type_, reply))
             except Exception:
                 log.exception("unreadable reply to %s", selector)
-                return
-            self.post(replies.append, item)
 
         def on_done() -> None:
             self.post(lambda: done.done() or done.set_result(None))
@@ -448,7 +486,7 @@ class Bus:
         )
         with contextlib.suppress(TimeoutError):  # zenoh's own timeout fires first
             await asyncio.wait_for(done, timeout + 1.0)
-        return replies  # replies are posted before `done`, so all of them are in
+        return picked.items()
 
     async def wait_value(
         self,
@@ -518,6 +556,37 @@ class Request:
     parameters: str
 
 
+class Newest:
+    """The believed answers of one ``get``: per key the one with the newest seal (the
+    others counted in ``superseded``), and every reply error. zenoh's threads offer; the
+    owner reads once the get is done."""
+
+    def __init__(self, trust: Trust) -> None:
+        self.trust = trust
+        self._lock = threading.Lock()
+        self._best: dict[str, tuple[float, Received[Any]]] = {}
+        self._errors: list[Received[Any]] = []
+
+    def offer(self, item: Received[Any]) -> None:
+        if not item.key:  # a reply error: no key, nothing to believe or doubt
+            with self._lock:
+                self._errors.append(item)
+            return
+        rank = self.trust.vouch(item.key, item)
+        if rank is None:
+            return
+        with self._lock:
+            have = self._best.get(item.key)
+            if have is None or rank > have[0]:
+                self._best[item.key] = (rank, item)
+            if have is not None:
+                self.trust.superseded += 1
+
+    def items(self) -> list[Received[Any]]:
+        with self._lock:
+            return self._errors + [item for _rank, item in self._best.values()]
+
+
 class Latest(_Watchable, Generic[T]):
     """Latest value per key of a key expression (latest wins; a DELETE removes the key).
 
@@ -553,21 +622,24 @@ class Latest(_Watchable, Generic[T]):
             self.fetched.set()
 
     def _fetch(self) -> None:
+        picked = Newest(self.bus)
+
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is None:
                 return
             try:
-                item = _received(self.type, reply.ok)
-                if not self.bus.vouched(item.key, item):
-                    return
+                picked.offer(_received(self.type, reply.ok))
             except Exception:
                 log.exception("unreadable latched value on %s", self.keyexpr)
-                return
-            self.bus.post(self._on_fetched, item)
+
+        def on_done() -> None:  # only the newest answer per key is applied
+            for item in picked.items():
+                self.bus.post(self._on_fetched, item)
+            self.bus.post(self.fetched.set)
 
         self.bus.session.get(
             self.keyexpr,
-            zenoh.handlers.Callback(on_reply, lambda: self.bus.post(self.fetched.set)),
+            zenoh.handlers.Callback(on_reply, on_done),
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=2.0,
         )
@@ -752,18 +824,22 @@ class Alive(_Watchable):
 
 
 class _Latch:
-    """Thread-safe key -> payload map answering gets (zenoh threads read, the loop writes)."""
+    """Thread-safe key -> payload map answering gets (zenoh threads read, the loop writes).
+    Each answer is sealed afresh (``trust.seal``: a new time and counter), so an answer
+    captured and served again later by someone else is stale by then."""
 
-    def __init__(self) -> None:
+    def __init__(self, trust: Trust) -> None:
+        self._trust = trust
         self._lock = threading.Lock()
-        self._values: dict[str, tuple[bytes, bytes | None]] = {}
+        self._values: dict[str, tuple[bytes, bytes | None, bytes]] = {}
 
     def set(self, key: str, payload: bytes | None, attachment: bytes | None = None) -> None:
+        put_at = PUT_AT.pack(b"L", time.time())  # when the value was put: its rank
         with self._lock:
             if payload is None:
                 self._values.pop(key, None)
             else:
-                self._values[key] = (payload, attachment)
+                self._values[key] = (payload, attachment, put_at)
 
     def snapshot(self) -> dict[str, bytes]:
         with self._lock:
@@ -774,9 +850,11 @@ class _Latch:
             wanted = query.key_expr
             with self._lock:
                 values = list(self._values.items())
-            for key, (payload, attachment) in values:
+            for key, (payload, attachment, put_at) in values:
                 if wanted.intersects(zenoh.KeyExpr(key)):
-                    query.reply(key, payload, encoding=JSON, attachment=attachment)
+                    seal = self._trust.seal(key, payload, extra=put_at)
+                    query.reply(key, payload, encoding=JSON,
+                                attachment=attachment if seal is None else seal)  # fmt: skip
         except zenoh.ZError as exc:
             log.debug("latched reply failed: %s", exc)
         except Exception:
@@ -816,7 +894,7 @@ class Publisher(Generic[T]):
             self._matching = self._pub.matching_status.matching  # now, after the listener
         self._latch: _Latch | None = None
         if latched:
-            self._latch = _Latch()
+            self._latch = _Latch(bus)
             bus._track(bus.session.declare_queryable(key, self._latch.answer))
         self.count = 0
 
@@ -840,10 +918,8 @@ class Publisher(Generic[T]):
             self._put(payload, attachment)
 
     def _put(self, payload: bytes, attachment: bytes | None) -> None:
-        seal = self.bus.seal(self.key, payload)
-        if seal is not None:
-            if attachment is not None:
-                raise ValueError(f"{self.key}: a sealed key carries no other attachment")
+        seal = self.bus.seal(self.key, payload, extra=attachment or b"")
+        if seal is not None:  # (what the attachment held follows the seal)
             attachment = seal
         if self._latch is not None:
             self._latch.set(self.key, payload, attachment)
@@ -866,7 +942,7 @@ class LatchedTable:
 
     def __init__(self, bus: Bus, keyexpr: str) -> None:
         self.bus, self.keyexpr = bus, keyexpr
-        self._latch = _Latch()
+        self._latch = _Latch(bus)
         self._space = zenoh.KeyExpr(keyexpr)
         bus._track(bus.session.declare_queryable(keyexpr, self._latch.answer))
 
@@ -874,10 +950,8 @@ class LatchedTable:
         payload = msg if isinstance(msg, bytes) else encode(msg)
         if not self._space.includes(zenoh.KeyExpr(key)):
             raise ValueError(f"{key} is not under {self.keyexpr}")
-        seal = self.bus.seal(key, payload)
-        if seal is not None:
-            if attachment is not None:
-                raise ValueError(f"{key}: a sealed key carries no other attachment")
+        seal = self.bus.seal(key, payload, extra=attachment or b"")
+        if seal is not None:  # (what the attachment held follows the seal)
             attachment = seal
         self._latch.set(key, payload, attachment)
         self.bus.session.put(
@@ -906,8 +980,10 @@ def get_sync(
     *,
     payload: bytes | None = None,
     timeout: float = 2.0,
+    trust: Trust | None = None,
 ) -> list[Received[Any]]:
-    """Blocking ``get`` for command-line tools (no loop): every reply, decoded."""
+    """Blocking ``get`` for command-line tools (no loop): every reply, decoded; with
+    ``trust`` only the believed ones, the newest seal per key (:class:`Newest`)."""
     replies = session.get(
         selector,
         payload=payload,
@@ -915,7 +991,13 @@ def get_sync(
         consolidation=zenoh.ConsolidationMode.NONE,
         timeout=timeout,
     )
-    return [_reply_item(type_, r) for r in replies]
+    items = [_reply_item(type_, r) for r in replies]
+    if trust is None:
+        return items
+    picked = Newest(trust)
+    for item in items:
+        picked.offer(item)
+    return picked.items()
 
 
 def json_payload(msg: msgspec.Struct | dict[str, Any] | list[Any] | None) -> bytes:

@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "fleet.run_cli",  # run --config FILE --only COMPONENTS
     "fleet.record_cli",  # record FILE.mcap, plot FILE.mcap --out DIR
     "fleet.dashboard_cli",  # dashboard
+    "fleet.keys_cli",  # keys new DIR
 ]
 
 

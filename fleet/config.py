@@ -169,19 +169,29 @@ class SimConfig(_Cfg):
 
 
 class SecurityConfig(_Cfg):
-    """Message seals (docs/SECURITY.md): every component of a site shares one secret key.
-    Without it nothing is sealed or checked, and any client on the bus can move robots."""
+    """Message seals (docs/SECURITY.md): each component role signs with its own key, every
+    host holds the site's public keys. Without ``keys`` nothing is sealed or checked, and any
+    client on the bus can move robots."""
 
-    key_file: str | None = None  # hex or raw bytes, >= 16 bytes, mode 0600
-    window_s: Annotated[float, msgspec.Meta(gt=0.0, le=3600.0)] = 5.0  # clock skew allowed
+    keys: str | None = None  # the site's public-key file (`cellfleet keys new DIR`: DIR/site.pub)
+    private_keys: str | None = None  # folder of the roles' <role>.key files (mode 0600)
+    window_s: Annotated[float, msgspec.Meta(gt=0.0, le=30.0)] = 5.0  # clock skew allowed
+    key_file: str | None = None  # the shared key of earlier releases: refused, with the fix
 
-    def sealer(self):
-        """The site's :class:`fleet.seal.Sealer`, or None without a key file."""
-        if self.key_file is None:
+    def sealer(self, roles=()):
+        """The :class:`fleet.seal.Sealer` of a process running ``roles``, or None without
+        keys."""
+        from common.errors import BadInput
+
+        if self.key_file is not None:
+            raise BadInput("security.key_file: one shared site key was replaced by a key per "
+                           "role: run `cellfleet keys new DIR`, then set security.keys = "
+                           '"DIR/site.pub" and security.private_keys = "DIR"')  # fmt: skip
+        if self.keys is None:
             return None
-        from fleet.seal import Sealer, load_key
+        from fleet.seal import site_sealer
 
-        return Sealer(load_key(self.key_file), window_s=self.window_s)
+        return site_sealer(self.keys, self.private_keys, roles, window_s=self.window_s)
 
 
 class FleetConfig(_Cfg):

@@ -46,6 +46,7 @@ from control.fleet_core import (
 from control.messages import (
     Assignment,
     CommandBatch,
+    ManagerHeartbeat,
     Obstacle,
     PoseBatch,
     RobotState,
@@ -98,6 +99,7 @@ class ControllerService:
         self.gate = FrameGate(self.core.settings)
         self._obstacles_version = -1
         self._assign_version = -1
+        self.live_incarnation: str | None = None  # the mission manager's, from its heartbeat
         self._gate_logged = 0
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
@@ -122,6 +124,8 @@ class ControllerService:
                                on_batch=self._on_batch)  # fmt: skip
         self.poses = self.board.per_robot
         self.assign = self.bus.latest(k.robot_assign("*"), Assignment | None, fetch=True)
+        self._heartbeat_key = k.manager_heartbeat()
+        self.heartbeat = self.bus.latest(self._heartbeat_key, ManagerHeartbeat, fetch=True)
         self.obstacles = self.bus.latest(k.obstacle("*"), Obstacle, fetch=True)
         self.cmd_pub = {r: self.bus.publisher(k.robot_cmd(r), WheelCommand, skip_unmatched=True)
                         for r in self.robots}  # fmt: skip
@@ -297,10 +301,15 @@ class ControllerService:
         """Hands the core the assignments and obstacles that changed since the last step
         (nothing to look at while neither table changed: an assignment given again is
         no change, so each is handed over once)."""
-        if self.assign.version != self._assign_version:  # (64 robots: ~30 us a frame)
-            self._assign_version = self.assign.version
+        beat = self.heartbeat.get(self._heartbeat_key)
+        live = None if beat is None else beat.incarnation
+        if self.assign.version != self._assign_version or live != self.live_incarnation:
+            self._assign_version = self.assign.version  # (64 robots: ~30 us a frame)
+            if live != self.live_incarnation:
+                log.info("mission manager %s is live", live)
+            self.live_incarnation = live
             for r in self.robots:
-                a = self.assign.get(self._assign_key[r])
+                a = self._runnable(r, live)
                 if self.core.set_assignment(r, a):
                     self._log(replay.Assign(r, a))
         if self.obstacles.version != self._obstacles_version:
@@ -310,6 +319,16 @@ class ControllerService:
             obstacles = [it.value for it in items if it.value is not None]
             self.core.set_obstacles(obstacles)
             self._log(replay.Obstacles(obstacles))
+
+    def _runnable(self, rid: int, live: str | None) -> Assignment | None:
+        """Robot ``rid``'s assignment if the live manager incarnation made it; any other
+        (a previous life's, or one served again by someone) is not run: None."""
+        key = self._assign_key[rid]
+        a = self.assign.get(key)
+        if a is not None and (live is None or a.incarnation != live):
+            self.bus.refuse(key, "not_live")
+            return None
+        return a
 
     # -- safety ------------------------------------------------------------------------
     async def _watchdog(self) -> None:

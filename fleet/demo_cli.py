@@ -125,6 +125,18 @@ def _free_port(port: int, what: str = "the dashboard is on ") -> int:
     return free
 
 
+def write_demo_keys(out: Path, sealer) -> Path:
+    """This run's public keys in ``out`` (mode 0600; a previous run's file is replaced), so
+    client commands can verify what the demo says (``--keys``)."""
+    from fleet.seal import PUBLIC_KEYS_FILE, public_keys_text, write_private
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = (out / PUBLIC_KEYS_FILE).resolve()
+    path.unlink(missing_ok=True)
+    write_private(path, public_keys_text(sealer))
+    return path
+
+
 async def _demo(args, settings) -> int:
     from fleet.bus import Bus
     from fleet.lifecycle import Service
@@ -137,7 +149,11 @@ async def _demo(args, settings) -> int:
     scn = demo_scenario(args.robots, args.duration)
     wall0 = time.perf_counter()
     with session(settings) as s:
-        bus = Bus(s, settings.site, sealer=Sealer.random())  # only this process holds the key
+        sealer = Sealer.random()  # only this process holds the private keys
+        bus = Bus(s, settings.site, sealer=sealer)
+        keys_file = write_demo_keys(args.out, sealer)
+        print(f"cellfleet demo: its public keys are in {keys_file}; for the client commands "
+              f"of another terminal:\n  export CELLFLEET_KEYS={keys_file}", file=sys.stderr)
         fleet = build_fleet(bus, scn, fps=args.fps, radio=not args.no_radio)
         submitter = MissionSubmitter(bus, fleet, scn)
         extra = []

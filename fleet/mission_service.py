@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import sys
 import time
 from collections import deque
@@ -35,7 +36,14 @@ import msgspec
 
 from common.errors import BadInput
 from common.keys import spec
-from control.messages import CameraInfo, FleetState, MissionState, RobotState
+from control.messages import (
+    Assignment,
+    CameraInfo,
+    FleetState,
+    ManagerHeartbeat,
+    MissionState,
+    RobotState,
+)
 from control.missions import DEFAULT_FAIL_AFTER_S, REJECTED_ID, MissionManager, Outbox
 from fleet import config as fleet_config
 from fleet.bus import Bus, Inbox, Received, Request
@@ -49,6 +57,7 @@ BATCH = 64  # samples handled per loop iteration before yielding to the other co
 PUBLISH_BATCH = 256  # mission states published per loop iteration (a backlog waits its turn)
 INBOX_SIZE = 1024  # submissions waiting; beyond it a PUT is answered rate_limited at once
 LOG_PER_S = 20.0  # rejection log lines per second; the rest are counted and summarised
+HEARTBEAT_S = 1.0  # s between two heartbeats (the incarnation's)
 
 
 class _LogBudget:
@@ -92,6 +101,10 @@ class MissionService:
         self.fleet_period_s = spec("fleet_state").period_s or 0.2
         self._t_fleet = -1e18
         self._camera_version = -1
+        # this life of the manager: assignments carry it, controllers run only the live one's
+        self.incarnation = os.urandom(8).hex()
+        self._beats = self._assigned = 0
+        self._t_beat = -1e18
         self._log = _LogBudget()
         self._flush_soon = False
         self._pending: deque[tuple[str, MissionState | None]] = deque()  # (key, state | DELETE)
@@ -129,6 +142,8 @@ class MissionService:
         self.mission_states = self.bus.latched_table(k.mission_state("*"))
         self.assignments = self.bus.latched_table(k.robot_assign("*"))
         self.fleet = self.bus.publisher(k.fleet_state(), FleetState, latched=True)
+        self.heartbeat = self.bus.publisher(k.manager_heartbeat(), ManagerHeartbeat, latched=True)
+        self._beat()  # before any assignment: a controller learns who is live first
         self.bus.serve(k.missions(), self._on_query)
         on_fleet_stop(self.bus, self.name, self._stop_all)
         for rid in sorted(self.manager.robots):  # safety: nothing runs from a previous life
@@ -238,7 +253,23 @@ class MissionService:
             self._flush(now)
             if time.monotonic() - self._t_fleet >= self.fleet_period_s:  # a real-time rate
                 self._publish_fleet(now)
+            if time.monotonic() - self._t_beat >= HEARTBEAT_S:
+                self._beat()
             await asyncio.sleep(self.tick_s)
+
+    def _beat(self) -> None:
+        self._t_beat = time.monotonic()
+        self._beats += 1
+        self.heartbeat.put(ManagerHeartbeat(incarnation=self.incarnation, seq=self._beats,
+                                            t=self.clock()))  # fmt: skip
+
+    def _stamped(self, assignment: Assignment | None) -> Assignment | None:
+        """``assignment`` as this incarnation's, numbered (None, "no mission", as it is)."""
+        if assignment is None:
+            return None
+        self._assigned += 1
+        return msgspec.structs.replace(assignment, incarnation=self.incarnation,
+                                       version=self._assigned)  # fmt: skip
 
     # -- outputs ------------------------------------------------------------------------
 
@@ -254,7 +285,7 @@ class MissionService:
         of thousands never holds the loop for long."""
         k = self.bus.keys
         for rid, assignment in out.assignments.items():
-            self.assignments.put(k.robot_assign(rid), assignment)
+            self.assignments.put(k.robot_assign(rid), self._stamped(assignment))
         for state in out.missions:
             if state.status != "rejected" or self._log.take():
                 log.info(

@@ -114,9 +114,10 @@ def frame_record(
     jpeg: bytes, attachment: bytes | None, cam: str, recv_t: float
 ) -> tuple[bytes, float]:
     """(CompressedImage JSON, capture time) of one camera frame."""
+    from fleet.seal import extra_of
     from vision.sources import frame_meta
 
-    t, _seq = frame_meta(attachment, recv_t)
+    t, _seq = frame_meta(extra_of(attachment), recv_t)
     ns = _ns(t)
     msg = {
         "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},

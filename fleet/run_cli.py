@@ -83,10 +83,10 @@ def _serve(args: argparse.Namespace) -> int:
     only = parse_only(args.only)
     cfg, settings = load_checked(args, only)  # bad config: exit 2 before anything opens
     robots = parse_robots(getattr(args, "robots", None), cfg)
-    sealer = cfg.security.sealer()
+    sealer = cfg.security.sealer(only)  # bad keys: exit 2 before anything opens
     if sealer is None:
         logging.getLogger("cellfleet.run").warning(
-            "no [security] key_file: messages are not sealed, so any client on the bus can "
+            "no [security] keys: messages are not signed, so any client on the bus can "
             "command robots (see docs/SECURITY.md)"
         )
     if args.check:

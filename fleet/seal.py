@@ -1,98 +1,210 @@
-"""Seals: every message a cellfleet component publishes carries an HMAC of the site key.
+"""Seals: every message a cellfleet component acts on is signed by the role that writes it.
 
-Whatever else reaches the bus, only holders of the site key can make a pose, command,
-assignment, state or obstacle that a component acts on, and a recorded message cannot be
-replayed. This holds even where the router applies no access control (docs/SECURITY.md).
+Each component role (vision, controller, missions, radio, world) signs with its own Ed25519
+key; every host and operator holds the site's public keys, one file listing them per role
+(docs/SECURITY.md). So a client can verify and cannot forge, and a stolen vision key cannot
+sign an assignment: a seal counts only when its role is one that writes that kind of key
+(:func:`writers`, from the role table of ``fleet.acl``).
 
-A seal is the zenoh attachment of the sample::
+A seal is the zenoh attachment of the sample, optionally followed by unsealed-kind metadata
+(``extra``, e.g. a camera frame's ``{t, seq}``), which the signature covers too::
 
-    magic "CS1" | sender (8 random bytes per bus) | counter (u64) | time (f64, sender's wall
-    clock) | MAC: HMAC-SHA256(key, header | put/delete | key expression | payload)[:16]
+    magic "CS2" | role (u8) | sender (8 random bytes per process) | counter (u64) |
+    time (f64, sender's wall clock) | Ed25519 signature (64) | extra
 
-A receiver accepts a live sample when the MAC is right, its time is within ``window_s`` of
-the receiver's clock, and its counter is above the last one it took from that sender on that
-key. A latched value fetched with a ``get`` is checked by its MAC only (it may be old by
-design). Verification state is per subscription, so two readers of a sample both take it.
+    signed: header | "P" or "D" | key expression | 0 | len(extra) (u32) | extra |
+            SHA-256(payload)
+
+A receiver accepts a live sample when the signature is right for a writing role, its time is
+within ``window_s`` of the receiver's clock, and its counter is above the last one it took
+from that sender on that key. A latched value fetched with a ``get`` is re-sealed by the
+answering queryable, so it too must be recent (``fleet.bus``). Verification state is per
+subscription, so two readers of a sample both take it.
 """
 
 from __future__ import annotations
 
 import hashlib
-import hmac
 import itertools
 import os
+import re
+import stat
 import struct
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import (
+    Ed25519PrivateKey,
+    Ed25519PublicKey,
+)
+from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 
 from common.errors import BadInput
 
-MAGIC = b"CS1"
-_HEADER = struct.Struct("<3s8sQd")
-MAC_LEN = 16
-SEAL_LEN = _HEADER.size + MAC_LEN
+MAGIC = b"CS2"
+_HEADER = struct.Struct("<3sB8sQd")
+SIG_LEN = 64
+SEAL_LEN = _HEADER.size + SIG_LEN
 DEFAULT_WINDOW_S = 5.0
-MIN_KEY_BYTES = 16
+MAX_WINDOW_S = 30.0  # a wider window lets a captured value be replayed for longer
+MAX_KEY_FILE = 4096  # bytes; a key file is ~100
+# The roles that sign, by the number their seals carry (wire format: append, never reorder).
+SIGNING_ROLES = ("vision", "controller", "missions", "radio", "world")
+PUBLIC_KEYS_FILE = "site.pub"
+_HEX64 = re.compile(r"[0-9a-fA-F]{64}")
+# Public keys that verify forged signatures (small-order points): never a role's key.
+_DEGENERATE = {bytes(32), b"\x01" + bytes(31), b"\xec" + b"\xff" * 30 + b"\x7f"}
+
+
+@cache
+def writers(kind: str) -> frozenset[str]:
+    """The roles whose seal counts on keys of ``kind``: those that put or serve it."""
+    from fleet.acl import ROLES
+
+    return frozenset(
+        r.name for r in ROLES.values() if r.name in SIGNING_ROLES and kind in r.put + r.serve
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class SealInfo:
+    """What a valid seal says: who made it, in which order, when, and what it carries."""
+
+    role: str
+    sender: bytes
+    counter: int
+    t: float
+    extra: bytes
 
 
 class Sealer:
-    """Makes and checks seals with one site key (thread-safe)."""
+    """Signs with the roles this process runs and checks with the site's public keys
+    (thread-safe). ``signing`` maps role -> private key; a client's sealer has none."""
 
     def __init__(
         self,
-        key: bytes,
+        public: Mapping[str, Ed25519PublicKey],
+        signing: Mapping[str, Ed25519PrivateKey] | None = None,
         *,
         window_s: float = DEFAULT_WINDOW_S,
         clock: Callable[[], float] = time.time,
     ) -> None:
-        if len(key) < MIN_KEY_BYTES:
-            raise ValueError(f"seal key: at least {MIN_KEY_BYTES} bytes")
-        self._key = key
+        if not 0.0 < window_s <= MAX_WINDOW_S:
+            raise ValueError(f"security.window_s: {window_s} s, must be in (0, {MAX_WINDOW_S}]")
+        self.public = dict(public)
+        self.signing = dict(signing or {})
+        for role, private in self.signing.items():
+            if role not in SIGNING_ROLES:
+                raise ValueError(f"{role!r} is not a signing role ({', '.join(SIGNING_ROLES)})")
+            if _raw(private.public_key()) != _raw(self.public.get(role)):
+                raise BadInput(f"the private key of {role} does not match the site's public key")
         self.sender = os.urandom(8)
         self.window_s = window_s
         self.clock = clock
         self._counter = itertools.count(1)
         self._lock = threading.Lock()
+        self._checked: OrderedDict[bytes, tuple[str, bool, bytes, bytes, tuple]] = OrderedDict()
 
     @classmethod
-    def random(cls, **kw) -> Sealer:
-        """A key nobody else has: for one process that runs every component (the demo)."""
-        return cls(os.urandom(32), **kw)
+    def random(cls, roles: Iterable[str] = SIGNING_ROLES, **kw) -> Sealer:
+        """Keys nobody else has, every role's: for one process that runs every component."""
+        signing = {r: Ed25519PrivateKey.generate() for r in roles}
+        return cls({r: k.public_key() for r, k in signing.items()}, signing, **kw)
 
-    def _mac(self, header: bytes, deleted: bool, key: str, payload: bytes) -> bytes:
-        h = hmac.new(self._key, header, hashlib.sha256)
-        h.update(b"D" if deleted else b"P")
-        h.update(key.encode())
-        h.update(b"\0")
-        h.update(payload)
-        return h.digest()[:MAC_LEN]
+    def role_for(self, kind: str) -> str | None:
+        """The role this process signs ``kind`` with (None: it holds none that writes it)."""
+        for role in self.signing:
+            if role in writers(kind):
+                return role
+        return None
 
-    def seal(self, key: str, payload: bytes, *, deleted: bool = False) -> bytes:
-        """The attachment that vouches for ``payload`` on ``key``."""
+    def seal(
+        self, kind: str, key: str, payload: bytes, *, deleted: bool = False, extra: bytes = b""
+    ) -> bytes:
+        """The attachment that vouches for ``payload`` on ``key`` (a key of ``kind``)."""
+        role = self.role_for(kind)
+        if role is None:
+            raise ValueError(f"{key}: this process holds no key of a role that writes {kind} "
+                             f"({', '.join(sorted(writers(kind))) or 'none'})")  # fmt: skip
         with self._lock:
             counter = next(self._counter)
-        header = _HEADER.pack(MAGIC, self.sender, counter, self.clock())
-        return header + self._mac(header, deleted, key, payload)
+        header = _HEADER.pack(MAGIC, SIGNING_ROLES.index(role), self.sender, counter,
+                              self.clock())  # fmt: skip
+        signature = self.signing[role].sign(_message(header, deleted, key, payload, extra))
+        return header + signature + extra
 
     def check(
-        self, key: str, payload: bytes, attachment: bytes | None, *, deleted: bool = False
-    ) -> tuple[str | None, tuple[bytes, int, float] | None]:
-        """(problem or None, (sender, counter, time)) — the MAC only; freshness is
-        :class:`Freshness`'s job."""
-        if attachment is None or len(attachment) != SEAL_LEN:
+        self, kind: str, key: str, payload: bytes, attachment: bytes | None, *,
+        deleted: bool = False,
+    ) -> tuple[str | None, SealInfo | None]:  # fmt: skip
+        """(problem or None, what the seal says): the signature only; freshness is
+        :class:`Freshness`'s job. A sample that several readers of this process check (the
+        radios' batch) is verified once."""
+        if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] != MAGIC:
             return "unsealed", None
+        signature = attachment[_HEADER.size : SEAL_LEN]
+        with self._lock:
+            memo = self._checked.get(signature)
+        if memo is not None and memo[:4] == (key, deleted, payload, attachment):
+            problem, info = memo[4]
+        else:
+            problem, info = self._verify(key, payload, attachment, deleted)
+            with self._lock:
+                self._checked[signature] = (key, deleted, payload, attachment, (problem, info))
+                while len(self._checked) > 64:
+                    self._checked.popitem(last=False)
+        if info is not None and info.role not in writers(kind):
+            return "wrong_role", None  # (after the memo: it is per signature, not per kind)
+        return problem, info
+
+    def _verify(
+        self, key: str, payload: bytes, attachment: bytes, deleted: bool
+    ) -> tuple[str | None, SealInfo | None]:
         header = attachment[: _HEADER.size]
-        magic, sender, counter, t = _HEADER.unpack(header)
-        if magic != MAGIC:
-            return "unsealed", None
-        if not hmac.compare_digest(
-            attachment[_HEADER.size :], self._mac(header, deleted, key, payload)
-        ):
+        _magic, role_no, sender, counter, t = _HEADER.unpack(header)
+        if role_no >= len(SIGNING_ROLES):
+            return "unknown_role", None
+        role = SIGNING_ROLES[role_no]
+        public = self.public.get(role)
+        if public is None:
+            return "unknown_role", None
+        extra = attachment[SEAL_LEN:]
+        try:
+            public.verify(attachment[_HEADER.size : SEAL_LEN],
+                          _message(header, deleted, key, payload, extra))  # fmt: skip
+        except InvalidSignature:
             return "bad_seal", None
-        return None, (sender, counter, t)
+        return None, SealInfo(role, sender, counter, t, extra)
+
+    def recent(self, t: float) -> bool:
+        """``t`` (a seal's time) is within the window of this clock."""
+        return abs(self.clock() - t) <= self.window_s
+
+
+def _message(header: bytes, deleted: bool, key: str, payload: bytes, extra: bytes) -> bytes:
+    return b"".join((header, b"D" if deleted else b"P", key.encode(), b"\0",
+                     struct.pack("<I", len(extra)), extra,
+                     hashlib.sha256(payload).digest()))  # fmt: skip
+
+
+def extra_of(attachment: bytes | None) -> bytes | None:
+    """What follows a seal in an attachment (all of it when there is no seal)."""
+    if attachment is not None and len(attachment) >= SEAL_LEN and attachment[:3] == MAGIC:
+        return attachment[SEAL_LEN:]
+    return attachment
+
+
+def sender_of(attachment: bytes | None) -> bytes | None:
+    """The sender id of a seal (check the seal first: this reads, it does not verify)."""
+    if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] != MAGIC:
+        return None
+    return _HEADER.unpack(attachment[: _HEADER.size])[2]
 
 
 class Freshness:
@@ -106,41 +218,159 @@ class Freshness:
         self._lock = threading.Lock()
 
     def accept(
-        self, key: str, payload: bytes, attachment: bytes | None, *, deleted: bool
+        self, kind: str, key: str, payload: bytes, attachment: bytes | None, *, deleted: bool
     ) -> str | None:
         """None when the sample is to be taken, else why not (``unsealed``, ``bad_seal``,
-        ``stale``, ``replayed``)."""
-        problem, info = self.sealer.check(key, payload, attachment, deleted=deleted)
+        ``wrong_role``, ``unknown_role``, ``stale``, ``replayed``)."""
+        problem, info = self.sealer.check(kind, key, payload, attachment, deleted=deleted)
         if problem is not None:
             return problem
-        sender, counter, t = info
-        if abs(self.sealer.clock() - t) > self.sealer.window_s:
+        if not self.sealer.recent(info.t):
             return "stale"
-        slot = (sender, key)
+        slot = (info.sender, key)
         with self._lock:
             last = self._last.get(slot)
-            if last is not None and counter <= last:
+            if last is not None and info.counter <= last:
                 return "replayed"
-            self._last[slot] = counter
+            self._last[slot] = info.counter
             self._last.move_to_end(slot)
             while len(self._last) > self._max:
                 self._last.popitem(last=False)
         return None
 
 
-def load_key(path: str | Path) -> bytes:
-    """The site key from a file (hex or raw bytes, at least 16 bytes); BadInput names it."""
+# ------------------------------------------------------------------------------ key files
+
+
+def _raw(public: Ed25519PublicKey | None) -> bytes | None:
+    return None if public is None else public.public_bytes(Encoding.Raw, PublicFormat.Raw)
+
+
+def read_key_file(path: str | Path, what: str, *, private: bool) -> str:
+    """The text of a key file, refused (BadInput naming ``what``) unless it is a regular file
+    of at most 4 KiB and, for a private key, readable by its owner only. Opened without
+    blocking, so a FIFO or a device is refused, not read."""
     p = Path(path)
     try:
-        data = p.read_bytes().strip()
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY)
     except OSError as exc:
-        raise BadInput(f"security.key_file: cannot read {p}: {exc.strerror or exc}") from exc
+        raise BadInput(f"{what}: cannot read {p}: {exc.strerror or exc}") from exc
     try:
-        key = bytes.fromhex(data.decode("ascii"))
-    except (UnicodeDecodeError, ValueError):
-        key = data
-    if len(key) < MIN_KEY_BYTES:
-        raise BadInput(
-            f"security.key_file: {p} holds {len(key)} bytes, at least {MIN_KEY_BYTES} needed"
-        )
-    return key
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise BadInput(f"{what}: {p} is not a regular file")
+        if st.st_size > MAX_KEY_FILE:
+            raise BadInput(f"{what}: {p} is {st.st_size} bytes, a key file is at most "
+                           f"{MAX_KEY_FILE}")  # fmt: skip
+        if private and st.st_mode & 0o077:
+            raise BadInput(f"{what}: {p} is readable by others (mode "
+                           f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 {p}")  # fmt: skip
+        data = os.read(fd, MAX_KEY_FILE + 1)
+    finally:
+        os.close(fd)
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError:
+        raise BadInput(f"{what}: {p} is not a cellfleet key file (not text)") from None
+
+
+def _hex_key(text: str, what: str) -> bytes:
+    if not _HEX64.fullmatch(text):
+        raise BadInput(f"{what}: not a key (64 hex digits expected)")
+    raw = bytes.fromhex(text)
+    if len(set(raw)) <= 1:
+        raise BadInput(f"{what}: a degenerate key (every byte the same)")
+    return raw
+
+
+def load_private_key(path: str | Path, role: str) -> Ed25519PrivateKey:
+    """Role ``role``'s signing key: a file of one line, 64 hex digits (the Ed25519 seed)."""
+    what = f"security.private_keys: {role}"
+    lines = [ln.strip() for ln in read_key_file(path, what, private=True).splitlines()]
+    body = [ln for ln in lines if ln and not ln.startswith("#")]
+    if len(body) != 1:
+        raise BadInput(f"{what}: {path} must hold one key line, it holds {len(body)}")
+    return Ed25519PrivateKey.from_private_bytes(_hex_key(body[0], f"{what} ({path})"))
+
+
+def load_public_keys(path: str | Path) -> dict[str, Ed25519PublicKey]:
+    """The site's public keys: ``role = "<64 hex digits>"`` lines (comments with ``#``)."""
+    what = "keys"
+    text = read_key_file(path, what, private=False)
+    keys: dict[str, Ed25519PublicKey] = {}
+    for n, raw_line in enumerate(text.splitlines(), 1):
+        line = raw_line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        role, eq, value = (part.strip() for part in line.partition("="))
+        where = f"{what}: {path}:{n}"
+        if not eq or role not in SIGNING_ROLES:
+            raise BadInput(f"{where}: expected `<role> = \"<hex>\"` with a role of "
+                           f"{', '.join(SIGNING_ROLES)}")  # fmt: skip
+        if role in keys:
+            raise BadInput(f"{where}: {role} is listed twice")
+        raw = _hex_key(value.strip('"'), f"{where} ({role})")
+        if raw in _DEGENERATE:
+            raise BadInput(f"{where} ({role}): a degenerate public key")
+        keys[role] = Ed25519PublicKey.from_public_bytes(raw)
+    if not keys:
+        raise BadInput(f"{what}: {path} lists no role's key")
+    return keys
+
+
+def new_site_keys(folder: str | Path, roles: Iterable[str] = SIGNING_ROLES) -> Path:
+    """Writes ``<role>.key`` (mode 0600) for each role and the public-key file; returns the
+    latter's path. Never overwrites a key."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    roles = list(roles)
+    taken = [out / f"{r}.key" for r in roles if (out / f"{r}.key").exists()]
+    if taken or (out / PUBLIC_KEYS_FILE).exists():
+        raise BadInput(f"keys new: {taken[0] if taken else out / PUBLIC_KEYS_FILE} exists "
+                       "(a site's keys are never overwritten: choose an empty folder)")  # fmt: skip
+    lines = ["# cellfleet public keys, one per role: give this file to every host and operator"]
+    for role in roles:
+        private = Ed25519PrivateKey.generate()
+        seed = private.private_bytes_raw().hex()
+        write_private(out / f"{role}.key", f"# cellfleet {role} signing key: keep it 0600\n"
+                                            f"{seed}\n")  # fmt: skip
+        lines.append(f'{role} = "{_raw(private.public_key()).hex()}"')
+    write_private(out / PUBLIC_KEYS_FILE, "\n".join(lines) + "\n")
+    return out / PUBLIC_KEYS_FILE
+
+
+def public_keys_text(sealer: Sealer) -> str:
+    """The public-key file of ``sealer``'s roles (the demo writes it for its clients)."""
+    lines = ["# cellfleet public keys, one per role (this demo's own, new each run)"]
+    lines += [f'{role} = "{_raw(key).hex()}"' for role, key in sealer.public.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_private(path: Path, text: str) -> None:
+    """Creates ``path`` readable by its owner only (0600 from the first byte)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+
+
+def site_sealer(
+    public_keys: str | Path,
+    private_keys: str | Path | None,
+    roles: Iterable[str],
+    *,
+    window_s: float = DEFAULT_WINDOW_S,
+) -> Sealer:
+    """The sealer of a process running ``roles``: the site's public keys, and from the
+    folder ``private_keys`` the signing key of each of those roles that signs."""
+    public = load_public_keys(public_keys)
+    signing = {}
+    for role in roles:
+        if role not in SIGNING_ROLES:
+            continue
+        if private_keys is None:
+            raise BadInput(f"security.private_keys: {role} signs its messages: name the "
+                           "folder of its key (cellfleet keys new DIR)")  # fmt: skip
+        signing[role] = load_private_key(Path(private_keys) / f"{role}.key", role)
+        if role not in public:
+            raise BadInput(f"keys: {public_keys} has no key for {role}")
+    return Sealer(public, signing, window_s=window_s)

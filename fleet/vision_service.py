@@ -23,6 +23,7 @@ import numpy as np
 from common.errors import BadInput
 from control.messages import CameraInfo, Obstacle, Pose, PoseBatch
 from fleet.bus import RAW, Bus
+from fleet.seal import extra_of
 from vision.estimation import EstimatorConfig
 from vision.pipeline import VisionStep, tracker_for
 from vision.sources import SourceError, decode_jpeg, frame_meta, open_source
@@ -137,7 +138,7 @@ class VisionService:
             item = self.frames_in.items.get(key)
             if item is None:
                 continue
-            t, seq = frame_meta(item.attachment, self.clock())
+            t, seq = frame_meta(extra_of(item.attachment), self.clock())
             seq = last_seq + 1 if seq is None else seq
             if seq <= last_seq:
                 continue

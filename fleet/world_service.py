@@ -98,6 +98,7 @@ class WorldService:
                 self.radio_url, addresses=list(self.radio_addresses),
                 on_wheels=WheelsToWorld(self.bus, self.world, self.radio_addresses).on_wheels,
             ).start()
+        self._frame_key = k.camera_frame(self.cam)
         self._pub = self.bus._track(
             self.bus.session.declare_publisher(
                 k.camera_frame(self.cam),
@@ -153,7 +154,9 @@ class WorldService:
         if not ok:  # pragma: no cover - OpenCV cannot fail on a valid uint8 image
             log.error("JPEG encoding failed for frame %d", self.seq)
             return
-        self._pub.put(jpeg, attachment=frame_attachment(t, self.seq))
+        meta = frame_attachment(t, self.seq)
+        seal = self.bus.seal(self._frame_key, jpeg, extra=meta)  # the meta after it
+        self._pub.put(jpeg, attachment=meta if seal is None else seal)
 
     def _render_jpeg(self, t: float) -> tuple[bool, bytes]:
         image = self.world.frame(t)

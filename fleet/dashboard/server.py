@@ -54,6 +54,7 @@ from fleet.dashboard.model import (
     robot_row,
 )
 from fleet.poses import PoseBoard
+from fleet.seal import extra_of
 from vision.sources import frame_meta
 
 log = logging.getLogger("cellfleet.dashboard")
@@ -168,7 +169,7 @@ class Dashboard:
         if not item.ok or not item.payload:
             return
         self.frames_in += 1
-        t, seq = frame_meta(item.attachment, time.time())
+        t, seq = frame_meta(extra_of(item.attachment), time.time())
         self.frame_meta = {"t": t, "seq": seq}
         for page in self.pages:
             if page.frame_acked:

@@ -448,8 +448,8 @@ def test_the_role_table_gives_each_role_its_job_and_each_kind_one_owner():
         ),
         "controller": ({"robot_cmd", "controller_cmds", "robot_state"}, {"robot_state"}),
         "missions": (
-            {"robot_assign", "mission_state", "fleet_state"},
-            {"robot_assign", "mission_state", "fleet_state", "missions"},
+            {"robot_assign", "mission_state", "fleet_state", "manager_heartbeat"},
+            {"robot_assign", "mission_state", "fleet_state", "manager_heartbeat", "missions"},
         ),
         "radio": ({"radio_state"}, {"radio_state"}),
         "world": ({"camera_frame"}, set()),

@@ -195,3 +195,47 @@ def test_one_forged_pose_with_a_huge_seq_stops_nothing(demo):
     assert min(per_robot.values()) >= 15, per_robot  # 20 fps: every robot still commanded
     tracking = [s for s in watch.since(t0 + 0.5) if s["rid"] in (1, 2, 3)]
     assert tracking and all(s["mode"] not in ("lost", "stopped") for s in tracking)
+
+
+def _frame_meta(attachment: bytes) -> dict:
+    """``{t, seq}`` of a frame as a plain client reads it: the JSON after the seal, if any."""
+    return json.loads(attachment[attachment.index(b"{") :])
+
+
+def test_forged_camera_frames_do_not_steer_vision(demo):
+    """A keyless client re-puts every real frame shifted 150 px with ``seq + 10**6``, once
+    with a plain attachment and once keeping the frame's own seal: vision must go on
+    tracking the real frames (no pose of a forged frame number, none 150 px off)."""
+    import cv2
+    import numpy as np
+
+    z, watch, _ = demo
+    lock = threading.Lock()
+    real: list[tuple[bytes, bytes]] = []
+
+    def on_frame(s: zenoh.Sample) -> None:
+        with lock:
+            real.append((s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else b""))
+
+    sub = z.declare_subscriber(f"{P}/camera/cam0/frame", on_frame)
+    t0 = time.monotonic()
+    sent = 0
+    while time.monotonic() - t0 < 4.0:
+        with lock:
+            batch, real[:] = list(real), []
+        for jpeg, att in batch:
+            meta = _frame_meta(att)
+            image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            shifted = cv2.imencode(".jpg", np.roll(image, 150, axis=1))[1].tobytes()
+            forged = json.dumps({"t": meta["t"], "seq": meta["seq"] + 10**6}).encode()
+            z.put(f"{P}/camera/cam0/frame", shifted, attachment=forged)
+            seal = att[: att.index(b"{")]  # the real frame's seal kept, the meta changed
+            z.put(f"{P}/camera/cam0/frame", shifted, attachment=seal + forged)
+            sent += 2
+        time.sleep(0.01)
+    sub.undeclare()
+    poses = [p for p in watch.since(t0, "poses") if "seq" in p]
+    assert sent >= 40, sent
+    assert poses and max(p["seq"] for p in poses) < 10**6, "vision tracked a forged frame"
+    late = [p for p in watch.since(t0 + 2.0, "poses") if p.get("rid") == 1]
+    assert late, "vision stopped publishing robot 1's poses"

@@ -14,7 +14,7 @@ import time
 import msgspec
 import pytest
 
-from control.messages import Assignment, Pose, RobotState, WheelCommand
+from control.messages import Assignment, ManagerHeartbeat, Pose, RobotState, WheelCommand
 from control.specs import CircleSpec, Mission
 from fleet.bus import Bus
 from fleet.controller_service import ControllerService, RobotSetup
@@ -22,6 +22,9 @@ from fleet.lifecycle import Service
 from fleet.session import free_tcp_endpoint, loopback, session
 
 SITE = "ctl"
+
+
+LIVE = "manager-under-test"
 
 
 @pytest.fixture
@@ -42,6 +45,11 @@ async def rig():
         assign = {r: test.publisher(test.keys.robot_assign(r), Assignment | None, latched=True)
                   for r in (1, 2)}  # fmt: skip
         poses = {r: test.publisher(test.keys.robot_pose(r), Pose) for r in (1, 2)}
+        # the test plays the mission manager: its incarnation is the live one
+        beat = test.publisher(test.keys.manager_heartbeat(), ManagerHeartbeat, latched=True)
+        beat.put(ManagerHeartbeat(incarnation=LIVE, seq=1, t=time.time()))
+        hb = ctrl.heartbeat
+        await hb.wait_for(lambda: hb.get(test.keys.manager_heartbeat()) is not None, 5.0, "beat")
         yield {"test": test, "ctrl": ctrl, "service": service, "task": task, "cmds": cmds,
                "states": states, "assign": assign, "poses": poses}  # fmt: skip
         if not task.done():
@@ -52,7 +60,7 @@ async def rig():
 def circle(rid: int) -> Assignment:
     m = Mission(id=f"c{rid}", robots=[rid],
                 trajectory=CircleSpec(center=(640.0, 360.0), radius=75.0, omega=0.2))  # fmt: skip
-    return Assignment(rid=rid, mission=m, t_start=time.time())
+    return Assignment(rid=rid, mission=m, t_start=time.time(), incarnation=LIVE)
 
 
 async def feed_poses(rig, rids, seconds: float, fps: float = 20.0, start_seq: int = 0) -> int:
@@ -292,3 +300,25 @@ async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(r
     await asyncio.sleep(0.1)
     assert [s.mode for s in published] == ["stopped", "stopped"], [
         (s.rid, s.mode) for s in published]  # fmt: skip
+
+
+async def test_an_assignment_of_another_manager_incarnation_is_never_run(rig):
+    """A previous life's assignment (or one served again by someone) is not run: only the
+    live incarnation's, the one of the manager's heartbeat."""
+    old = msgspec.structs.replace(circle(1), incarnation="a-previous-life")
+    rig["assign"][1].put(old)
+    await feed_poses(rig, (1,), 1.0)
+    st = rig["states"]
+    key1 = rig["test"].keys.robot_state(1)
+    assert st.get(key1).mission_id is None and st.get(key1).mode == "idle"
+    assert all(c.u_left == 0 and c.u_right == 0 for c in drain(rig) if c.rid == 1)
+    assert rig["ctrl"].bus.refused.get("not_live", 0) >= 1
+    rig["assign"][1].put(circle(1))  # the live manager's: run
+    seq = await feed_poses(rig, (1,), 1.0)
+    await st.wait_for(lambda: st.get(key1).mission_id == "c1", 3.0, "the live assignment")
+    # the manager restarts: its new incarnation's heartbeat, and the old life's assignment
+    # stays latched until the new manager rewrites it: not run from the first beat on
+    beat = rig["test"].publisher(rig["test"].keys.manager_heartbeat(), ManagerHeartbeat)
+    beat.put(ManagerHeartbeat(incarnation="the-next-life", seq=1, t=time.time()))
+    await feed_poses(rig, (1,), 1.0, start_seq=seq)
+    await st.wait_for(lambda: st.get(key1).mission_id is None, 3.0, "the old life's stop")

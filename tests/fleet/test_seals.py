@@ -10,21 +10,29 @@ import math
 import time
 
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from control.fleet_core import CoreSettings, FrameGate
 from control.messages import FleetState, Obstacle, Pose
 from fleet.bus import Bus
-from fleet.seal import Freshness, Sealer, load_key
+from fleet.seal import Freshness, Sealer
 from fleet.session import free_tcp_endpoint, loopback, session
 from fleet.vision_service import VisionService
 
 SITE = "sealtest"
-KEY = bytes(range(32))
+PRIVATE = {r: Ed25519PrivateKey.generate() for r in ("vision", "controller", "missions")}
+PUBLIC = {r: k.public_key() for r, k in PRIVATE.items()}
+
+
+def sealer(*roles: str, **kw) -> Sealer:
+    """A process running ``roles``: their private keys, every role's public key."""
+    return Sealer(PUBLIC, {r: PRIVATE[r] for r in roles}, **kw)
 
 
 @pytest.fixture
 async def trio():
-    """``a`` and ``b`` hold the site key; ``x`` is a stranger on the same bus."""
+    """``a`` (a controller) and ``b`` (vision and the mission manager) hold the site's
+    keys; ``x`` is a stranger on the same bus."""
     ep = free_tcp_endpoint()
     with (
         session(loopback(ep, listen=True, site=SITE)) as sa,
@@ -32,8 +40,8 @@ async def trio():
         session(loopback(ep, listen=False, site=SITE)) as sx,
     ):
         a, b, x = (
-            Bus(sa, SITE, sealer=Sealer(KEY)),
-            Bus(sb, SITE, sealer=Sealer(KEY)),
+            Bus(sa, SITE, sealer=sealer("controller")),
+            Bus(sb, SITE, sealer=sealer("vision", "missions")),
             Bus(sx, SITE),
         )
         yield a, b, x
@@ -53,30 +61,50 @@ async def routes(waiter: Bus, *declarers: Bus) -> None:
 
 def test_seal_roundtrip_tamper_replay_and_staleness():
     clock = [1000.0]
-    s = Sealer(KEY, clock=lambda: clock[0])
-    key = "cellfleet/lab/robot/1/cmd"
-    att = s.seal(key, b"{}")
-    fresh = Freshness(Sealer(KEY, clock=lambda: clock[0]))
-    assert fresh.accept(key, b"{}", att, deleted=False) is None
-    assert fresh.accept(key, b"{}", att, deleted=False) == "replayed"
-    assert Freshness(s).accept(key, b"{ }", att, deleted=False) == "bad_seal"  # payload changed
-    assert Freshness(s).accept("cellfleet/lab/robot/2/cmd", b"{}", att, deleted=False) == "bad_seal"
-    assert Freshness(s).accept(key, b"{}", att, deleted=True) == "bad_seal"  # a put is no delete
-    assert Freshness(Sealer(bytes(32))).accept(key, b"{}", att, deleted=False) == "bad_seal"
-    assert Freshness(s).accept(key, b"{}", None, deleted=False) == "unsealed"
+    s = sealer("controller", clock=lambda: clock[0])
+    key, kind = "cellfleet/lab/robot/1/cmd", "robot_cmd"
+    att = s.seal(kind, key, b"{}")
+    fresh = Freshness(sealer(clock=lambda: clock[0]))  # a reader: no private key at all
+    assert fresh.accept(kind, key, b"{}", att, deleted=False) is None
+    assert fresh.accept(kind, key, b"{}", att, deleted=False) == "replayed"
+
+    def check(*args, deleted=False, by=s):
+        return Freshness(by).accept(*args, deleted=deleted)
+
+    assert check(kind, key, b"{ }", att) == "bad_seal"  # payload changed
+    assert check(kind, "cellfleet/lab/robot/2/cmd", b"{}", att) == "bad_seal"
+    assert check(kind, key, b"{}", att, deleted=True) == "bad_seal"  # a put is no delete
+    other = {r: Ed25519PrivateKey.generate().public_key() for r in PUBLIC}
+    assert check(kind, key, b"{}", att, by=Sealer(other)) == "bad_seal"  # another site
+    assert check(kind, key, b"{}", None) == "unsealed"
+    assert check(kind, key, b"{}", att[:-1] + bytes([att[-1] ^ 1])) == "bad_seal"
     clock[0] += 60.0
-    assert Freshness(s).accept(key, b"{}", att, deleted=False) == "stale"
-    assert Freshness(s).accept(key, b"{}", s.seal(key, b"{}"), deleted=False) is None
+    assert check(kind, key, b"{}", att) == "stale"
+    assert check(kind, key, b"{}", s.seal(kind, key, b"{}")) is None
 
 
-def test_key_files_must_hold_enough_bytes(tmp_path):
-    (tmp_path / "k").write_text(KEY.hex() + "\n")
-    assert load_key(tmp_path / "k") == KEY
-    (tmp_path / "short").write_text("abcd")
-    with pytest.raises(ValueError, match="at least 16"):
-        load_key(tmp_path / "short")
-    with pytest.raises(ValueError, match="cannot read"):
-        load_key(tmp_path / "missing")
+def test_a_role_signs_only_its_own_kinds():
+    """A stolen vision key cannot make an assignment, a command or a state."""
+    vision = sealer("vision")
+    assert vision.role_for("robot_assign") is None
+    with pytest.raises(ValueError, match="no key of a role that writes robot_assign"):
+        vision.seal("robot_assign", "cellfleet/lab/robot/1/assign", b"null")
+    # a valid vision signature presented on an assignment key: the role does not write it
+    key = "cellfleet/lab/robot/1/assign"
+    header = vision.seal("robot_pose", key, b"null")  # (signed by vision, over that key)
+    reader = Freshness(sealer())
+    assert reader.accept("robot_assign", key, b"null", header, deleted=False) == "wrong_role"
+    assert reader.accept("robot_pose", key, b"null", header, deleted=False) is None
+
+
+def test_the_extra_of_a_seal_is_signed_too():
+    s = sealer("vision")
+    key, kind = "cellfleet/lab/camera/cam0/poses", "camera_poses"
+    att = s.seal(kind, key, b"{}", extra=b'{"t": 1.0, "seq": 7}')
+    reader = sealer()
+    assert reader.check(kind, key, b"{}", att)[1].extra == b'{"t": 1.0, "seq": 7}'
+    forged = att[:-3] + b"99}"  # a higher seq in the same seal
+    assert reader.check(kind, key, b"{}", forged)[0] == "bad_seal"
 
 
 async def test_only_sealed_fresh_samples_reach_a_sealed_subscriber(trio):
@@ -90,7 +118,7 @@ async def test_only_sealed_fresh_samples_reach_a_sealed_subscriber(trio):
     forged = json.dumps({"rid": 1, "cam": "cam0", "seq": 2, "t": time.time(), "x": 999.0,
                          "y": 1.0, "phi": 0.0}).encode()  # fmt: skip
     x.session.put(k.robot_pose(1), forged)  # no seal
-    x.session.put(k.robot_pose(1), forged, attachment=b"CS1" + bytes(40))  # a made-up seal
+    x.session.put(k.robot_pose(1), forged, attachment=b"CS2" + bytes(89))  # a made-up seal
     x.session.put(k.robot_pose("*"), forged)  # a wildcard
     await asyncio.sleep(0.3)
     assert poses.get(k.robot_pose(1)).x == 10.0
