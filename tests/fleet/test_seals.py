@@ -7,15 +7,22 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
+import msgspec
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from common.errors import BadInput
 from control.fleet_core import CoreSettings, FrameGate
 from control.messages import FleetState, Obstacle, Pose
 from fleet.bus import Bus
-from fleet.seal import Freshness, Sealer
+from fleet.config import SecurityConfig
+from fleet.seal import Freshness, Sealer, load_public_keys, new_site_keys, site_sealer
 from fleet.session import free_tcp_endpoint, loopback, session
 from fleet.vision_service import VisionService
 
@@ -213,3 +220,115 @@ def test_the_frame_gate_believes_no_single_jump_and_resyncs():
     gate.reset()  # the source restarted (its liveliness token came back)
     assert gate.newest([1], 1.25) == 1
     assert not math.isnan(gate.t_last)
+
+
+# --------------------------------------------------------------------------- key files
+
+
+@pytest.fixture
+def site_keys(tmp_path):
+    public = new_site_keys(tmp_path / "keys")
+    return public, public.parent
+
+
+def test_a_site_s_keys_load_and_sign_for_their_roles_only(site_keys):
+    public, folder = site_keys
+    s = site_sealer(public, folder, ["vision", "controller", "operator"])
+    assert sorted(s.signing) == ["controller", "vision"]  # people's roles sign nothing
+    assert oct((folder / "vision.key").stat().st_mode & 0o777) == "0o600"
+    att = s.seal("robot_pose", "cellfleet/lab/robot/1/pose", b"{}")
+    client = Sealer(load_public_keys(public))  # verifies, cannot sign
+    assert client.check("robot_pose", "cellfleet/lab/robot/1/pose", b"{}", att)[0] is None
+    with pytest.raises(ValueError):
+        client.seal("robot_pose", "cellfleet/lab/robot/1/pose", b"{}")
+    with pytest.raises(BadInput, match="never overwritten"):
+        new_site_keys(folder)
+
+
+@pytest.mark.parametrize(
+    ("make", "reason"),
+    [
+        (lambda p: p.chmod(0o666), "readable by others"),
+        (lambda p: p.chmod(0o640), "readable by others"),
+        (lambda p: p.write_text("00" * 32 + "\n"), "degenerate"),
+        (lambda p: p.write_text("ab" * 16 + "\n"), "64 hex digits"),  # a 16-byte key
+        (lambda p: p.write_text("zz" * 32 + "\n"), "64 hex digits"),
+        (lambda p: p.write_text("# only\n# comments\n"), "one key line"),
+        (lambda p: p.write_bytes(b"\xff" * 64), "not text"),
+        (lambda p: p.write_text("# padding\n" * 500 + "ab" * 32), "at most 4096"),
+    ],
+)
+def test_a_bad_private_key_file_is_refused_with_one_line(site_keys, make, reason):
+    public, folder = site_keys
+    make(folder / "vision.key")
+    with pytest.raises(BadInput, match=reason) as err:
+        site_sealer(public, folder, ["vision"])
+    assert "\n" not in str(err.value) and "vision" in str(err.value)
+
+
+def test_devices_fifos_and_links_to_them_are_refused_unread(site_keys, tmp_path):
+    """/dev/zero was read until MemoryError and a FIFO blocked for ever: neither is read."""
+    public, folder = site_keys
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for path in (Path("/dev/zero"), fifo, tmp_path):
+        (folder / "vision.key").unlink()
+        (folder / "vision.key").symlink_to(path)
+        with pytest.raises(BadInput, match="not a regular file"):
+            site_sealer(public, folder, ["vision"])
+    with pytest.raises(BadInput, match="not a regular file"):
+        load_public_keys(fifo)
+
+
+def test_a_bad_public_key_file_is_refused(site_keys, tmp_path):
+    public, folder = site_keys
+    bad = tmp_path / "bad.pub"
+    for text, reason in (
+        ('vision = "' + "00" * 32 + '"', "degenerate"),
+        ('vision = "01' + "00" * 31 + '"', "degenerate"),  # the identity point
+        ('pilot = "' + "ab" * 32 + '"', "expected"),
+        ("# nothing\n", "lists no role"),
+        (public.read_text() + public.read_text().splitlines()[1], "listed twice"),
+    ):
+        bad.write_text(text)
+        with pytest.raises(BadInput, match=reason):
+            load_public_keys(bad)
+    other = new_site_keys(tmp_path / "other")  # another site's private key: refused
+    (folder / "vision.key").unlink()
+    (folder / "vision.key").write_bytes((other.parent / "vision.key").read_bytes())
+    (folder / "vision.key").chmod(0o600)
+    with pytest.raises(BadInput, match="does not match"):
+        site_sealer(public, folder, ["vision"])
+
+
+def test_the_window_is_at_most_30_s():
+    with pytest.raises(ValueError, match="window_s"):
+        Sealer(PUBLIC, window_s=3600.0)
+    with pytest.raises(msgspec.ValidationError, match="window_s"):
+        msgspec.convert({"window_s": 3600.0}, SecurityConfig)
+    assert Sealer(PUBLIC, window_s=30.0).window_s == 30.0
+
+
+@pytest.mark.parametrize(
+    ("spoil", "needle"),
+    [
+        (lambda folder: (folder / "missions.key").chmod(0o644), "readable by others"),
+        (lambda folder: (folder / "missions.key").write_text("00" * 32), "degenerate"),
+        (lambda folder: None, "window_s"),
+    ],
+)
+def test_cellfleet_run_refuses_bad_keys_with_one_line_and_exit_2(site_keys, tmp_path, spoil,
+                                                                 needle):  # fmt: skip
+    public, folder = site_keys
+    spoil(folder)
+    window = 3600.0 if needle == "window_s" else 5.0
+    cfg = tmp_path / "fleet.toml"
+    cfg.write_text(f'[security]\nkeys = "{public}"\nprivate_keys = "{folder}"\n'
+                   f"window_s = {window}\n")  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "fleet.cli", "run", "--config", str(cfg), "--only", "missions",
+         "--check"], capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert needle in lines[0]
