@@ -54,6 +54,7 @@ SEAL_LEN = _HEADER.size + SIG_LEN
 DEFAULT_WINDOW_S = 5.0
 MAX_WINDOW_S = 30.0  # a wider window lets a captured value be replayed for longer
 MAX_KEY_FILE = 4096  # bytes; a key file is ~100
+MEMO_ENTRIES = 512  # signatures made or checked lately: a step's states and batches fit
 # The roles that sign, by the number their seals carry (wire format: append, never reorder).
 SIGNING_ROLES = ("vision", "controller", "missions", "radio", "world")
 PUBLIC_KEYS_FILE = "site.pub"
@@ -137,7 +138,11 @@ class Sealer:
         header = _HEADER.pack(MAGIC, SIGNING_ROLES.index(role), self.sender, counter,
                               self.clock())  # fmt: skip
         signature = self.signing[role].sign(_message(header, deleted, key, payload, extra))
-        return header + signature + extra
+        attachment = header + signature + extra
+        # this process's own readers of it (a radio beside the controller) need not verify
+        info = SealInfo(role, self.sender, counter, _HEADER.unpack(header)[4], extra)
+        self._remember(signature, (key, deleted, payload, attachment, (None, info)))
+        return attachment
 
     def check(
         self, kind: str, key: str, payload: bytes, attachment: bytes | None, *,
@@ -145,7 +150,7 @@ class Sealer:
     ) -> tuple[str | None, SealInfo | None]:  # fmt: skip
         """(problem or None, what the seal says): the signature only; freshness is
         :class:`Freshness`'s job. A sample that several readers of this process check (the
-        radios' batch) is verified once."""
+        radios' batch) is verified once, and one this process sealed not at all."""
         if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] != MAGIC:
             return "unsealed", None
         signature = attachment[_HEADER.size : SEAL_LEN]
@@ -155,13 +160,16 @@ class Sealer:
             problem, info = memo[4]
         else:
             problem, info = self._verify(key, payload, attachment, deleted)
-            with self._lock:
-                self._checked[signature] = (key, deleted, payload, attachment, (problem, info))
-                while len(self._checked) > 64:
-                    self._checked.popitem(last=False)
+            self._remember(signature, (key, deleted, payload, attachment, (problem, info)))
         if info is not None and info.role not in writers(kind):
             return "wrong_role", None  # (after the memo: it is per signature, not per kind)
         return problem, info
+
+    def _remember(self, signature: bytes, entry: tuple) -> None:
+        with self._lock:
+            self._checked[signature] = entry
+            while len(self._checked) > MEMO_ENTRIES:
+                self._checked.popitem(last=False)
 
     def _verify(
         self, key: str, payload: bytes, attachment: bytes, deleted: bool
