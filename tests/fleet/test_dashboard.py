@@ -7,9 +7,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import re
-import shutil
 import subprocess
 import sys
 import time
@@ -17,19 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from playwright.sync_api import Page, sync_playwright
+from playwright.sync_api import Page
 
 from fleet.session import free_tcp_endpoint
 
 ROBOTS = 4
-
-
-def chromium() -> str:
-    """The Chromium to drive: $CELLFLEET_CHROMIUM, else Debian's ``chromium``."""
-    path = os.environ.get("CELLFLEET_CHROMIUM") or shutil.which("chromium") or shutil.which(
-        "chromium-browser")  # fmt: skip
-    assert path, "the dashboard tests need Chromium: apt-get install chromium"
-    return path
 
 
 def _start(args: list[str], tmp: Path, name: str) -> tuple[subprocess.Popen, str]:
@@ -69,16 +59,6 @@ def demo(tmp_path_factory) -> Iterator[dict]:
         yield {"url": url, "endpoint": endpoint, "tmp": tmp}
     finally:
         _stop(proc)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=chromium(), args=["--no-sandbox"])
-        try:
-            yield b
-        finally:
-            b.close()
 
 
 @pytest.fixture
