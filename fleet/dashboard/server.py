@@ -15,21 +15,31 @@ cameras, radios) and serves ``static/`` with aiohttp. Each browser holds one Web
 An ``observer`` dashboard (its zenoh user is an observer, or ``--read-only``) serves a page
 without actions and refuses them. A page's message that is not JSON, too big, of an unknown
 type or sent too often is answered with an error naming what is wrong; nothing else stops.
+
+The page has no login: whoever reaches it acts with the dashboard's zenoh user. So the
+server answers only the host names it serves (127.0.0.1, localhost, ``--host``, each
+``--allow-host``): any other ``Host`` (a DNS-rebound name) gets 421. A socket opens only for
+the page's own origin, ``http://<a served name>:<port>``: a page of another site (which a
+browser lets open a socket anywhere) gets 403. Refusals are counted (``refused``) and logged
+sparsely; the refused request's answer says what was refused and how to allow it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import json
 import logging
+import re
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from aiohttp import WSMsgType, web
+from aiohttp import WSMsgType, hdrs, web
 
 from common.errors import BadInput
 from common.keys import check_chunk, spec
@@ -58,30 +68,105 @@ from vision.sources import frame_meta
 
 log = logging.getLogger("cellfleet.dashboard")
 
-STATIC = Path(__file__).parent / "static"
-STATE_HZ = 10.0  # state messages per second to each page
+# The limits, in one place.
+MAX_SOCKETS = 32  # page sockets open at once, all pages together (the next upgrade: 503)
+SERVER_ACTIONS_PER_S = 20.0  # actions per second taken from all pages together (refill)
+SERVER_ACTIONS_BURST = 40  # actions taken at once from all pages together (bucket size)
+ACTIONS_PER_S = 5.0  # actions per second taken from one page (refill)
+ACTIONS_BURST = 10  # actions taken at once from one page (bucket size)
+HEADER_TIMEOUT_S = 10.0  # seconds a connection has to send a request's headers, then closed
 MAX_MESSAGE = 256 * 1024  # bytes of one message from a page (a mission of 10000 points fits)
-ACTIONS_PER_S = 5.0  # actions a page may send per second (a burst of 10)
-MISSIONS_SHOWN = 50
+STATE_HZ = 10.0  # state messages per second to each page
+MISSIONS_SHOWN = 50  # missions in a state message (open ones first, then the newest)
+REFUSALS_LOGGED = 3  # refusals of one reason logged one by one; then every REFUSALS_EVERY-th
+REFUSALS_EVERY = 1000  # (the count of each reason is on Dashboard.refused, always)
+
+STATIC = Path(__file__).parent / "static"
+LOOPBACK_NAMES = ("127.0.0.1", "localhost")  # always served: the machine itself
+_WILDCARDS = {"", "0.0.0.0", "::"}  # a --host that binds every address names no host
+_LABEL = r"[a-z0-9_](?:[a-z0-9_-]{0,61}[a-z0-9_])?"
+_DNS_NAME = re.compile(rf"{_LABEL}(?:\.{_LABEL})*", re.ASCII)
+_HOST_HEADER = re.compile(r"(?:\[(?P<v6>[0-9a-f:.]+)\]|(?P<name>[^:\[\]]+))(?::[0-9]*)?", re.ASCII)
 
 
-@dataclass(eq=False)  # one per socket: identity is its equality (a set member)
-class _Page:
-    """One open page: its socket, whether it has drawn the last frame, its action budget."""
+class TokenBucket:
+    """``rate`` tokens a second, up to ``burst``: an action takes one or is refused."""
 
-    ws: web.WebSocketResponse
-    frame_acked: bool = True
-    tokens: float = 10.0
-    t_tokens: float = field(default_factory=time.monotonic)
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float]) -> None:
+        self.rate, self.burst, self.clock = rate, float(burst), clock
+        self.tokens = self.burst
+        self.t = clock()
 
-    def take_token(self) -> bool:
-        now = time.monotonic()
-        self.tokens = min(10.0, self.tokens + (now - self.t_tokens) * ACTIONS_PER_S)
-        self.t_tokens = now
+    def take(self) -> bool:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + max(0.0, now - self.t) * self.rate)
+        self.t = now
         if self.tokens < 1.0:
             return False
         self.tokens -= 1.0
         return True
+
+
+@dataclass(eq=False)  # one per socket: identity is its equality (a set member)
+class _Page:
+    """One open page: its socket, its action budget, whether it has drawn the last frame."""
+
+    ws: web.WebSocketResponse
+    budget: TokenBucket
+    frame_acked: bool = True
+
+
+def host_literal(name: str) -> str | None:
+    """``name`` as the server compares it (lower case; an IPv6 address without brackets), or
+    None if it is not a host name or an IP address."""
+    n = name.strip().lower()
+    if n.startswith("[") and n.endswith("]"):
+        n = n[1:-1]
+    try:
+        return str(ipaddress.ip_address(n))
+    except ValueError:
+        pass
+    return n if len(n) <= 253 and _DNS_NAME.fullmatch(n) else None
+
+
+def served_hosts(host: str, allow: Iterable[str] = ()) -> frozenset[str]:
+    """The host names a dashboard bound to ``host`` answers: 127.0.0.1, localhost, ``host``
+    itself (unless it is a wildcard such as 0.0.0.0) and each of ``allow``; BadInput names a
+    bad ``--allow-host``."""
+    names = set(LOOPBACK_NAMES)
+    if host not in _WILDCARDS and (own := host_literal(host)) is not None:
+        names.add(own)
+    for name in allow:
+        n = host_literal(name) if isinstance(name, str) else None
+        if n is None:
+            raise BadInput(f"--allow-host: {name!r} is not a host name or an IP address "
+                           "(no port, no scheme: e.g. lab-pc or 192.168.1.20)")  # fmt: skip
+        names.add(n)
+    return frozenset(names)
+
+
+def host_of(header: str) -> str | None:
+    """The name part of a ``Host`` header (``lab-pc:8080`` -> ``lab-pc``, ``[::1]:80`` ->
+    ``::1``), as :func:`host_literal` gives it; None if malformed."""
+    m = _HOST_HEADER.fullmatch(header.strip().lower())
+    if m is None:
+        return None
+    if m["v6"] is not None:
+        try:
+            return str(ipaddress.IPv6Address(m["v6"]))
+        except ValueError:
+            return None
+    return host_literal(m["name"])
+
+
+def _in_url(name: str) -> str:
+    """A host name as a URL writes it (an IPv6 address in brackets)."""
+    return f"[{name}]" if ":" in name else name
+
+
+def _shown(value: str, limit: int = 80) -> str:
+    """A header's value quoted for a log line or an answer, cut to ``limit`` characters."""
+    return repr(value if len(value) <= limit else value[:limit] + "...")
 
 
 class Dashboard:
@@ -98,11 +183,21 @@ class Dashboard:
         read_only: bool = False,
         params: ControllerParams | None = None,
         announce: bool = True,
+        allow_hosts: Iterable[str] = (),
+        header_timeout_s: float = HEADER_TIMEOUT_S,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.bus, self.host, self.port = bus, host, port
         self.read_only = read_only
         self.params = params or ControllerParams()
         self.announce = announce
+        self.hosts = served_hosts(host, allow_hosts)  # names a request's Host may give
+        self.origins: frozenset[str] = frozenset()  # the page's own origins, once bound
+        self.header_timeout_s = header_timeout_s
+        self.clock = clock  # of the action budgets (a test moves its own)
+        self.actions = TokenBucket(SERVER_ACTIONS_PER_S, SERVER_ACTIONS_BURST, clock)
+        self.refused = dict.fromkeys(("host", "origin", "sockets", "actions", "page_actions"), 0)
+        self.sockets_open = 0  # upgrades accepted and not yet ended (pages or not)
         self.pages: set[_Page] = set()
         self.frame_meta: dict[str, Any] = {}
         self.frames_in = 0
@@ -125,13 +220,17 @@ class Dashboard:
         self.cameras = self.bus.latest(k.camera_info("*"), CameraInfo, fetch=True)
         self.radios = self.bus.latest(k.radio_state("*"), RadioState, fetch=True)
         self.bus.subscribe(k.camera_frame("*"), bytes, self._on_frame)
-        app = web.Application(client_max_size=MAX_MESSAGE)
+        app = web.Application(client_max_size=MAX_MESSAGE, middlewares=[self._served_host])
         app.add_routes([
             web.get("/", self._index),
             web.get("/ws", self._socket),
             web.static("/static", STATIC, show_index=False),
         ])  # fmt: skip
-        self._runner = web.AppRunner(app, access_log=None)
+        # keepalive_timeout: since aiohttp 3.14.4 its timer also runs from the connection's
+        # start until a whole request head has arrived, so it is the header deadline too
+        # (and the idle time between two requests of a connection; a socket's handler runs
+        # past it). pyproject asks for that aiohttp; test_dashboard_origin checks it.
+        self._runner = web.AppRunner(app, access_log=None, keepalive_timeout=self.header_timeout_s)
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port)
         try:
@@ -140,7 +239,12 @@ class Dashboard:
             await self._runner.cleanup()
             raise BadInput(f"--port: cannot listen on {self.host}:{self.port}: {exc}") from exc
         port = self._runner.addresses[0][1]
-        self.url = f"http://{self.host}:{port}/"
+        self.bound_port = port
+        # a browser leaves the default port out of an origin
+        self.origins = frozenset(f"http://{_in_url(n)}{p}" for n in self.hosts
+                                 for p in ((f":{port}", "") if port == 80 else (f":{port}",)))  # fmt: skip
+        shown = "127.0.0.1" if self.host in _WILDCARDS else host_literal(self.host) or self.host
+        self.url = f"http://{_in_url(shown)}:{port}/"
         if self.announce:
             mode = " (read-only: observer)" if self.read_only else ""
             print(f"cellfleet dashboard: {self.url}{mode}", flush=True)
@@ -247,15 +351,78 @@ class Dashboard:
             del self._paths[old]
         return out
 
+    # -- who may ask ---------------------------------------------------------------------
+
+    def _count(self, reason: str, text: str) -> None:
+        """Counts a refusal; logs the first few of each reason, then every 1000th."""
+        n = self.refused[reason] = self.refused[reason] + 1
+        if n <= REFUSALS_LOGGED or n % REFUSALS_EVERY == 0:
+            more = f" (then every {REFUSALS_EVERY}th is logged)" if n == REFUSALS_LOGGED else ""
+            log.warning("dashboard refused %s #%d: %s%s", reason, n, text, more)
+
+    def _refuse(self, reason: str, status: int, text: str) -> web.Response:
+        """A counted refusal, answered with ``text``: what was refused, how to allow it."""
+        self._count(reason, text)
+        return web.Response(status=status, text=f"{status} {text}\n", headers={
+            "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff"})  # fmt: skip
+
+    @web.middleware
+    async def _served_host(self, request: web.Request, handler) -> web.StreamResponse:
+        """Every route, the static files too: a request must name a host served here (a
+        DNS-rebound name reaches this port with the attacker's name in its Host)."""
+        given = request.headers.getall(hdrs.HOST, [])
+        if len(given) != 1:
+            what = "no Host header" if not given else "more than one Host header"
+            return self._refuse("host", 421, f"Misdirected Request: {what}; this dashboard "
+                                f"answers requests for {self._names()} only")  # fmt: skip
+        name = host_of(given[0])
+        if name not in self.hosts:
+            how = (f"start the dashboard with --allow-host {name}" if name is not None
+                   else f"it answers requests for {self._names()} only")  # fmt: skip
+            return self._refuse("host", 421, f"Misdirected Request: host {_shown(given[0])} is "
+                                f"not served here; {how}")  # fmt: skip
+        return await handler(request)
+
+    def _names(self) -> str:
+        return ", ".join(sorted(self.hosts))
+
+    def _origin_refusal(self, request: web.Request) -> web.Response | None:
+        """A socket opens only for the page's own origin: any page a browser shows may open
+        a socket to any address, and only its Origin header tells which page it is."""
+        given = request.headers.getall(hdrs.ORIGIN, [])
+        if len(given) == 1 and given[0] in self.origins:
+            return None
+        own = f"http://{_in_url(host_of(request.host) or '127.0.0.1')}:{self.bound_port}"
+        what = (f"origin {_shown(given[0])}" if len(given) == 1
+                else "a request with no Origin header" if not given else "several Origins")  # fmt: skip
+        return self._refuse("origin", 403, f"Forbidden: {what} may not open the dashboard's "
+                            f"socket; only its own page ({own}/) may. To open the page under "
+                            "another name, start the dashboard with --allow-host NAME and "
+                            f"browse http://NAME:{self.bound_port}/")  # fmt: skip
+
     # -- pages -> bus -------------------------------------------------------------------
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
-    async def _socket(self, request: web.Request) -> web.WebSocketResponse:
+    async def _socket(self, request: web.Request) -> web.StreamResponse:
+        refusal = self._origin_refusal(request)
+        if refusal is not None:
+            return refusal
+        if self.sockets_open >= MAX_SOCKETS:
+            return self._refuse("sockets", 503, f"Service Unavailable: too many open dashboard "
+                                f"pages ({MAX_SOCKETS} at most); close one and reload this "
+                                "one")  # fmt: skip
+        self.sockets_open += 1  # before the first await: concurrent upgrades count in order
+        try:
+            return await self._serve_page(request)
+        finally:
+            self.sockets_open -= 1
+
+    async def _serve_page(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE, heartbeat=20.0)
         await ws.prepare(request)
-        page = _Page(ws)
+        page = _Page(ws, TokenBucket(ACTIONS_PER_S, ACTIONS_BURST, self.clock))
         self.pages.add(page)
         av = self.params.avoidance
         await ws.send_str(json.dumps({
@@ -294,8 +461,15 @@ class Dashboard:
             return _error(req, "type", f"unknown message type {kind!r}")
         if self.read_only:
             return _error(req, "type", "this dashboard is read-only (observer): no actions")
-        if not page.take_token():
-            return _error(req, "type", f"too many actions: at most {ACTIONS_PER_S:g} a second")
+        if not page.budget.take():
+            detail = f"too many actions: at most {ACTIONS_PER_S:g} a second"
+            self._count("page_actions", detail)
+            return _error(req, "type", detail)
+        if not self.actions.take():
+            detail = (f"too many actions: the dashboard takes at most {SERVER_ACTIONS_PER_S:g} "
+                      "a second from all its pages together")  # fmt: skip
+            self._count("actions", detail)
+            return _error(req, "type", detail)
         try:
             if kind == "submit":
                 return await self._submit(req, msg.get("mission"))
