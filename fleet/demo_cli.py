@@ -84,6 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the web dashboard's port on 127.0.0.1 (default 8080; a free one if taken)",
     )  # fmt: skip
     demo.add_argument("--no-dashboard", action="store_true", help="no web dashboard")
+    from fleet.dashboard_cli import add_allow_host_arg
+
+    add_allow_host_arg(demo)
     demo.set_defaults(func=_run)
 
 
@@ -100,6 +103,9 @@ def _run(args: argparse.Namespace) -> int:
         raise BadInput("--fps: must be between 1 and 60")
     if not 0 <= args.dashboard_port <= 65535:
         raise BadInput("--dashboard-port: must be 0..65535")
+    from fleet.dashboard.server import served_hosts
+
+    served_hosts("127.0.0.1", args.allow_host)  # a bad --allow-host before the fleet starts
     listen = tuple(args.listen) or (_default_listen(),)
     settings = ZenohSettings(mode="peer", listen=listen, site=args.site)
     return asyncio.run(_demo(args, settings))
@@ -146,7 +152,8 @@ async def _demo(args, settings) -> int:
             from fleet.dashboard.server import Dashboard
 
             port = _free_port(args.dashboard_port)
-            extra.append(Dashboard(bus, port=port, params=scn.controller_params()))
+            extra.append(Dashboard(bus, port=port, params=scn.controller_params(),
+                                   allow_hosts=args.allow_host))
             title += f" — dashboard http://127.0.0.1:{port}/"
         view = StatusView(bus, [r.id for r in scn.robots], headless=args.headless, title=title)
         service = Service(
