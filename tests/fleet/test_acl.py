@@ -612,7 +612,11 @@ async def _dashboard_answers(settings: ZenohSettings, read_only: bool) -> tuple[
         dash = Dashboard(Bus(s, SITE), port=0, read_only=read_only, announce=False)
         await dash.startup()
         try:
-            async with aiohttp.ClientSession() as http, http.ws_connect(f"{dash.url}ws") as ws:
+            origin = dash.url.rstrip("/")  # the dashboard's own page
+            async with (
+                aiohttp.ClientSession() as http,
+                http.ws_connect(f"{dash.url}ws", origin=origin) as ws,
+            ):
                 hello = json.loads((await ws.receive(timeout=5)).data)
                 await ws.send_str(json.dumps({"type": "stop", "req": 1, "reason": "acl test"}))
                 while True:

@@ -192,6 +192,7 @@ async def _hostile(url: str) -> dict:
     import aiohttp
 
     ws_url = url.replace("http", "ws", 1) + "ws"
+    origin = url.rstrip("/")  # a raw client too must say it is the dashboard's own page
     answers: list[dict] = []
     sent = [
         "not json {", "[1, 2]", '{"type": 5}', '{"type": "frobnicate"}',
@@ -202,7 +203,7 @@ async def _hostile(url: str) -> dict:
         '{"type": "cancel", "req": 4, "id": {"$gt": ""}}',
     ]
     async with aiohttp.ClientSession() as http:
-        async with http.ws_connect(ws_url) as ws:
+        async with http.ws_connect(ws_url, origin=origin) as ws:
             await ws.send_bytes(b"\x00\xff binary garbage")
             for text in sent:
                 await ws.send_str(text)
@@ -212,11 +213,11 @@ async def _hostile(url: str) -> dict:
                 msg = await ws.receive(timeout=10)
                 if msg.type == aiohttp.WSMsgType.TEXT and json.loads(msg.data)["type"] == "result":
                     answers.append(json.loads(msg.data))
-        async with http.ws_connect(ws_url, max_msg_size=0) as ws:  # one message too big
+        async with http.ws_connect(ws_url, origin=origin, max_msg_size=0) as ws:  # one message too big
             await ws.send_str('{"type": "submit", "mission": "' + "x" * 400_000 + '"}')
             while (closed := await ws.receive(timeout=10)).type == aiohttp.WSMsgType.TEXT:
                 pass  # hello, states: until the server closes this socket
-        async with http.ws_connect(ws_url) as ws:  # and the dashboard still serves
+        async with http.ws_connect(ws_url, origin=origin) as ws:  # and the dashboard still serves
             kinds = set()
             while "state" not in kinds:
                 kinds.add(json.loads((await ws.receive(timeout=10)).data)["type"])
