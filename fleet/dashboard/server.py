@@ -86,7 +86,9 @@ LOOPBACK_NAMES = ("127.0.0.1", "localhost")  # always served: the machine itself
 _WILDCARDS = {"", "0.0.0.0", "::"}  # a --host that binds every address names no host
 _LABEL = r"[a-z0-9_](?:[a-z0-9_-]{0,61}[a-z0-9_])?"
 _DNS_NAME = re.compile(rf"{_LABEL}(?:\.{_LABEL})*", re.ASCII)
-_HOST_HEADER = re.compile(r"(?:\[(?P<v6>[0-9a-f:.]+)\]|(?P<name>[^:\[\]]+))(?::[0-9]*)?", re.ASCII)
+_HOST_HEADER = re.compile(  # name[:port] or [IPv6]:port
+    r"(?:\[(?P<v6>[0-9a-f:.]+)\]|(?P<name>[^:\[\]]+))(?::[0-9]*)?", re.ASCII
+)
 
 
 class TokenBucket:
@@ -240,9 +242,8 @@ class Dashboard:
             raise BadInput(f"--port: cannot listen on {self.host}:{self.port}: {exc}") from exc
         port = self._runner.addresses[0][1]
         self.bound_port = port
-        # a browser leaves the default port out of an origin
-        self.origins = frozenset(f"http://{_in_url(n)}{p}" for n in self.hosts
-                                 for p in ((f":{port}", "") if port == 80 else (f":{port}",)))  # fmt: skip
+        ports = (f":{port}", "") if port == 80 else (f":{port}",)  # (an origin omits :80)
+        self.origins = frozenset(f"http://{_in_url(n)}{p}" for n in self.hosts for p in ports)
         shown = "127.0.0.1" if self.host in _WILDCARDS else host_literal(self.host) or self.host
         self.url = f"http://{_in_url(shown)}:{port}/"
         if self.announce:
@@ -393,8 +394,10 @@ class Dashboard:
         if len(given) == 1 and given[0] in self.origins:
             return None
         own = f"http://{_in_url(host_of(request.host) or '127.0.0.1')}:{self.bound_port}"
-        what = (f"origin {_shown(given[0])}" if len(given) == 1
-                else "a request with no Origin header" if not given else "several Origins")  # fmt: skip
+        if len(given) == 1:
+            what = f"origin {_shown(given[0])}"
+        else:
+            what = "a request with no Origin header" if not given else "several Origin headers"
         return self._refuse("origin", 403, f"Forbidden: {what} may not open the dashboard's "
                             f"socket; only its own page ({own}/) may. To open the page under "
                             "another name, start the dashboard with --allow-host NAME and "

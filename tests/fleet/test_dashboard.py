@@ -213,7 +213,7 @@ async def _hostile(url: str) -> dict:
                 msg = await ws.receive(timeout=10)
                 if msg.type == aiohttp.WSMsgType.TEXT and json.loads(msg.data)["type"] == "result":
                     answers.append(json.loads(msg.data))
-        async with http.ws_connect(ws_url, origin=origin, max_msg_size=0) as ws:  # one message too big
+        async with http.ws_connect(ws_url, origin=origin, max_msg_size=0) as ws:  # too big
             await ws.send_str('{"type": "submit", "mission": "' + "x" * 400_000 + '"}')
             while (closed := await ws.receive(timeout=10)).type == aiohttp.WSMsgType.TEXT:
                 pass  # hello, states: until the server closes this socket

@@ -222,10 +222,11 @@ def test_a_page_of_another_origin_in_chromium_cannot_open_the_socket(serve, brow
         try:
             hostile = browser.new_page()
             hostile.goto(f"http://127.0.0.1:{other_port}/")
-            hostile.wait_for_function("window.events.some(e => e.startsWith('close') || e === 'message')",
-                                      timeout=30000)  # fmt: skip
+            settled = "window.events.some(e => e.startsWith('close') || e === 'message')"
+            hostile.wait_for_function(settled, timeout=30000)  # refused, or (before) served
             events = hostile.evaluate("window.events")
             assert "open" not in events and "message" not in events, events
+            assert any(e.startswith("close") for e in events), events
             assert served.dash.refused["origin"] == 1
             hostile.close()
 
@@ -260,6 +261,28 @@ def test_a_page_of_another_origin_in_chromium_cannot_open_the_socket(serve, brow
     assert [v["reason"] for _, _, v in stops.items] == ["stop-all button"]
     assert [json.loads(q) for q in queries] == [MISSION]
     assert served.dash.refused["origin"] == 1 and served.dash.refused["host"] == 0
+
+
+def test_a_rebound_name_in_chromium_gets_a_page_saying_why_and_how_to_allow_it(
+    serve, browser, rebound_name
+):
+    refusing = serve()
+    allowing = serve(allow_hosts=[rebound_name])
+    pg = browser.new_page()
+    try:
+        answer = pg.goto(f"http://{rebound_name}:{refusing.port}/")
+        assert answer is not None and answer.status == 421
+        shown = pg.inner_text("body")
+        assert f"host '{rebound_name}:{refusing.port}' is not served here" in shown, shown
+        assert f"--allow-host {rebound_name}" in shown, shown
+        assert refusing.dash.refused["host"] >= 1  # (and the browser's favicon.ico)
+        # the same name allowed: the page loads and its socket opens (its Origin is its own)
+        pg.goto(f"http://{rebound_name}:{allowing.port}/")
+        pg.wait_for_function("document.getElementById('link').textContent === 'connected'",
+                             timeout=30000)  # fmt: skip
+        assert allowing.dash.refused == dict.fromkeys(allowing.dash.refused, 0)
+    finally:
+        pg.close()
 
 
 def test_a_socket_upgrade_is_accepted_only_from_the_dashboards_own_origin(serve):
@@ -478,8 +501,8 @@ def test_allow_host_is_an_option_of_demo_and_dashboard(capsys):
         assert "--allow-host NAME" in capsys.readouterr().out
         assert main([command, "--allow-host", "no/such host"]) == 2
         assert "--allow-host" in capsys.readouterr().err
-    assert server.served_hosts("0.0.0.0", ["Lab-PC", "[::1]"]) == {"127.0.0.1", "localhost", "lab-pc",
-                                                            "::1"}  # fmt: skip
+    served = server.served_hosts("0.0.0.0", ["Lab-PC", "[::1]"])
+    assert served == {"127.0.0.1", "localhost", "lab-pc", "::1"}  # not the wildcard
     assert server.served_hosts("::1", []) == {"127.0.0.1", "localhost", "::1"}
     with pytest.raises(BadInput):
         server.served_hosts("127.0.0.1", ["attacker.example:80"])
