@@ -267,7 +267,6 @@ def test_a_rebound_name_in_chromium_gets_a_page_saying_why_and_how_to_allow_it(
     serve, browser, rebound_name
 ):
     refusing = serve()
-    allowing = serve(allow_hosts=[rebound_name])
     pg = browser.new_page()
     try:
         answer = pg.goto(f"http://{rebound_name}:{refusing.port}/")
@@ -277,6 +276,7 @@ def test_a_rebound_name_in_chromium_gets_a_page_saying_why_and_how_to_allow_it(
         assert f"--allow-host {rebound_name}" in shown, shown
         assert refusing.dash.refused["host"] >= 1  # (and the browser's favicon.ico)
         # the same name allowed: the page loads and its socket opens (its Origin is its own)
+        allowing = serve(allow_hosts=[rebound_name])
         pg.goto(f"http://{rebound_name}:{allowing.port}/")
         pg.wait_for_function("document.getElementById('link').textContent === 'connected'",
                              timeout=30000)  # fmt: skip
