@@ -55,6 +55,7 @@ from control.messages import (
 from control.params import ControllerParams
 from fleet.bus import Bus, Received, WaitTimeout
 from fleet.poses import PoseBoard
+from fleet.seal import sender_of
 from fleet.stops import on_fleet_stop
 
 __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
@@ -104,6 +105,7 @@ class ControllerService:
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
+        self._gate_senders: dict[str, set[bytes]] = {}  # per camera, the seal senders seen
         # the core, its gates and the pose board: one owner at a time (a batch's zenoh
         # thread, or the loop); reentrant, as the per-robot path's checks nest
         self._core = threading.RLock()
@@ -170,6 +172,14 @@ class ControllerService:
             if batch is None:
                 return
             gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
+            sender = sender_of(item.attachment) if self.bus.sealer is not None else None
+            seen = self._gate_senders.setdefault(batch.cam, set())
+            if sender is not None and sender not in seen:
+                # the first validly sealed batch of a new vision process: it numbers afresh
+                if len(seen) >= 64:
+                    seen.clear()
+                seen.add(sender)
+                gate.reset()
             if gate.newest((batch.seq,), self.clock()) is None:
                 return  # an old or unbelievable frame number
             if gate.last is not None:

@@ -332,3 +332,53 @@ def test_cellfleet_run_refuses_bad_keys_with_one_line_and_exit_2(site_keys, tmp_
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert needle in lines[0]
+
+
+async def test_a_new_sealed_vision_resets_the_controllers_gate_a_token_does_not():
+    """A restarted vision (a new sender with the vision key) numbers its frames afresh and is
+    believed at once; a stranger's batch is refused whatever its number. The controller's
+    clock stands still, so the gate's own resync after 1 s cannot be what lets it in."""
+    from control.messages import PoseBatch
+    from fleet.controller_service import ControllerService, RobotSetup
+    from fleet.lifecycle import Service
+
+    ep = free_tcp_endpoint()
+    frozen = time.time()
+    with (
+        session(loopback(ep, listen=True, site=SITE)) as sc,
+        session(loopback(ep, listen=False, site=SITE)) as s1,
+        session(loopback(ep, listen=False, site=SITE)) as s2,
+    ):
+        ctrl = ControllerService(Bus(sc, SITE, sealer=sealer("controller")), [RobotSetup(1)],
+                                 clock=lambda: frozen)  # fmt: skip
+        service = Service([ctrl], bus=ctrl.bus, grace_s=2.0)
+        task = asyncio.ensure_future(service.serve())
+        first, second = Bus(s1, SITE, sealer=sealer("vision")), Bus(s2, SITE, sealer=sealer("vision"))
+        await first.wait_alive("controller", "0")
+        await second.wait_alive("controller", "0")
+
+        pubs = {bus: bus.publisher(bus.keys.camera_poses("cam0"), PoseBatch)
+                for bus in (first, second)}  # fmt: skip
+
+        def put(bus: Bus, seq: int) -> None:
+            pubs[bus].put(PoseBatch(cam="cam0", seq=seq, t=frozen, poses=[pose(seq)]))
+
+        async def gate_at(seq: int, what: str) -> None:  # (batches are stepped off the loop)
+            deadline = time.monotonic() + 5.0
+            while not ("cam0" in ctrl._gates and ctrl._gates["cam0"].last == seq):
+                assert time.monotonic() < deadline, f"timed out waiting for {what}"
+                await asyncio.sleep(0.02)
+
+        for seq in (500, 501):
+            put(first, seq)
+        await gate_at(501, "the first vision's frames")
+        put(second, 1)  # a restarted vision: its first frame
+        await gate_at(1, "the restarted vision believed")
+        second.token("vision", "cam0")  # tokens change nothing now
+        put(first, 502)  # the old process, still about: 500 frames ahead, not believed
+        put(second, 2)
+        await gate_at(2, "the new vision's next frame")
+        service.handle_exit()
+        await asyncio.wait_for(task, 10.0)
+        for bus in (first, second):
+            bus.close()
