@@ -197,9 +197,13 @@ def test_one_forged_pose_with_a_huge_seq_stops_nothing(demo):
     assert tracking and all(s["mode"] not in ("lost", "stopped") for s in tracking)
 
 
-def _frame_meta(attachment: bytes) -> dict:
-    """``{t, seq}`` of a frame as a plain client reads it: the JSON after the seal, if any."""
-    return json.loads(attachment[attachment.index(b"{") :])
+SEAL_LEN = 92  # docs/ZENOH_API.md: a seal starts with b"CS2" and is 92 bytes long
+
+
+def _split_seal(attachment: bytes) -> tuple[bytes, dict]:
+    """(seal, ``{t, seq}``) of a frame as a plain client reads it."""
+    n = SEAL_LEN if attachment[:3] == b"CS2" else 0
+    return attachment[:n], json.loads(attachment[n:])
 
 
 def test_forged_camera_frames_do_not_steer_vision(demo):
@@ -224,12 +228,12 @@ def test_forged_camera_frames_do_not_steer_vision(demo):
         with lock:
             batch, real[:] = list(real), []
         for jpeg, att in batch:
-            meta = _frame_meta(att)
+            seal, meta = _split_seal(att)
             image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
             shifted = cv2.imencode(".jpg", np.roll(image, 150, axis=1))[1].tobytes()
             forged = json.dumps({"t": meta["t"], "seq": meta["seq"] + 10**6}).encode()
             z.put(f"{P}/camera/cam0/frame", shifted, attachment=forged)
-            seal = att[: att.index(b"{")]  # the real frame's seal kept, the meta changed
+            # the real frame's seal kept, the meta changed
             z.put(f"{P}/camera/cam0/frame", shifted, attachment=seal + forged)
             sent += 2
         time.sleep(0.01)
