@@ -557,9 +557,9 @@ class Request:
 
 
 class Newest:
-    """The believed answers of one ``get``: per key the one with the newest seal (the
-    others counted in ``superseded``), and every reply error. zenoh's threads offer; the
-    owner reads once the get is done."""
+    """The believed answers of one ``get``: per key the one with the newest value (the
+    others counted in ``superseded``), and, without keys, every reply error. zenoh's
+    threads offer; the owner reads once the get is done."""
 
     def __init__(self, trust: Trust) -> None:
         self.trust = trust
@@ -568,7 +568,10 @@ class Newest:
         self._errors: list[Received[Any]] = []
 
     def offer(self, item: Received[Any]) -> None:
-        if not item.key:  # a reply error: no key, nothing to believe or doubt
+        if not item.key:  # a reply error: it carries no seal, so with keys it is not believed
+            if self.trust.sealer is not None:
+                self.trust.refuse("<reply error>", "unsealed")
+                return
             with self._lock:
                 self._errors.append(item)
             return
