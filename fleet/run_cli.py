@@ -95,7 +95,12 @@ def _serve(args: argparse.Namespace) -> int:
               f" {where})")  # fmt: skip
         return 0
     client = settings.mode == "client"
-    signal.signal(signal.SIGTERM, _stop_before_start)  # the lifecycle takes over once open
+    # The lifecycle takes over both signals once the session is open. Until then (a client
+    # waits for its router in a blocking retry loop) a signal must stop it at once: asyncio's
+    # own SIGINT handler would only cancel the main task, which does not yield while it
+    # waits, so the first Ctrl-C would be swallowed (it installs none when one is set).
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _stop_before_start)
     return run_components(
         settings, lambda bus: build_components(bus, cfg, only, client=client, robots=robots),
         duration=args.duration,
@@ -104,7 +109,11 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _stop_before_start(signum: int, frame: object) -> None:
-    """SIGTERM while still waiting for the router: a requested stop, exit code 0."""
+    """SIGINT or SIGTERM while still waiting for the router: a requested stop, exit code 0
+    (as after the lifecycle's first signal), said on one line."""
+    logging.getLogger("cellfleet.run").info(
+        "stopped (%s) while waiting for the router", signal.Signals(signum).name
+    )
     raise SystemExit(0)
 
 

@@ -1,9 +1,12 @@
 """``cellfleet run``: a configuration the components refuse ends at once with exit code 2."""
 
+import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -134,6 +137,55 @@ def test_the_example_config_without_its_router_waits_then_stops_on_sigterm(tmp_p
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _lines(stream) -> tuple[queue.Queue, threading.Thread]:
+    """The lines of ``stream`` as they come (a reader thread): waits on them stay bounded."""
+    lines: queue.Queue = queue.Queue()
+
+    def read() -> None:
+        for line in stream:
+            lines.put(line)
+        lines.put(None)  # end of output
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    return lines, reader
+
+
+def test_the_first_sigint_while_waiting_for_the_router_stops_it_at_once(tmp_path):
+    """Ctrl-C while it waits for its router: a requested stop, like SIGTERM there (exit 0,
+    one line saying so). It used to be swallowed (asyncio's handler only cancels the main
+    task, which never yields while the session is being opened): only a second one ended
+    it, with 130."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleet.cli", "run", "--config", str(example(tmp_path)),
+         "--only", "missions"],
+        stderr=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    try:
+        (lines, reader), seen = _lines(proc.stderr), []
+        while not seen or "no zenoh router reachable" not in seen[-1]:
+            line = lines.get(timeout=60)
+            assert line is not None, seen
+            seen.append(line)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(15)  # (it never ended before, however long one waited)
+        rest = []
+        while (line := lines.get(timeout=10)) is not None:
+            rest.append(line)
+        assert rc == 0, rest
+        assert "Traceback" not in "".join(seen + rest), rest
+        assert len(rest) == 1 and "stopped (SIGINT) while waiting for the router" in rest[0], rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        reader.join(10)  # (the pipe ends with the process)
+        proc.stderr.close()
 
 
 def test_a_session_that_cannot_open_is_one_line_and_exit_1(tmp_path):
