@@ -8,7 +8,10 @@ ROI tracker around the alpha-beta predictions, and the filters' estimates are pu
 controllers learn to stop). Tracking and filtering are ``vision.pipeline.VisionStep``, the
 step the lockstep runner runs too, so a pose means the same thing in both. Decoding and
 detection run in a worker thread so the loop stays responsive; a corrupt frame is counted
-and skipped (the filters keep their state).
+and skipped (the filters keep their state). The frame numbers of the zenoh source pass the
+controllers' gate (``control.fleet_core.FrameGate``): no single frame can blind vision with
+a huge number, and a source that numbers afresh is believed after ``resync_s``, or at once
+after :meth:`VisionService.reset_frame_gate`.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common.errors import BadInput
+from control.fleet_core import CoreSettings, FrameGate
 from control.messages import CameraInfo, Obstacle, Pose, PoseBatch
 from fleet.bus import RAW, Bus
 from vision.estimation import EstimatorConfig
@@ -49,6 +53,7 @@ class VisionService:
         estimator: EstimatorConfig | None = None,
         obstacles: dict[str, tuple[float, float, float]] | None = None,
         clock: Callable[[], float] = time.time,
+        settings: CoreSettings | None = None,
     ) -> None:
         self.bus, self.cam, self.fps = bus, cam, fps
         self.width, self.height = width, height
@@ -64,6 +69,10 @@ class VisionService:
         self.static_obstacles = dict(obstacles or {})  # oid -> (x, y, radius) px, from config
         self.frames = 0
         self.frames_skipped = 0  # camera frames never tracked (newer ones came first)
+        # the zenoh source's frame numbers: the controllers' rule (``settings``: the gate's
+        # max_seq_jump and resync_s; pass the controllers' own), judged on ``clock``
+        self.frame_gate = FrameGate(settings)
+        self.frames_refused = 0  # frames whose number the gate did not believe
         self.obstacles_restored = 0
         self.corrupt = 0
         self.mirrored = False
@@ -127,24 +136,46 @@ class VisionService:
         if cap is not None:
             cap.close()
 
+    def reset_frame_gate(self) -> None:
+        """Believe the next frame's number whatever it is (a source that starts numbering
+        afresh), instead of only after ``resync_s`` without a believed frame. For the
+        check of the frames' seals: call it on the first validly sealed frame of a new
+        sender, before that frame is handed to the frame loop. On the loop (from another
+        thread: through ``bus.post``)."""
+        self.frame_gate.reset()
+
     # -- sources -----------------------------------------------------------------------
     async def _run_zenoh(self) -> None:
         key = self.bus.keys.camera_frame(self.cam)
-        last_seq = -1
+        gate, jump = self.frame_gate, self.frame_gate.settings.max_seq_jump
+        last_item = None
         while True:
             await self.frames_in.updated.wait()
             self.frames_in.updated.clear()
             item = self.frames_in.items.get(key)
-            if item is None:
+            if item is None or item is last_item:
+                continue  # (a delete, or an update that brought no new frame)
+            last_item = item
+            now = self.clock()
+            t, seq = frame_meta(item.attachment, now)
+            if seq is None:  # no usable number: the next one
+                seq = 0 if gate.last is None else gate.last + 1
+            if gate.newest((seq,), now) is None:
+                self._refused(seq)
                 continue
-            t, seq = frame_meta(item.attachment, self.clock())
-            seq = last_seq + 1 if seq is None else seq
-            if seq <= last_seq:
-                continue
-            if last_seq >= 0:
-                self.frames_skipped += seq - last_seq - 1
-            last_seq = seq
+            if gate.last is not None and gate.last < seq <= gate.last + jump:
+                self.frames_skipped += seq - gate.last - 1  # (not across a resync or reset)
+            gate.stepped(seq, now)
             await self._process(item.value, t, seq, encoded=True)
+
+    def _refused(self, seq: int) -> None:
+        """A frame whose number is not believed (behind the last one, or too far ahead):
+        counted, and logged as counts (the first few, then every 1000th)."""
+        self.frames_refused += 1
+        n = self.frames_refused
+        if n <= 3 or n % 1000 == 0:
+            log.warning("camera %s: frame number %d not believed after frame %s: skipped "
+                        "(%d so far)", self.cam, seq, self.frame_gate.last, n)  # fmt: skip
 
     async def _run_capture(self) -> None:
         """Reads the local source; a simulated camera does not pace itself, so pace it."""
