@@ -254,6 +254,7 @@ def build_components(
                 height=cam.height,
                 source=source,
                 estimator=est,
+                settings=cfg.core_settings(),  # the controllers' frame gate
             )
         )
     return comps
