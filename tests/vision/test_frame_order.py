@@ -13,6 +13,7 @@ import time
 
 import pytest
 from scenario_helpers import shipped
+from waits import until
 
 from control.fleet_core import CoreSettings
 from control.messages import PoseBatch
@@ -38,14 +39,6 @@ class Clock:
         return self.t
 
 
-async def settled(predicate, what: str) -> None:
-    """Until ``predicate()`` holds (vision's counters are plain attributes: polled)."""
-    deadline = time.monotonic() + WAIT_S
-    while not predicate():
-        assert time.monotonic() < deadline, f"timed out after {WAIT_S} s waiting for {what}"
-        await asyncio.sleep(0.005)
-
-
 class Rig:
     """A vision service, the camera feeding it, and a stranger on the same bus."""
 
@@ -66,8 +59,11 @@ class Rig:
         self.clock.t += dt
         (by or self.camera).session.put(self.key, self.jpeg,
                                         attachment=frame_attachment(self.clock.t, seq))  # fmt: skip
-        await settled(lambda: len(self.batches) or getattr(v, "frames_refused", 0) > refused,
-                      f"vision's answer to frame {seq}")  # fmt: skip
+
+        def answered() -> bool:  # (a counter: polled)
+            return len(self.batches) > 0 or getattr(v, "frames_refused", 0) > refused
+
+        await until(answered, f"vision's answer to frame {seq}", WAIT_S)
         item = self.batches.get_nowait()
         if item is None:
             return None
