@@ -122,9 +122,9 @@ class FrameGate:
     """Tells which pose sequence number is a new frame so that no single message can poison
     it: a number more than ``max_seq_jump`` ahead of the last frame stepped (a forged or
     corrupted ``seq = 10**9``) is not believed, and neither is one behind it. A source that
-    restarts (its numbers start again) is believed at once after :meth:`reset` (the shell
-    calls it when the publisher's liveliness token comes back) or after ``resync_s`` without
-    a step."""
+    restarts (its numbers start again) is believed after ``resync_s`` without a step, or at
+    once after :meth:`reset` (for a new sender whose messages are known to be genuine, e.g.
+    validly sealed: never on a liveliness token alone, which anyone can declare)."""
 
     def __init__(self, settings: CoreSettings | None = None) -> None:
         self.settings = settings or CoreSettings()

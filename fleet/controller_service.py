@@ -63,6 +63,12 @@ log = logging.getLogger("cellfleet.controller")
 STATE_DEFER_S = 0.002  # a step's states are published this long after its commands
 
 
+def _log_now(before: int, after: int) -> bool:
+    """A counter went from ``before`` to ``after``: log it? The first few, then every
+    1000th (counts, never a line per event: a stranger can make events cheaply)."""
+    return before < 3 or before // 1000 != after // 1000
+
+
 class ControllerService:
     """One component driving ``robots``; ``clock`` is wall time (capture times are wall)."""
 
@@ -98,7 +104,7 @@ class ControllerService:
         self.gate = FrameGate(self.core.settings)
         self._obstacles_version = -1
         self._assign_version = -1
-        self._gate_logged = 0
+        self.vision_tokens = 0  # vision liveliness tokens that appeared (anyone's)
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
@@ -166,7 +172,9 @@ class ControllerService:
             if batch is None:
                 return
             gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
+            refused = gate.refused
             if gate.newest((batch.seq,), self.clock()) is None:
+                self._log_refused(gate, refused, f"camera {batch.cam}")
                 return  # an old or unbelievable frame number
             if gate.last is not None:
                 self.frames_skipped += max(batch.seq - gate.last - 1, 0)
@@ -174,20 +182,26 @@ class ControllerService:
             self._step(batch.seq)
 
     async def _watch_vision(self) -> None:
-        """A vision process that (re)starts numbers its frames afresh: believe it at once."""
+        """Logs vision tokens appearing (a vision process (re)starting), as counts. A token
+        resets no frame gate: anyone on the bus can declare one. A restarted vision, which
+        numbers its frames afresh, is believed after the gate's ``resync_s`` without a step
+        (or at once after a reset by whoever can tell a new sender's frames are genuine)."""
         alive = self.bus.alive("vision")
         seen = set(alive.present)
         try:
             while True:
                 await alive.updated.wait()
                 alive.updated.clear()
-                if alive.present - seen:
-                    log.info("vision (re)started: frame numbering reset")
-                    with self._core:
-                        self.gate.reset()
-                        for gate in self._gates.values():
-                            gate.reset()
+                new = alive.present - seen
                 seen = set(alive.present)
+                if new:
+                    before = self.vision_tokens
+                    self.vision_tokens += len(new)
+                    if _log_now(before, self.vision_tokens):
+                        log.info("vision liveliness token %s appeared (%d so far); it resets "
+                                 "no frame gate (a restarted vision is believed after %.1f s "
+                                 "without a frame)", "/".join(min(new)), self.vision_tokens,
+                                 self.core.settings.resync_s)  # fmt: skip
         finally:
             alive.close()
 
@@ -225,14 +239,17 @@ class ControllerService:
 
     def _newest_seq(self) -> int | None:
         """The newest believable new frame (``control.fleet_core.FrameGate``), if any; a
-        sequence number the gate does not believe is logged (sparingly)."""
+        sequence number the gate does not believe is logged (as counts)."""
         refused = self.gate.refused
         newest = self.gate.newest(self._fresh_seqs(), self.clock())
-        if self.gate.refused > refused and self._gate_logged < 10:
-            self._gate_logged += 1
-            log.warning("a pose sequence number jumped past the last frame %s: not believed",
-                        self.gate.last)  # fmt: skip
+        self._log_refused(self.gate, refused, "robot poses")
         return newest
+
+    def _log_refused(self, gate: FrameGate, before: int, source: str) -> None:
+        """``gate`` refused numbers that jumped too far ahead since it counted ``before``."""
+        if gate.refused > before and _log_now(before, gate.refused):
+            log.warning("%s: a frame number jumped past the last frame %s: not believed "
+                        "(%d so far)", source, gate.last, gate.refused)  # fmt: skip
 
     def _frame_pending(self) -> bool:
         with self._core:

@@ -8,13 +8,16 @@ from the outside.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import time
 
 import msgspec
 import pytest
+from waits import until
 
-from control.messages import Assignment, Pose, RobotState, WheelCommand
+from control.fleet_core import CoreSettings
+from control.messages import Assignment, Pose, PoseBatch, RobotState, WheelCommand
 from control.specs import CircleSpec, Mission
 from fleet.bus import Bus
 from fleet.controller_service import ControllerService, RobotSetup
@@ -25,14 +28,16 @@ SITE = "ctl"
 
 
 @pytest.fixture
-async def rig():
+async def rig(request):
+    """``indirect`` parametrization may give the controller's CoreSettings."""
     ep = free_tcp_endpoint()
     with (
         session(loopback(ep, listen=True, site=SITE)) as s_ctl,
         session(loopback(ep, listen=False, site=SITE)) as s_test,
     ):
         bus = Bus(s_ctl, SITE)
-        ctrl = ControllerService(bus, [RobotSetup(1), RobotSetup(2)])
+        settings = getattr(request, "param", None)
+        ctrl = ControllerService(bus, [RobotSetup(1), RobotSetup(2)], settings=settings)
         service = Service([ctrl], bus=bus, grace_s=2.0)
         task = asyncio.ensure_future(service.serve())
         test = Bus(s_test, SITE)
@@ -43,7 +48,7 @@ async def rig():
                   for r in (1, 2)}  # fmt: skip
         poses = {r: test.publisher(test.keys.robot_pose(r), Pose) for r in (1, 2)}
         yield {"test": test, "ctrl": ctrl, "service": service, "task": task, "cmds": cmds,
-               "states": states, "assign": assign, "poses": poses}  # fmt: skip
+               "states": states, "assign": assign, "poses": poses, "ep": ep}  # fmt: skip
         if not task.done():
             service.handle_exit()
             await asyncio.wait_for(task, 10)
@@ -292,3 +297,63 @@ async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(r
     await asyncio.sleep(0.1)
     assert [s.mode for s in published] == ["stopped", "stopped"], [
         (s.rid, s.mode) for s in published]  # fmt: skip
+
+
+# 300 here (the issue's 2000 cost 179 log lines): enough for many wakes of the watcher
+STORM = 300
+
+
+@pytest.mark.parametrize("rig", [CoreSettings(resync_s=60.0)], indirect=True)
+async def test_a_strangers_vision_tokens_reset_no_frame_gate_and_log_as_counts(rig, caplog):
+    """A liveliness token says nothing of who numbers the frames: a stranger's storm of
+    ``vision`` tokens used to reset every frame gate (and log a line per wake), so the
+    forged seq 10**9 that followed was believed, and every real frame after it refused. A
+    gate now resyncs only on its own (``resync_s`` without a step: 60 s here, so that the
+    storm's length on a loaded machine cannot resync it), and the watcher logs counts."""
+    caplog.set_level(logging.INFO, logger="cellfleet.controller")
+    test, ctrl = rig["test"], rig["ctrl"]
+    for rid in (1, 2):
+        rig["assign"][rid].put(circle(rid))
+    pub = test.publisher(test.keys.camera_poses("cam0"), PoseBatch)
+
+    def put(seq: int, by=None) -> None:
+        t = time.time()
+        poses = [Pose(rid=r, cam="cam0", seq=seq, t=t, x=715.0, y=360.0 + r, phi=math.pi / 2,
+                      size=14.0) for r in (1, 2)]  # fmt: skip
+        batch = PoseBatch(cam="cam0", seq=seq, t=t, poses=poses)
+        if by is None:
+            pub.put(batch)
+        else:
+            by.session.put(test.keys.camera_poses("cam0"), msgspec.json.encode(batch))
+
+    async def stepped(seq: int, by=None) -> bool:
+        """Puts a batch: stepped (True) or refused as a jump by the gate (False)."""
+        steps, gate = ctrl.steps, ctrl._gates.get("cam0")
+        refused = 0 if gate is None else gate.refused
+        put(seq, by)
+        await until(lambda: ctrl.steps > steps or ("cam0" in ctrl._gates
+                    and ctrl._gates["cam0"].refused > refused), f"batch {seq} handled")  # fmt: skip
+        return ctrl.steps > steps
+
+    for seq in range(1, 11):  # vision's real frames
+        assert await stepped(seq)
+    with session(loopback(rig["ep"], listen=False, site=SITE)) as s_x:
+        stranger = Bus(s_x, SITE)
+        await test.wait_alive("controller", "0")  # (the stranger's routes: via the token)
+        seen = ctrl.bus.alive("vision")  # on the controller's session: the storm has come
+        lines = len(caplog.records)
+        tokens = [s_x.liveliness().declare_token(stranger.keys.liveliness("vision", f"v{i}"))
+                  for i in range(STORM)]  # fmt: skip
+        await seen.wait_for(lambda: len(seen.present) >= STORM, 10.0, "the storm")
+        seen.close()
+        # the forged number right after it, from the stranger: still not believed
+        assert not await stepped(10**9, by=stranger), "a token storm reset the frame gate"
+        assert ctrl._gates["cam0"].last == 10
+        for seq in range(11, 14):  # and the real frames go on being stepped
+            assert await stepped(seq)
+        storm_lines = [r.getMessage() for r in caplog.records[lines:]
+                       if r.name == "cellfleet.controller"]  # fmt: skip
+        assert len(storm_lines) <= 12, (len(storm_lines), storm_lines[:3])
+        for token in tokens:
+            token.undeclare()
+        stranger.close()
