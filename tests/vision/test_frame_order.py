@@ -12,6 +12,7 @@ import logging
 import time
 
 import pytest
+import zenoh
 from scenario_helpers import shipped
 from waits import until
 
@@ -57,13 +58,21 @@ class Rig:
         v = self.vision
         refused = getattr(v, "frames_refused", 0)
         self.clock.t += dt
+        # BLOCK: zenoh's default for a put (DROP) may drop a 130 kB frame's fragments when
+        # the sender's thread is slow to drain them (a loaded machine), and this test must
+        # know which frames vision got
         (by or self.camera).session.put(self.key, self.jpeg,
-                                        attachment=frame_attachment(self.clock.t, seq))  # fmt: skip
+                                        attachment=frame_attachment(self.clock.t, seq),
+                                        congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
 
         def answered() -> bool:  # (a counter: polled)
             return len(self.batches) > 0 or getattr(v, "frames_refused", 0) > refused
 
-        await until(answered, f"vision's answer to frame {seq}", WAIT_S)
+        try:
+            await until(answered, f"vision's answer to frame {seq}", WAIT_S)
+        except AssertionError as exc:  # where it got stuck
+            raise AssertionError(f"{exc} (vision: {v.frames} frames, {v.corrupt} corrupt, "
+                                 f"frames_in version {v.frames_in.version})") from None  # fmt: skip
         item = self.batches.get_nowait()
         if item is None:
             return None
