@@ -339,7 +339,7 @@ async def test_a_strangers_vision_tokens_reset_no_frame_gate_and_log_as_counts(r
         assert await stepped(seq)
     with session(loopback(rig["ep"], listen=False, site=SITE)) as s_x:
         stranger = Bus(s_x, SITE)
-        await test.wait_alive("controller", "0")  # (the stranger's routes: via the token)
+        await stranger.wait_alive("controller", "0")  # it knows the controller's subscriptions
         seen = ctrl.bus.alive("vision")  # on the controller's session: the storm has come
         lines = len(caplog.records)
         tokens = [s_x.liveliness().declare_token(stranger.keys.liveliness("vision", f"v{i}"))
