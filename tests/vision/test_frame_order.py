@@ -93,9 +93,9 @@ async def rig():
         scn = shipped("circle")
         g = scn.camera.geometry()
         clock = Clock()
+        # (the gate's rules: CoreSettings' defaults, the controllers', as ``cellfleet run``)
         vision = VisionService(vbus, {1: 1}, fps=1.0 / scn.dt, width=g.width, height=g.height,
-                               estimator=EstimatorConfig(dt=scn.dt), clock=clock,
-                               settings=CoreSettings(max_seq_jump=300, resync_s=1.0))  # fmt: skip
+                               estimator=EstimatorConfig(dt=scn.dt), clock=clock)  # fmt: skip
         await vision.startup()
         run = asyncio.create_task(vision.run())
         rig = Rig(vision, camera, stranger, clock)
@@ -130,6 +130,7 @@ async def test_a_forged_frame_number_does_not_blind_vision_and_a_restart_resyncs
     # until the gate has believed nothing for resync_s (vision's clock moves 0.05 s a frame)
     assert await rig.frame(1) is None and await rig.frame(2) is None
     assert v.frames_refused == 3
+    assert v.frame_gate.settings == CoreSettings()  # max_seq_jump 300, resync_s 1.0
     rig.clock.t += 1.0
     assert (await rig.frame(3)).seq == 3
     assert (await rig.frame(4)).seq == 4
