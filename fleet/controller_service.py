@@ -63,6 +63,7 @@ __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
 log = logging.getLogger("cellfleet.controller")
 
 STATE_DEFER_S = 0.002  # a step's states are published this long after its commands
+MAX_CAMERAS = 16  # cameras whose batches a controller steps on (a gate each)
 
 
 def _log_now(before: int, after: int) -> bool:
@@ -171,13 +172,21 @@ class ControllerService:
         """zenoh thread: a camera's batch of a new frame; the step runs now, here (one
         message per frame, no burst to wait for, no loop to wake). Each camera numbers its
         own frames (a gate per camera)."""
+        batch = item.value
+        if batch is None:
+            return
+        if self.bus.keys.chunk(item.key, "camera_poses") != batch.cam:
+            self.bus.refuse(item.key, "cam_mismatch")  # camera/a/poses must not speak for b
+            return
         with self._core:
             if self._shut:
                 return  # (a batch still in flight on zenoh's thread after shutdown)
-            batch = self.board.take(item)
-            if batch is None:
-                return
-            gate = self._gates.setdefault(batch.cam, FrameGate(self.core.settings))
+            gate = self._gates.get(batch.cam)
+            if gate is None:
+                if len(self._gates) >= MAX_CAMERAS:
+                    self.bus.refuse(item.key, "too_many_cameras")
+                    return
+                gate = self._gates[batch.cam] = FrameGate(self.core.settings)
             sender = sender_of(item.attachment) if self.bus.sealer is not None else None
             seen = self._gate_senders.setdefault(batch.cam, set())
             if sender is not None and sender not in seen:
@@ -189,7 +198,8 @@ class ControllerService:
             refused = gate.refused
             if gate.newest((batch.seq,), self.clock()) is None:
                 self._log_refused(gate, refused, f"camera {batch.cam}")
-                return  # an old or unbelievable frame number
+                return  # an old or unbelievable frame number: its poses are not taken
+            self.board.take(item)
             if gate.last is not None:
                 self.frames_skipped += max(batch.seq - gate.last - 1, 0)
             gate.stepped(batch.seq, self.clock())
