@@ -19,6 +19,7 @@ from waits import until
 from control.fleet_core import CoreSettings
 from control.messages import PoseBatch
 from fleet.bus import Bus
+from fleet.seal import Sealer
 from fleet.session import free_tcp_endpoint, loopback, session
 from fleet.vision_service import VisionService
 from sim.world import SimWorld
@@ -61,12 +62,17 @@ class Rig:
         # BLOCK: zenoh's default for a put (DROP) may drop a 130 kB frame's fragments when
         # the sender's thread is slow to drain them (a loaded machine), and this test must
         # know which frames vision got
-        (by or self.camera).session.put(self.key, self.jpeg,
-                                        attachment=frame_attachment(self.clock.t, seq),
-                                        congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        sender = by or self.camera
+        meta = frame_attachment(self.clock.t, seq)
+        seal = sender.seal(self.key, self.jpeg, extra=meta)  # (None: a bus without keys)
+        sender.session.put(self.key, self.jpeg, attachment=meta if seal is None else seal,
+                           congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
 
-        def answered() -> bool:  # (a counter: polled)
-            return len(self.batches) > 0 or getattr(v, "frames_refused", 0) > refused
+        refused_seals = sum(v.bus.refused.values())
+
+        def answered() -> bool:  # (counters: polled)
+            return (len(self.batches) > 0 or getattr(v, "frames_refused", 0) > refused
+                    or sum(v.bus.refused.values()) > refused_seals)  # fmt: skip
 
         try:
             await until(answered, f"vision's answer to frame {seq}", WAIT_S)
@@ -82,14 +88,20 @@ class Rig:
 
 
 @pytest.fixture
-async def rig():
+async def rig(request):
+    """``indirect`` with True: vision and the camera hold the site's keys (the camera a
+    ``world`` key), the stranger none."""
+    keys = getattr(request, "param", False)
+    world = Sealer.random(("world", "vision")) if keys else None
     ep = free_tcp_endpoint()
     with (
         session(loopback(ep, listen=True, site=SITE)) as sv,
         session(loopback(ep, listen=False, site=SITE)) as sc,
         session(loopback(ep, listen=False, site=SITE)) as sx,
     ):
-        vbus, camera, stranger = Bus(sv, SITE), Bus(sc, SITE), Bus(sx, SITE)
+        vbus = Bus(sv, SITE, sealer=world and Sealer(world.public, {"vision": world.signing["vision"]}))
+        camera = Bus(sc, SITE, sealer=world and Sealer(world.public, {"world": world.signing["world"]}))
+        stranger = Bus(sx, SITE)
         scn = shipped("circle")
         g = scn.camera.geometry()
         clock = Clock()
@@ -153,3 +165,24 @@ async def test_reset_frame_gate_believes_the_next_frame_at_once(rig, caplog):
         assert await rig.frame(0, dt=0.0) is None  # clock stands: no resync meanwhile)
     lines = [r.getMessage() for r in caplog.records if r.name == "cellfleet.vision"]
     assert v.frames_refused == 32 and len(lines) == 3 and "(3 so far)" in lines[-1], lines
+
+
+@pytest.mark.parametrize("rig", [True], indirect=True)
+async def test_with_keys_only_sealed_frames_count_and_a_new_sender_is_believed_at_once(rig):
+    """The world seals its frames: a stranger's frame (no seal, or a real seal with another
+    number) sets nothing; a restarted world (a new sender with the world key) numbers its
+    frames afresh and is believed at once, without the gate's 1 s resync."""
+    v = rig.vision
+    for seq in range(100, 103):
+        assert (await rig.frame(seq)).seq == seq
+    assert await rig.frame(FORGED, by=rig.stranger) is None  # unsealed
+    assert await rig.frame(1, by=rig.stranger) is None
+    assert v.bus.refused.get("unsealed") == 2 and v.frames_refused == 0  # not even gated
+    world = rig.camera.sealer
+    restarted = Sealer(world.public, world.signing)  # the same key, a new process
+    rig.camera.sealer = restarted
+    assert (await rig.frame(1, dt=0.0)).seq == 1  # believed at once: the clock stood still
+    assert (await rig.frame(2)).seq == 2
+    rig.camera.sealer = world  # the old process, still about, far ahead: not believed
+    assert await rig.frame(500) is None and v.frames_refused == 1
+    assert rig.seqs == [100, 101, 102, 1, 2]
