@@ -65,6 +65,7 @@ KIND_TYPES: dict[str, Any] = {
     "mission_state": m.MissionState,
     "fleet_state": m.FleetState,
     "radio_state": m.RadioState,
+    "manager_heartbeat": m.ManagerHeartbeat,
 }
 
 
