@@ -1000,6 +1000,41 @@ def get_sync(
     return picked.items()
 
 
+class QuietTrust(Trust):
+    """A one-shot command's :class:`Trust`: what it does not believe is counted in
+    ``refused`` and not logged (its stderr is for its own lines; its answer says how many
+    were not believed when that is why it has none)."""
+
+    def refuse(self, key: str, reason: str) -> None:
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+
+
+def screened(
+    trust: Trust,
+    type_: Any,
+    deliver: Callable[[Received[Any]], None],
+    *,
+    fetched: bool = False,
+) -> Callable[[zenoh.Sample], None]:
+    """A subscriber callback for a tool with no loop: each sample is decoded and screened
+    like :meth:`Bus.subscribe`'s (:meth:`Trust.screen`, one replay guard for this
+    subscription); ``deliver(item)`` runs on zenoh's thread for the samples taken.
+    ``fetched``: the samples are the answers of a ``get`` (``reply.ok``), checked as
+    :meth:`Trust.vouch` checks a latched value."""
+    fresh = None if fetched else trust.freshness()
+
+    def callback(sample: zenoh.Sample) -> None:
+        try:
+            item = _received(type_, sample)
+            if (trust.vouch(item.key, item) is not None if fetched
+                    else trust.screen(item.key, item, fresh)):  # fmt: skip
+                deliver(item)
+        except Exception:  # never raise into zenoh's thread
+            log.exception("undeliverable sample on %s", sample.key_expr)
+
+    return callback
+
+
 def json_payload(msg: msgspec.Struct | dict[str, Any] | list[Any] | None) -> bytes:
     """JSON bytes of a struct or plain data (for tools that build payloads by hand)."""
     return encode(msg)
