@@ -15,18 +15,24 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import socket
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import zenoh
 
 from common.errors import BadInput
 from common.keys import DEFAULT_SITE, check_chunk
+
+if TYPE_CHECKING:
+    from fleet.bus import QuietTrust
+    from fleet.seal import Sealer
 
 Mode = Literal["peer", "client", "router"]
 DEFAULT_PORT = 7447
@@ -34,6 +40,7 @@ LOCAL_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"  # the embedded default: loopba
 LOOPBACK_ANY = "tcp/127.0.0.1:0"  # a peer's default listener: loopback, any free port
 RETRY_MAX_S = 5.0  # a client waiting for its router retries at least this often
 RETRY_LOG_EVERY_S = 30.0  # ... and says so in the log this often
+KEYS_ENV = "CELLFLEET_KEYS"  # the site's public-key file, for the client commands' --keys
 
 log = logging.getLogger("cellfleet.session")
 
@@ -217,8 +224,12 @@ def close(s: zenoh.Session) -> None:
 # ----------------------------------------------------------------------------------- argparse
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser, *, mode: Mode = "peer") -> None:
-    """Adds ``--connect``, ``--listen``, ``--zenoh-config``, ``--mode``, ``--multicast``, ``--site``."""
+def add_zenoh_args(
+    parser: argparse.ArgumentParser, *, mode: Mode = "peer", keys: bool = False
+) -> None:
+    """Adds ``--connect``, ``--listen``, ``--zenoh-config``, ``--mode``, ``--multicast``,
+    ``--site``; with ``keys`` (a client that reads the bus) also ``--keys``, which
+    :func:`client_sealer` reads."""
     group = parser.add_argument_group("zenoh")
     group.add_argument(
         "--connect",
@@ -256,6 +267,15 @@ def add_zenoh_args(parser: argparse.ArgumentParser, *, mode: Mode = "peer") -> N
         default=DEFAULT_SITE,
         help=f"site name, the key prefix is cellfleet/<site> (default {DEFAULT_SITE})",
     )
+    if keys:
+        group.add_argument(
+            "--keys",
+            metavar="FILE",
+            default=None,
+            help=f"the site's public keys (site.pub of `cellfleet keys new`): show only what "
+            f"the fleet's components signed (default ${KEYS_ENV}; `cellfleet demo` prints "
+            "the line that sets it). Without keys, what is shown is unverified",
+        )
 
 
 def settings_from_args(
@@ -281,3 +301,27 @@ def settings_from_args(
         multicast=args.multicast,
         site=site,
     )
+
+
+def client_sealer(args: argparse.Namespace, what: str = "what follows") -> Sealer | None:
+    """The verify-only sealer of a client command (it can check seals, not make them): the
+    public keys of ``--keys``, else of ``$CELLFLEET_KEYS``; a bad file is BadInput naming
+    it (exit 2, before anything opens). Without keys: None, after one line on stderr saying
+    that ``what`` is unverified."""
+    path = getattr(args, "keys", None) or os.environ.get(KEYS_ENV) or None
+    if path is None:
+        print(f"cellfleet: no --keys: {what} is unverified (anyone on the bus could have "
+              "said it)", file=sys.stderr, flush=True)  # fmt: skip
+        return None
+    from fleet.seal import Sealer, load_public_keys
+
+    return Sealer(load_public_keys(path))
+
+
+def client_trust(args: argparse.Namespace, site: str, what: str = "what follows") -> QuietTrust:
+    """What a client command believes (:func:`client_sealer`'s keys): a
+    :class:`~fleet.bus.QuietTrust` for ``get_sync(..., trust=)`` and ``screened``."""
+    from common.keys import Keys
+    from fleet.bus import QuietTrust
+
+    return QuietTrust(Keys(site), client_sealer(args, what))
