@@ -22,7 +22,7 @@ import time
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -35,9 +35,13 @@ from fleet.session import (
     SessionError,
     ZenohSettings,
     add_zenoh_args,
+    client_trust,
     session,
     settings_from_args,
 )
+
+if TYPE_CHECKING:
+    from fleet.bus import Received
 
 Handler = Callable[[argparse.Namespace], int]
 # Loopback unless told otherwise: a router without --zenoh-config has no authentication,
@@ -79,6 +83,23 @@ def _operator_settings(args: argparse.Namespace) -> ZenohSettings:
 def _fail(message: str) -> int:
     print(f"cellfleet: error: {message}", file=sys.stderr)
     return 1
+
+
+def _verified(trust: Any) -> str:
+    """The word its messages put before what it found none of, when it checks seals."""
+    return "verified " if trust.sealer is not None else ""
+
+
+def _unbelieved(trust: Any) -> str:
+    """What was not believed, for a message saying nothing (believable) came: empty when
+    nothing was refused."""
+    n = sum(trust.refused.values())
+    if not n:
+        return ""
+    reasons = ", ".join(f"{why} {k}" for why, k in sorted(trust.refused.items()))
+    hint = ("; is --keys this site's file? a demo's keys are new each run"
+            if {"bad_seal", "unknown_role"} & trust.refused.keys() else "")  # fmt: skip
+    return f" ({n} answer{'s' if n != 1 else ''} not believed: {reasons}{hint})"
 
 
 # ----------------------------------------------------------------------------------- router
@@ -192,10 +213,10 @@ def _print_state(s: MissionState, as_json: bool) -> None:
         print(f"  {e.field}: {e.detail} [{e.code}]")
 
 
-def _one_state(z: zenoh.Session, key: str, timeout: float) -> MissionState | None:
+def _one_state(z: zenoh.Session, key: str, timeout: float, trust: Any) -> MissionState | None:
     from fleet.bus import get_sync
 
-    for r in get_sync(z, key, MissionState, timeout=timeout):
+    for r in get_sync(z, key, MissionState, timeout=timeout, trust=trust):
         if r.ok and isinstance(r.value, MissionState):
             return r.value
     return None
@@ -212,6 +233,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     body = mission_body(args)
     settings = _operator_settings(args)
     keys = Keys(settings.site)
+    trust = client_trust(args, settings.site)
     with session(settings) as z:
         replies = get_sync(
             z,
@@ -219,16 +241,25 @@ def cmd_submit(args: argparse.Namespace) -> int:
             MissionState,
             payload=json.dumps(body).encode(),
             timeout=args.timeout,
+            trust=trust,
         )
-    if not replies:
+    # with --keys only the manager's own (sealed) answer is left; a reply error carries no
+    # seal, so it never outranks that answer
+    state = next((r.value for r in replies if r.ok and isinstance(r.value, MissionState)), None)
+    if state is None and trust.sealer is None:
+        if replies:
+            return _fail(f"bad answer from the mission manager: {replies[0].error}")
         return _fail(
             f"no mission manager answered on {keys.missions()} within "
             f"{args.timeout:g} s (is it running? --connect?)"
         )
-    reply = replies[0]
-    if not reply.ok or not isinstance(reply.value, MissionState):
-        return _fail(f"bad answer from the mission manager: {reply.error}")
-    state = reply.value
+    if state is None:
+        errors = [r.error for r in replies if r.error is not None]
+        told = f"; an unverified reply error: {errors[0]}" if errors else ""
+        return _fail(
+            f"no verified answer on {keys.missions()} within {args.timeout:g} s"
+            f"{_unbelieved(trust)}{told} (is the mission manager running? --connect?)"
+        )
     _print_state(state, args.json)
     if state.status == "rejected":
         first = state.errors[0] if state.errors else None
@@ -241,29 +272,30 @@ def cmd_submit(args: argparse.Namespace) -> int:
 @_runtime_errors
 def cmd_cancel(args: argparse.Namespace) -> int:
     """DELETE on P/mission/<id>, then waits for the manager to confirm."""
+    from fleet.bus import screened
+
     try:
         mid = check_chunk(args.id, "ID")
     except ValueError as exc:
         raise BadInput(str(exc)) from exc
     settings = _operator_settings(args)
     keys = Keys(settings.site)
+    trust = client_trust(args, settings.site)
     with session(settings) as z:
-        current = _one_state(z, keys.mission_state(mid), args.timeout)
+        current = _one_state(z, keys.mission_state(mid), args.timeout, trust)
         if current is None:
-            raise BadInput(f"ID: no mission {mid!r} on site {settings.site!r}")
+            raise BadInput(f"ID: no mission {mid!r} on site {settings.site!r}"
+                           f"{_unbelieved(trust)}")  # fmt: skip
         if current.terminal:
             _print_state(current, args.json)
             return 0
         seen: queue.Queue[MissionState] = queue.Queue()
 
-        def on_state(sample: zenoh.Sample) -> None:
-            from control.messages import decode
+        def on_state(item: Received[Any]) -> None:
+            if isinstance(item.value, MissionState):
+                seen.put(item.value)
 
-            value = decode(MissionState, sample.payload.to_bytes())
-            if isinstance(value, MissionState):
-                seen.put(value)
-
-        sub = z.declare_subscriber(keys.mission_state(mid), on_state)
+        sub = z.declare_subscriber(keys.mission_state(mid), screened(trust, MissionState, on_state))
         try:
             z.delete(keys.mission(mid))
             deadline = time.monotonic() + args.timeout
@@ -276,7 +308,7 @@ def cmd_cancel(args: argparse.Namespace) -> int:
                 if state.terminal:
                     break
             if state is None or not state.terminal:  # a missed sample: ask the latched value
-                state = _one_state(z, keys.mission_state(mid), 1.0)
+                state = _one_state(z, keys.mission_state(mid), 1.0, trust)
         finally:
             sub.undeclare()
     if state is None or not state.terminal:
@@ -294,13 +326,14 @@ def cmd_stop(args: argparse.Namespace) -> int:
 
     settings = _operator_settings(args)
     keys = Keys(settings.site)
+    trust = client_trust(args, settings.site)
     stop = FleetStop(t=time.time(), reason=args.reason, by=socket.gethostname()[:64])
     with session(settings) as z:
         z.put(keys.fleet_stop(), encode(stop))
         deadline = time.monotonic() + args.timeout
         moving: list[int] = []
         while time.monotonic() < deadline:
-            replies = get_sync(z, keys.robot_state("*"), RobotState, timeout=0.5)
+            replies = get_sync(z, keys.robot_state("*"), RobotState, timeout=0.5, trust=trust)
             states = [r.value for r in replies if r.ok and isinstance(r.value, RobotState)]
             moving = sorted(s.rid for s in states if s.mode not in ("stopped", "idle", "lost"))
             if states and not moving:
@@ -309,7 +342,8 @@ def cmd_stop(args: argparse.Namespace) -> int:
             time.sleep(0.1)
     if moving:
         return _fail(f"stop-all sent, but robots {moving} still report moving")
-    return _fail(f"stop-all sent; no controller answered within {args.timeout:g} s")
+    return _fail(f"stop-all sent; no controller's {_verified(trust)}state within "
+                 f"{args.timeout:g} s{_unbelieved(trust)}")  # fmt: skip
 
 
 @_runtime_errors
@@ -319,8 +353,10 @@ def cmd_list(args: argparse.Namespace) -> int:
 
     settings = _operator_settings(args)
     keys = Keys(settings.site)
+    trust = client_trust(args, settings.site)
     with session(settings) as z:
-        replies = get_sync(z, keys.mission_state("*"), MissionState, timeout=args.timeout)
+        replies = get_sync(z, keys.mission_state("*"), MissionState, timeout=args.timeout,
+                           trust=trust)  # fmt: skip
     states = sorted(
         (r.value for r in replies if r.ok and isinstance(r.value, MissionState)),
         key=lambda s: (s.t_submit or 0.0, s.id),
@@ -421,23 +457,22 @@ def cmd_status(args: argparse.Namespace) -> int:
     """The fleet state (latched P/fleet/state) as a table; --watch follows it."""
     from rich.console import Console
 
-    from control.messages import decode
-    from fleet.bus import get_sync
+    from fleet.bus import get_sync, screened
 
     settings = _operator_settings(args)
     if args.duration is not None:
         _seconds(args.duration, "--duration")
     keys = Keys(settings.site)
+    trust = client_trust(args, settings.site)
     console = Console(width=max(110, _term_width()))
     with session(settings) as z:
-        replies = [
-            r for r in get_sync(z, keys.fleet_state(), FleetState, timeout=args.timeout) if r.ok
-        ]
+        answers = get_sync(z, keys.fleet_state(), FleetState, timeout=args.timeout, trust=trust)
+        replies = [r for r in answers if r.ok]
         if not args.watch:
             if not replies:
                 return _fail(
-                    f"no fleet state on {keys.fleet_state()} (is the mission manager "
-                    "running? --connect?)"
+                    f"no {_verified(trust)}fleet state on {keys.fleet_state()}"
+                    f"{_unbelieved(trust)} (is the mission manager running? --connect?)"
                 )
             fs = replies[0].value
             if args.json:
@@ -451,13 +486,12 @@ def cmd_status(args: argparse.Namespace) -> int:
         for r in replies:
             updates.put(r.value)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            value = decode(FleetState, sample.payload.to_bytes())
-            if isinstance(value, FleetState):
+        def on_sample(item: Received[Any]) -> None:
+            if isinstance(item.value, FleetState):
                 with contextlib.suppress(queue.Full):  # display behind: a newer one follows
-                    updates.put_nowait(value)
+                    updates.put_nowait(item.value)
 
-        sub = z.declare_subscriber(keys.fleet_state(), on_sample)
+        sub = z.declare_subscriber(keys.fleet_state(), screened(trust, FleetState, on_sample))
         end = None if args.duration is None else time.monotonic() + args.duration
         shown = 0
         try:
@@ -477,7 +511,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         finally:
             sub.undeclare()
         if shown == 0:
-            return _fail(f"no fleet state on {keys.fleet_state()}")
+            return _fail(f"no {_verified(trust)}fleet state on {keys.fleet_state()}"
+                         f"{_unbelieved(trust)}")  # fmt: skip
         return 0
 
 
@@ -588,4 +623,4 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="how long to wait for answers (default 3 s)",
     )
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    add_zenoh_args(p, mode="client")
+    add_zenoh_args(p, mode="client", keys=True)
