@@ -6,8 +6,12 @@ it to MCAP, one channel per key (fleet/recording.py): camera frames as
 ``foxglove.CompressedImage``, JSON messages under their msgspec JSON schema. A progress line
 on stderr shows messages and bytes per key about once a second. It stops after
 ``--duration`` S, on Ctrl-C (SIGINT) or SIGTERM; the file is finished (summary, index) in
-every case. ``plot`` rebuilds the robots' time series from a recording and writes the
-figures of ``cellfleet sim run`` (paths with references, tracking error, velocities, Ĵv/Ĵω).
+every case. With ``--keys`` (or ``$CELLFLEET_KEYS``) only the samples a component would act
+on are recorded: on the sealed kinds, a seal the site's public keys verify, fresh and not
+replayed (the others are counted on the progress line); the kinds nobody seals (mission
+submissions, stop-alls) as they come. Without keys everything is recorded, unverified.
+``plot`` rebuilds the robots' time series from a recording and writes the figures of
+``cellfleet sim run`` (paths with references, tracking error, velocities, Ĵv/Ĵω).
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--duration", type=float, default=None, metavar="S",
                      help="stop after S seconds (default: until Ctrl-C)")  # fmt: skip
     rec.add_argument("--quiet", action="store_true", help="no progress line")
-    add_zenoh_args(rec)
+    add_zenoh_args(rec, keys=True)
     rec.set_defaults(func=_record)
 
     plot = sub.add_parser(
@@ -53,20 +57,33 @@ class BusRecorder:
 
     The zenoh callback only queues; :meth:`drain` (the caller's thread) writes. Use as a
     context manager, or call :meth:`close`: it undeclares, writes what is queued and
-    finishes the file."""
+    finishes the file. ``trust`` (a ``fleet.bus.Trust`` with the site's keys): only the
+    samples and latched values it believes are recorded, the others counted in its
+    ``refused``."""
 
-    def __init__(self, session, site: str, path: str | Path) -> None:
+    def __init__(self, session, site: str, path: str | Path, trust=None) -> None:
         from fleet.recording import McapSink
 
         self.path = Path(path)
         self._file = self.path.open("wb")
         self.sink = McapSink(self._file, site, profile="cellfleet")
         self.dropped = 0
+        self.trust = trust
         self._q: queue.Queue = queue.Queue(RECV_QUEUE)
         self._lock = threading.Lock()
         self.t_start = time.monotonic()
-        self._sub = session.declare_subscriber(f"{self.sink.keys.prefix}/**", self._on_sample)
+        on_sample = self._on_sample
+        if trust is not None:
+            from fleet.bus import screened
+
+            on_sample = screened(trust, bytes, self._on_item)
+        self._sub = session.declare_subscriber(f"{self.sink.keys.prefix}/**", on_sample)
         self._fetch_latched(session, site)
+
+    @property
+    def refused(self) -> int:
+        """Samples and latched values not recorded: ``trust`` did not believe them."""
+        return 0 if self.trust is None else sum(self.trust.refused.values())
 
     def _fetch_latched(self, session, site: str) -> None:
         """A recorder that joins late still records the present: the latched values
@@ -77,9 +94,18 @@ class BusRecorder:
         from common.keys import SERVICES
         from fleet.acl import key_expr
 
+        vouched = None
+        if self.trust is not None:  # a latched value: its answer's seal must be right
+            from fleet.bus import screened
+
+            vouched = screened(self.trust, bytes, self._on_item, fetched=True)
+
         def on_reply(reply) -> None:
             ok = reply.ok
             if ok is None:
+                return
+            if vouched is not None:
+                vouched(ok)
                 return
             att = ok.attachment
             self._put((str(ok.key_expr), ok.payload.to_bytes(),
@@ -105,6 +131,11 @@ class BusRecorder:
         self._put((str(sample.key_expr), sample.payload.to_bytes(),
                    None if att is None else att.to_bytes(), time.time()))  # fmt: skip
 
+    def _on_item(self, item) -> None:
+        """A live sample ``trust`` took (``fleet.bus.screened``)."""
+        if not item.deleted:
+            self._put((item.key, item.payload, item.attachment, time.time()))
+
     def drain(self, timeout: float = 0.0) -> int:
         """Writes the queued samples (waiting up to ``timeout`` for the first); their count."""
         n = 0
@@ -123,7 +154,8 @@ class BusRecorder:
 
     def progress_line(self) -> str:
         line = self.sink.progress_line(time.monotonic() - self.t_start)
-        return line + (f" | dropped {self.dropped}" if self.dropped else "")
+        line += f" | dropped {self.dropped}" if self.dropped else ""
+        return line + (f" | refused {self.refused} unverified" if self.refused else "")
 
     def close(self) -> None:
         if self.sink.finished:
@@ -157,15 +189,23 @@ async def record_async(session, site: str, path: str | Path,
 
 
 def _record(args: argparse.Namespace) -> int:
-    from fleet.session import LOCAL_ENDPOINT, SessionError, session, settings_from_args
+    from fleet.session import (
+        LOCAL_ENDPOINT,
+        SessionError,
+        client_trust,
+        session,
+        settings_from_args,
+    )
 
     settings = settings_from_args(args, default_connect=(LOCAL_ENDPOINT,))
+    trust = client_trust(args, settings.site, "what is recorded")
+    checked = trust if trust.sealer is not None else None  # without keys: all, as before
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     out = sys.stderr
     live = out.isatty() and not args.quiet
     try:
-        with session(settings) as s, BusRecorder(s, settings.site, args.file) as rec:
+        with session(settings) as s, BusRecorder(s, settings.site, args.file, checked) as rec:
             # Ctrl-C from here on only asks to stop: an exception raised in the middle of
             # writing a record could leave a broken chunk behind.
             signal.signal(signal.SIGINT, lambda *_: stop.set())
