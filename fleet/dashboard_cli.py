@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1: this machine only)")  # fmt: skip
     p.add_argument("--read-only", action="store_true", help="an observer's page: no actions")
-    add_zenoh_args(p, mode="client")
+    add_zenoh_args(p, mode="client", keys=True)
     p.set_defaults(func=_run)
 
 
@@ -49,14 +49,16 @@ def _run(args: argparse.Namespace) -> int:
     from common.errors import BadInput
     from fleet.dashboard.server import Dashboard
     from fleet.lifecycle import run_components
-    from fleet.session import LOCAL_ENDPOINT, settings_from_args
+    from fleet.session import LOCAL_ENDPOINT, client_sealer, settings_from_args
 
     if not 0 <= args.port <= 65535:
         raise BadInput("--port: must be 0..65535")
     settings = settings_from_args(args, default_connect=(LOCAL_ENDPOINT,))
     read_only = args.read_only or zenoh_user(settings) == "observer"
+    # verify-only: the bus drops what the site's keys do not vouch for, before the page
+    sealer = client_sealer(args, "what the dashboard shows")
     return run_components(
         settings,
         lambda bus: [Dashboard(bus, host=args.host, port=args.port, read_only=read_only)],
-        grace_s=1.0, name="dashboard",
+        grace_s=1.0, name="dashboard", sealer=sealer,
     )  # fmt: skip
