@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="address to serve on (default 127.0.0.1: this machine only)")  # fmt: skip
     p.add_argument("--read-only", action="store_true", help="an observer's page: no actions")
     add_allow_host_arg(p)
-    add_zenoh_args(p, mode="client")
+    add_zenoh_args(p, mode="client", keys=True)
     p.set_defaults(func=_run)
 
 
@@ -63,16 +63,18 @@ def _run(args: argparse.Namespace) -> int:
     from common.errors import BadInput
     from fleet.dashboard.server import Dashboard, served_hosts
     from fleet.lifecycle import run_components
-    from fleet.session import LOCAL_ENDPOINT, settings_from_args
+    from fleet.session import LOCAL_ENDPOINT, client_sealer, settings_from_args
 
     if not 0 <= args.port <= 65535:
         raise BadInput("--port: must be 0..65535")
     served_hosts(args.host, args.allow_host)  # a bad --allow-host before any session
     settings = settings_from_args(args, default_connect=(LOCAL_ENDPOINT,))
     read_only = args.read_only or zenoh_user(settings) == "observer"
+    # verify-only: the bus drops what the site's keys do not vouch for, before the page
+    sealer = client_sealer(args, "what the dashboard shows")
     return run_components(
         settings,
         lambda bus: [Dashboard(bus, host=args.host, port=args.port, read_only=read_only,
                                allow_hosts=args.allow_host)],
-        grace_s=1.0, name="dashboard",
+        grace_s=1.0, name="dashboard", sealer=sealer,
     )  # fmt: skip
