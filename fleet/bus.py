@@ -390,6 +390,22 @@ class Bus(Trust):
         return Publisher(self, key, type_, latched=latched, express=express,
                          skip_unmatched=skip_unmatched)  # fmt: skip
 
+    def put_many(self, items: list[tuple[Publisher[Any], Any]]) -> None:
+        """Puts each message on its publisher, the sealed ones of one kind together under
+        one tree seal (``Sealer.seal_many``: one signature for a step's robot states)."""
+        pending: dict[str | None, list[tuple[Publisher[Any], bytes]]] = {}
+        for pub, msg in items:
+            if pub.type is not None and msg is not None and not isinstance(msg, pub.type):
+                raise TypeError(f"{pub.key}: expected {pub.type!r}, got {type(msg).__name__}")
+            pending.setdefault(self.sealed_kind(pub.key), []).append((pub, encode(msg)))
+        for kind, puts in pending.items():
+            if kind is None:
+                seals = [None] * len(puts)
+            else:
+                seals = self.sealer.seal_many(kind, [(pub.key, data) for pub, data in puts])
+            for (pub, data), seal in zip(puts, seals, strict=True):
+                pub._put(data, seal, sealed=True)
+
     def latched_table(self, keyexpr: str) -> LatchedTable:
         """Latched values for a family of keys under ``keyexpr`` (one queryable for all)."""
         return LatchedTable(self, keyexpr)
@@ -920,8 +936,9 @@ class Publisher(Generic[T]):
         if not self._unmatched():
             self._put(payload, attachment)
 
-    def _put(self, payload: bytes, attachment: bytes | None) -> None:
-        seal = self.bus.seal(self.key, payload, extra=attachment or b"")
+    def _put(self, payload: bytes, attachment: bytes | None, *, sealed: bool = False) -> None:
+        """``sealed``: ``attachment`` is the seal already (``Bus.put_many``)."""
+        seal = None if sealed else self.bus.seal(self.key, payload, extra=attachment or b"")
         if seal is not None:  # (what the attachment held follows the seal)
             attachment = seal
         if self._latch is not None:

@@ -144,8 +144,7 @@ class ControllerService:
         }
         with self._core:
             idle = self.core.idle_states(self.clock())
-        for state in idle:
-            self._publish_state(state, force=True)
+        self._publish_states_now(idle, force=True)
         on_fleet_stop(self.bus, self.name, self._halt)
         self.bus.token("controller", self.instance)
 
@@ -318,12 +317,15 @@ class ControllerService:
     ) -> None:
         if epoch != self._epoch or self.bus.session.is_closed():
             return  # a stop, a lost robot or shutdown came in between: its states stand
+        due = []
         for state in states:  # the latency the state reports is the real one, to the send
             if state.latency_ms is not None:
                 state = msgspec.structs.replace(
                     state, latency_ms=(t_sent - now) * 1e3 + state.latency_ms
                 )
-            self._publish_state(state, force=state.mission_done)
+            if self._due(state, force=state.mission_done):
+                due.append(state)
+        self._put_states(due)
 
     def _received(self, now: float) -> dict[int, ReceivedPose]:
         """The latest pose of every robot on the bus (its own and those other controllers
@@ -392,17 +394,23 @@ class ControllerService:
     def _publish(self, out: Output, force: bool = False) -> None:
         self._epoch += 1  # states of a step still to be published are older than these
         self._send(out.commands, self.clock())
-        for state in out.states:
-            self._publish_state(state, force=force)
+        self._publish_states_now(out.states, force=force)
 
-    def _publish_state(self, state: RobotState, *, force: bool = False) -> None:
-        """Latched state, at most at the table's rate unless ``force`` (mode changes that
-        matter: lost, stopped, a mission's end)."""
+    def _publish_states_now(self, states: list[RobotState], *, force: bool = False) -> None:
+        self._put_states([s for s in states if self._due(s, force=force)])
+
+    def _due(self, state: RobotState, *, force: bool = False) -> bool:
+        """A state is published at most at the table's rate unless ``force`` (mode changes
+        that matter: lost, stopped, a mission's end)."""
         now_m = time.monotonic()
         if not force and now_m - self._last_state.get(state.rid, -1e18) < self.state_period_s:
-            return
+            return False
         self._last_state[state.rid] = now_m
-        self.state_pub[state.rid].put(state)
+        return True
+
+    def _put_states(self, states: list[RobotState]) -> None:
+        """Latched states, put together under one seal (``Bus.put_many``)."""
+        self.bus.put_many([(self.state_pub[s.rid], s) for s in states])
 
     def _log(self, event) -> None:
         if self.log_to is not None:

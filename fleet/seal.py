@@ -15,6 +15,15 @@ A seal is the zenoh attachment of the sample, optionally followed by unsealed-ki
     signed: header | "P" or "D" | key expression | 0 | len(extra) (u32) | extra |
             SHA-256(payload)
 
+Samples published together (a step's robot states) may share one signature instead: each
+carries a *tree seal*, magic ``CSM``, the same header, the signature of the root of a Merkle
+tree over the samples, its leaf index and count (u16 each) and the sibling hashes from its
+leaf up (32 bytes each)::
+
+    leaf = SHA-256(0 | index (u16) | "P" | key | 0 | SHA-256(payload))
+    node = SHA-256(1 | left | right)        (an odd last node goes up as it is)
+    signed: header | "M" | root
+
 A receiver accepts a live sample when the signature is right for a writing role, its time is
 within ``window_s`` of the receiver's clock, and its counter is above the last one it took
 from that sender on that key. A latched value fetched with a ``get`` is re-sealed by the
@@ -48,9 +57,11 @@ from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
 from common.errors import BadInput
 
 MAGIC = b"CS2"
+TREE_MAGIC = b"CSM"  # one signature over a Merkle tree of several samples (Sealer.seal_many)
 _HEADER = struct.Struct("<3sB8sQd")
 SIG_LEN = 64
 SEAL_LEN = _HEADER.size + SIG_LEN
+_PLACE = struct.Struct("<HH")  # a tree seal's leaf index and leaf count
 DEFAULT_WINDOW_S = 5.0
 MAX_WINDOW_S = 30.0  # a wider window lets a captured value be replayed for longer
 MAX_KEY_FILE = 4096  # bytes; a key file is ~100
@@ -144,6 +155,43 @@ class Sealer:
         self._remember(signature, (key, deleted, payload, attachment, (None, info)))
         return attachment
 
+    def seal_many(self, kind: str, items: list[tuple[str, bytes]]) -> list[bytes]:
+        """Tree seals for several puts of ``kind`` (key, payload) made together: one
+        signature for all, each sample still verifiable alone (a step's 64 robot states
+        cost one signature, not 64)."""
+        if len(items) < 2:
+            return [self.seal(kind, key, payload) for key, payload in items]
+        role = self.role_for(kind)
+        if role is None:
+            raise ValueError(f"{items[0][0]}: this process holds no key of a role that "
+                             f"writes {kind}")  # fmt: skip
+        if len(items) > 0xFFFF:
+            raise ValueError("seal_many: at most 65535 samples")
+        with self._lock:
+            counter = next(self._counter)
+        header = _HEADER.pack(TREE_MAGIC, SIGNING_ROLES.index(role), self.sender, counter,
+                              self.clock())  # fmt: skip
+        levels = [[_leaf(i, key, payload) for i, (key, payload) in enumerate(items)]]
+        while len(levels[-1]) > 1:
+            below = levels[-1]
+            levels.append([_node(below[j], below[j + 1]) if j + 1 < len(below) else below[j]
+                           for j in range(0, len(below), 2)])  # fmt: skip
+        root = levels[-1][0]
+        signature = self.signing[role].sign(header + b"M" + root)
+        head = header + signature
+        info = SealInfo(role, self.sender, counter, _HEADER.unpack(header)[4], b"")
+        self._remember(head, (root, (None, info)))
+        out = []
+        for i in range(len(items)):
+            proof, j = [], i
+            for level in levels[:-1]:
+                sibling = j ^ 1
+                if sibling < len(level):
+                    proof.append(level[sibling])
+                j //= 2
+            out.append(head + _PLACE.pack(i, len(items)) + b"".join(proof))
+        return out
+
     def check(
         self, kind: str, key: str, payload: bytes, attachment: bytes | None, *,
         deleted: bool = False,
@@ -151,6 +199,17 @@ class Sealer:
         """(problem or None, what the seal says): the signature only; freshness is
         :class:`Freshness`'s job. A sample that several readers of this process check (the
         radios' batch) is verified once, and one this process sealed not at all."""
+        if attachment is not None and attachment[:3] == TREE_MAGIC:
+            problem, info = self._check_tree(key, payload, attachment, deleted)
+        else:
+            problem, info = self._check_one(key, payload, attachment, deleted)
+        if info is not None and info.role not in writers(kind):
+            return "wrong_role", None  # (after the memo: it is per signature, not per kind)
+        return problem, info
+
+    def _check_one(
+        self, key: str, payload: bytes, attachment: bytes | None, deleted: bool
+    ) -> tuple[str | None, SealInfo | None]:
         if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] != MAGIC:
             return "unsealed", None
         signature = attachment[_HEADER.size : SEAL_LEN]
@@ -161,9 +220,46 @@ class Sealer:
         else:
             problem, info = self._verify(key, payload, attachment, deleted)
             self._remember(signature, (key, deleted, payload, attachment, (problem, info)))
-        if info is not None and info.role not in writers(kind):
-            return "wrong_role", None  # (after the memo: it is per signature, not per kind)
         return problem, info
+
+    def _check_tree(
+        self, key: str, payload: bytes, attachment: bytes, deleted: bool
+    ) -> tuple[str | None, SealInfo | None]:
+        """A tree seal: the sample's leaf and its proof give the root; the root's signature
+        is verified once per tree (the memo), whichever of its samples comes first."""
+        if deleted or len(attachment) < SEAL_LEN + _PLACE.size:
+            return "bad_seal", None
+        index, count = _PLACE.unpack_from(attachment, SEAL_LEN)
+        proof = attachment[SEAL_LEN + _PLACE.size :]
+        if not index < count or len(proof) % 32:
+            return "bad_seal", None
+        hashes = [proof[k : k + 32] for k in range(0, len(proof), 32)]
+        here, j, width = _leaf(index, key, payload), index, count
+        while width > 1:
+            if j ^ 1 < width:
+                if not hashes:
+                    return "bad_seal", None
+                sibling = hashes.pop(0)
+                here = _node(here, sibling) if j % 2 == 0 else _node(sibling, here)
+            j, width = j // 2, (width + 1) // 2
+        if hashes:
+            return "bad_seal", None
+        head = attachment[:SEAL_LEN]
+        with self._lock:
+            memo = self._checked.get(head)
+        if memo is not None and memo[0] == here:
+            return memo[1]
+        _magic, role_no, sender, counter, t = _HEADER.unpack(head[: _HEADER.size])
+        public = self.public.get(SIGNING_ROLES[role_no]) if role_no < len(SIGNING_ROLES) else None
+        if public is None:
+            return "unknown_role", None
+        try:
+            public.verify(head[_HEADER.size :], head[: _HEADER.size] + b"M" + here)
+        except InvalidSignature:
+            return "bad_seal", None
+        result = (None, SealInfo(SIGNING_ROLES[role_no], sender, counter, t, b""))
+        self._remember(head, (here, result))
+        return result
 
     def _remember(self, signature: bytes, entry: tuple) -> None:
         with self._lock:
@@ -195,6 +291,15 @@ class Sealer:
         return abs(self.clock() - t) <= self.window_s
 
 
+def _leaf(index: int, key: str, payload: bytes) -> bytes:
+    return hashlib.sha256(b"".join((b"\0", struct.pack("<H", index), b"P", key.encode(), b"\0",
+                                    hashlib.sha256(payload).digest()))).digest()  # fmt: skip
+
+
+def _node(left: bytes, right: bytes) -> bytes:
+    return hashlib.sha256(b"\1" + left + right).digest()
+
+
 def _message(header: bytes, deleted: bool, key: str, payload: bytes, extra: bytes) -> bytes:
     return b"".join((header, b"D" if deleted else b"P", key.encode(), b"\0",
                      struct.pack("<I", len(extra)), extra,
@@ -210,7 +315,9 @@ def extra_of(attachment: bytes | None) -> bytes | None:
 
 def sender_of(attachment: bytes | None) -> bytes | None:
     """The sender id of a seal (check the seal first: this reads, it does not verify)."""
-    if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] != MAGIC:
+    if attachment is None or len(attachment) < SEAL_LEN or attachment[:3] not in (
+        MAGIC, TREE_MAGIC,
+    ):  # fmt: skip
         return None
     return _HEADER.unpack(attachment[: _HEADER.size])[2]
 

@@ -382,3 +382,55 @@ async def test_a_new_sealed_vision_resets_the_controllers_gate_a_token_does_not(
         await asyncio.wait_for(task, 10.0)
         for bus in (first, second):
             bus.close()
+
+
+class CountingKey:
+    """A public key that counts its signature checks."""
+
+    def __init__(self, key) -> None:
+        self.key, self.calls = key, 0
+
+    def verify(self, signature: bytes, data: bytes) -> None:
+        self.calls += 1
+        self.key.verify(signature, data)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 8, 21, 64])
+def test_a_tree_seal_vouches_for_each_sample_alone_with_one_signature(n):
+    s = sealer("controller")
+    items = [(f"cellfleet/lab/robot/{i}/state", json.dumps({"rid": i}).encode()) for i in range(n)]
+    seals = s.seal_many("robot_state", items)
+    counting = CountingKey(PUBLIC["controller"])
+    reader = Sealer({**PUBLIC, "controller": counting})
+    for (key, payload), att in zip(items, seals, strict=True):
+        problem, info = reader.check("robot_state", key, payload, att)
+        assert problem is None and info.role == "controller"
+    assert counting.calls == 1  # one signature for the tree, whatever the order
+    for (key, payload), att in zip(reversed(items), seals, strict=True):
+        assert Sealer(PUBLIC).check("robot_state", key, payload, att)[0] == (
+            None if key == items[seals.index(att)][0] else "bad_seal"
+        )
+    key, payload = items[-1]
+    att = seals[-1]
+    fresh = Sealer(PUBLIC)
+    assert fresh.check("robot_state", key, payload + b" ", att)[0] == "bad_seal"
+    assert fresh.check("robot_state", key, payload, att[:-1])[0] == "bad_seal"
+    assert fresh.check("robot_state", key, payload, att + bytes(32))[0] == "bad_seal"
+    forged = bytearray(att)
+    forged[-1] ^= 1  # a sibling hash changed
+    assert fresh.check("robot_state", key, payload, bytes(forged))[0] == "bad_seal"
+    assert fresh.check("robot_pose", key, payload, att)[0] == "wrong_role"
+    guard = Freshness(Sealer(PUBLIC))
+    assert guard.accept("robot_state", key, payload, att, deleted=False) is None
+    assert guard.accept("robot_state", key, payload, att, deleted=False) == "replayed"
+    assert guard.accept("robot_state", key, payload, att, deleted=True) == "bad_seal"
+
+
+def test_a_tree_seal_cannot_be_replayed_on_another_sample_of_its_tree():
+    s = sealer("controller")
+    items = [(f"cellfleet/lab/robot/{i}/state", b'{"rid": %d}' % i) for i in range(4)]
+    seals = s.seal_many("robot_state", items)
+    reader = Sealer(PUBLIC)
+    for i, (key, payload) in enumerate(items):
+        for j, att in enumerate(seals):
+            assert (reader.check("robot_state", key, payload, att)[0] is None) == (i == j)
