@@ -395,6 +395,8 @@ class Bus(Trust):
         one tree seal (``Sealer.seal_many``: one signature for a step's robot states)."""
         pending: dict[str | None, list[tuple[Publisher[Any], bytes]]] = {}
         for pub, msg in items:
+            if pub._unmatched():  # (a stream nobody reads: not even encoded)
+                continue
             if pub.type is not None and msg is not None and not isinstance(msg, pub.type):
                 raise TypeError(f"{pub.key}: expected {pub.type!r}, got {type(msg).__name__}")
             pending.setdefault(self.sealed_kind(pub.key), []).append((pub, encode(msg)))

@@ -388,8 +388,7 @@ class ControllerService:
         if not commands:
             return
         self.batch_pub.put(CommandBatch(controller=self.instance, t=t, commands=commands))
-        for cmd in commands:
-            self.cmd_pub[cmd.rid].put(cmd)
+        self.bus.put_many([(self.cmd_pub[cmd.rid], cmd) for cmd in commands])
 
     def _publish(self, out: Output, force: bool = False) -> None:
         self._epoch += 1  # states of a step still to be published are older than these

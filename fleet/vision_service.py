@@ -230,8 +230,7 @@ class VisionService:
         poses = self.step.observe(t, sightings, seq)
         # the batch first: the controllers step on it; the per-robot keys are for the rest
         self.batch_pub.put(PoseBatch(cam=self.cam, seq=seq, t=t, poses=poses))
-        for pose in poses:
-            self.pose_pub[pose.rid].put(pose)
+        self.bus.put_many([(self.pose_pub[pose.rid], pose) for pose in poses])
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
         del self.process_ms[:-4096]
 

@@ -373,7 +373,7 @@ async def _page_states(url: str, n_after: int) -> tuple[list[dict], list[bytes]]
     states: list[dict] = []
     frames: list[bytes] = []
     real_at = None
-    async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws") as ws:
+    async with aiohttp.ClientSession() as http, http.ws_connect(url + "ws", origin=url.rstrip("/")) as ws:
         while real_at is None or len(states) < real_at + n_after:
             msg = await ws.receive(timeout=30)
             if msg.type == aiohttp.WSMsgType.BINARY:

@@ -303,7 +303,9 @@ async def test_a_stop_is_never_overwritten_by_the_states_of_the_step_before_it(r
     seq = await feed_poses(rig, (1, 2), 0.5)
     published = []
     put_many = ctrl.bus.put_many  # every state the controller puts, in order
-    ctrl.bus.put_many = lambda items: (published.extend(m for _p, m in items), put_many(items))[1]
+    ctrl.bus.put_many = lambda items: (
+        published.extend(m for _p, m in items if isinstance(m, RobotState)), put_many(items)
+    )[1]
     ctrl.state_period_s = 0.0  # no rate limit: every state the controller has goes out
     ctrl._step(seq)  # a frame step: its states are scheduled ...
     ctrl._halt("test")  # ... and the operator's stop comes before they go out

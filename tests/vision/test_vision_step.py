@@ -163,7 +163,9 @@ def test_vision_service_and_pixels_path_give_the_same_poses(detector: str) -> No
     runner_step = VisionStep([1], cfg, markers=[1],
                              tracker=tracker_for(detector, [1], frame_shape=shape))  # fmt: skip
     service = VisionService(
-        SimpleNamespace(post=lambda fn, *a: fn(*a)), {1: 1}, detector=detector,
+        SimpleNamespace(post=lambda fn, *a: fn(*a),
+                        put_many=lambda items: [pub.put(msg) for pub, msg in items]),
+        {1: 1}, detector=detector,
         fps=1.0 / scn.dt, width=g.width, height=g.height, estimator=cfg,
     )  # fmt: skip
     service.step.tracker = tracker_for(detector, [1])
