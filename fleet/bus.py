@@ -391,21 +391,29 @@ class Bus(Trust):
                          skip_unmatched=skip_unmatched)  # fmt: skip
 
     def put_many(self, items: list[tuple[Publisher[Any], Any]]) -> None:
-        """Puts each message on its publisher, the sealed ones of one kind together under
-        one tree seal (``Sealer.seal_many``: one signature for a step's robot states)."""
-        pending: dict[str | None, list[tuple[Publisher[Any], bytes]]] = {}
+        """Puts each message on its publisher, the sealed ones together under one tree seal
+        per signing role (``Sealer.seal_tree``: one signature for a step's robot states, or
+        for a command batch and its per-robot views)."""
+        pending: dict[str | None, list[tuple[Publisher[Any], bytes, str | None]]] = {}
         for pub, msg in items:
             if pub._unmatched():  # (a stream nobody reads: not even encoded)
                 continue
             if pub.type is not None and msg is not None and not isinstance(msg, pub.type):
                 raise TypeError(f"{pub.key}: expected {pub.type!r}, got {type(msg).__name__}")
-            pending.setdefault(self.sealed_kind(pub.key), []).append((pub, encode(msg)))
-        for kind, puts in pending.items():
-            if kind is None:
-                seals = [None] * len(puts)
+            kind = self.sealed_kind(pub.key)
+            role = None if kind is None else self.sealer.role_for(kind)
+            if kind is not None and role is None:
+                raise ValueError(f"{pub.key}: this process holds no key of a role that "
+                                 f"writes {kind}")  # fmt: skip
+            pending.setdefault(role, []).append((pub, encode(msg), kind))
+        for role, puts in pending.items():  # one tree per signing role
+            if role is None:
+                seals: list[bytes | None] = [None] * len(puts)
+            elif len(puts) == 1:
+                seals = [self.sealer.seal(puts[0][2], puts[0][0].key, puts[0][1])]
             else:
-                seals = self.sealer.seal_many(kind, [(pub.key, data) for pub, data in puts])
-            for (pub, data), seal in zip(puts, seals, strict=True):
+                seals = self.sealer.seal_tree(role, [(pub.key, data) for pub, data, _ in puts])
+            for (pub, data, _kind), seal in zip(puts, seals, strict=True):
                 pub._put(data, seal, sealed=True)
 
     def latched_table(self, keyexpr: str) -> LatchedTable:

@@ -387,8 +387,9 @@ class ControllerService:
         own keys (for everyone else: the simulated world, recorders, dashboards)."""
         if not commands:
             return
-        self.batch_pub.put(CommandBatch(controller=self.instance, t=t, commands=commands))
-        self.bus.put_many([(self.cmd_pub[cmd.rid], cmd) for cmd in commands])
+        batch = CommandBatch(controller=self.instance, t=t, commands=commands)
+        self.bus.put_many([(self.batch_pub, batch),
+                           *((self.cmd_pub[cmd.rid], cmd) for cmd in commands)])  # fmt: skip
 
     def _publish(self, out: Output, force: bool = False) -> None:
         self._epoch += 1  # states of a step still to be published are older than these

@@ -165,6 +165,11 @@ class Sealer:
         if role is None:
             raise ValueError(f"{items[0][0]}: this process holds no key of a role that "
                              f"writes {kind}")  # fmt: skip
+        return self.seal_tree(role, items)
+
+    def seal_tree(self, role: str, items: list[tuple[str, bytes]]) -> list[bytes]:
+        """:meth:`seal_many` for samples of any kinds ``role`` writes (a command batch and
+        its per-robot views); the reader checks each key's kind against the role."""
         if len(items) > 0xFFFF:
             raise ValueError("seal_many: at most 65535 samples")
         with self._lock:

@@ -229,8 +229,9 @@ class VisionService:
             self.bus.post(self._publish_info)
         poses = self.step.observe(t, sightings, seq)
         # the batch first: the controllers step on it; the per-robot keys are for the rest
-        self.batch_pub.put(PoseBatch(cam=self.cam, seq=seq, t=t, poses=poses))
-        self.bus.put_many([(self.pose_pub[pose.rid], pose) for pose in poses])
+        batch = PoseBatch(cam=self.cam, seq=seq, t=t, poses=poses)
+        self.bus.put_many([(self.batch_pub, batch),
+                           *((self.pose_pub[pose.rid], pose) for pose in poses)])  # fmt: skip
         self.process_ms.append((time.perf_counter() - t0) * 1e3)
         del self.process_ms[:-4096]
 
