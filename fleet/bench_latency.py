@@ -148,11 +148,14 @@ async def _bench(
             controller = _spawn_controller(
                 Path(tmp.name), site, endpoint, fps, ptys, radios, baud, fleet_frames
             )
-            radio_states = bus.inbox(bus.keys.radio_state("*"), RadioState, maxsize=10_000)
-            robot_states = bus.inbox(bus.keys.robot_state("*"), RobotState, maxsize=100_000)
+            # the bench's own readers check no seals: a camera host reads none of these, and
+            # verifying them would load the process whose firmware times the air
+            probe = Bus(s, site)
+            radio_states = probe.inbox(bus.keys.radio_state("*"), RadioState, maxsize=10_000)
+            robot_states = probe.inbox(bus.keys.robot_state("*"), RobotState, maxsize=100_000)
             # every frame of the window answered or not: room for all its commands
-            cmds = bus.inbox(bus.keys.robot_cmd(ids[0]), WheelCommand,
-                             maxsize=int(fps * (duration + 10.0)) + 100)  # fmt: skip
+            cmds = probe.inbox(bus.keys.robot_cmd(ids[0]), WheelCommand,
+                               maxsize=int(fps * (duration + 10.0)) + 100)  # fmt: skip
             try:
                 alive = [("controller", "0"), ("missions", "0")] + [("radio", r) for r in names]
                 for comp, name in alive:
