@@ -401,10 +401,7 @@ class Bus(Trust):
             if pub.type is not None and msg is not None and not isinstance(msg, pub.type):
                 raise TypeError(f"{pub.key}: expected {pub.type!r}, got {type(msg).__name__}")
             kind = self.sealed_kind(pub.key)
-            role = None if kind is None else self.sealer.role_for(kind)
-            if kind is not None and role is None:
-                raise ValueError(f"{pub.key}: this process holds no key of a role that "
-                                 f"writes {kind}")  # fmt: skip
+            role = None if kind is None else self.sealer.signing_role(kind, pub.key)
             pending.setdefault(role, []).append((pub, encode(msg), kind))
         for role, puts in pending.items():  # one tree per signing role
             if role is None:

@@ -55,7 +55,7 @@ from control.messages import (
 from control.params import ControllerParams
 from fleet.bus import Bus, Received, WaitTimeout
 from fleet.poses import PoseBoard
-from fleet.seal import sender_of
+from fleet.seal import NewSenders
 from fleet.stops import on_fleet_stop
 
 __all__ = ["ControllerService", "RobotSetup", "StepRecord"]
@@ -112,7 +112,7 @@ class ControllerService:
         self.frame_latency_ms = Histogram(step=0.1, top=2000.0)  # the whole run, bounded
         self._epoch = 0  # counts the stops and losses published outside the frame steps
         self._gates: dict[str, FrameGate] = {}  # per camera, for its pose batches
-        self._gate_senders: dict[str, set[bytes]] = {}  # per camera, the seal senders seen
+        self._gate_senders: dict[str, NewSenders] = {}  # per camera
         # the core, its gates and the pose board: one owner at a time (a batch's zenoh
         # thread, or the loop); reentrant, as the per-robot path's checks nest
         self._core = threading.RLock()
@@ -186,14 +186,9 @@ class ControllerService:
                     self.bus.refuse(item.key, "too_many_cameras")
                     return
                 gate = self._gates[batch.cam] = FrameGate(self.core.settings)
-            sender = sender_of(item.attachment) if self.bus.sealer is not None else None
-            seen = self._gate_senders.setdefault(batch.cam, set())
-            if sender is not None and sender not in seen:
-                # the first validly sealed batch of a new vision process: it numbers afresh
-                if len(seen) >= 64:
-                    seen.clear()
-                seen.add(sender)
-                gate.reset()
+            senders = self._gate_senders.setdefault(batch.cam, NewSenders())
+            if self.bus.sealer is not None and senders.first(item.attachment):
+                gate.reset()  # a new vision process's first sealed batch: it numbers afresh
             refused = gate.refused
             if gate.newest((batch.seq,), self.clock()) is None:
                 self._log_refused(gate, refused, f"camera {batch.cam}")

@@ -136,14 +136,19 @@ class Sealer:
                 return role
         return None
 
-    def seal(
-        self, kind: str, key: str, payload: bytes, *, deleted: bool = False, extra: bytes = b""
-    ) -> bytes:
-        """The attachment that vouches for ``payload`` on ``key`` (a key of ``kind``)."""
+    def signing_role(self, kind: str, key: str) -> str:
+        """:meth:`role_for`, or ValueError naming ``key`` when this process holds none."""
         role = self.role_for(kind)
         if role is None:
             raise ValueError(f"{key}: this process holds no key of a role that writes {kind} "
                              f"({', '.join(sorted(writers(kind))) or 'none'})")  # fmt: skip
+        return role
+
+    def seal(
+        self, kind: str, key: str, payload: bytes, *, deleted: bool = False, extra: bytes = b""
+    ) -> bytes:
+        """The attachment that vouches for ``payload`` on ``key`` (a key of ``kind``)."""
+        role = self.signing_role(kind, key)
         with self._lock:
             counter = next(self._counter)
         header = _HEADER.pack(MAGIC, SIGNING_ROLES.index(role), self.sender, counter,
@@ -161,11 +166,7 @@ class Sealer:
         cost one signature, not 64)."""
         if len(items) < 2:
             return [self.seal(kind, key, payload) for key, payload in items]
-        role = self.role_for(kind)
-        if role is None:
-            raise ValueError(f"{items[0][0]}: this process holds no key of a role that "
-                             f"writes {kind}")  # fmt: skip
-        return self.seal_tree(role, items)
+        return self.seal_tree(self.signing_role(kind, items[0][0]), items)
 
     def seal_tree(self, role: str, items: list[tuple[str, bytes]]) -> list[bytes]:
         """:meth:`seal_many` for samples of any kinds ``role`` writes (a command batch and
@@ -325,6 +326,25 @@ def sender_of(attachment: bytes | None) -> bytes | None:
     ):  # fmt: skip
         return None
     return _HEADER.unpack(attachment[: _HEADER.size])[2]
+
+
+class NewSenders:
+    """Tells the first validly sealed sample of a sender never seen before (a restarted
+    process, which numbers its frames afresh); bounded, so a flood of senders costs little."""
+
+    def __init__(self, limit: int = 64) -> None:
+        self._seen: set[bytes] = set()
+        self._limit = limit
+
+    def first(self, attachment: bytes | None) -> bool:
+        """Call only for a sample whose seal was checked: this reads it, it does not verify."""
+        sender = sender_of(attachment)
+        if sender is None or sender in self._seen:
+            return False
+        if len(self._seen) >= self._limit:
+            self._seen.clear()
+        self._seen.add(sender)
+        return True
 
 
 class Freshness:

@@ -27,7 +27,7 @@ from common.errors import BadInput
 from control.fleet_core import CoreSettings, FrameGate
 from control.messages import CameraInfo, Obstacle, Pose, PoseBatch
 from fleet.bus import RAW, Bus
-from fleet.seal import extra_of, sender_of
+from fleet.seal import NewSenders, extra_of
 from vision.estimation import EstimatorConfig
 from vision.pipeline import VisionStep, tracker_for
 from vision.sources import SourceError, decode_jpeg, frame_meta, open_source
@@ -74,7 +74,7 @@ class VisionService:
         # max_seq_jump and resync_s; pass the controllers' own), judged on ``clock``
         self.frame_gate = FrameGate(settings)
         self.frames_refused = 0  # frames whose number the gate did not believe
-        self._senders: set[bytes] = set()  # the seal senders of frames seen (fleet.seal)
+        self._senders = NewSenders()  # of the sealed frames (fleet.seal)
         self.obstacles_restored = 0
         self.corrupt = 0
         self.mirrored = False
@@ -158,13 +158,8 @@ class VisionService:
                 continue  # (a delete, or an update that brought no new frame)
             last_item = item
             now = self.clock()
-            sender = sender_of(item.attachment) if self.bus.sealer is not None else None
-            if sender is not None and sender not in self._senders:
-                # the first validly sealed frame of a new camera process: it numbers afresh
-                if len(self._senders) >= 64:
-                    self._senders.clear()
-                self._senders.add(sender)
-                self.reset_frame_gate()
+            if self.bus.sealer is not None and self._senders.first(item.attachment):
+                self.reset_frame_gate()  # a new camera process's first sealed frame
             t, seq = frame_meta(extra_of(item.attachment), now)
             if seq is None:  # no usable number: the next one
                 seq = 0 if gate.last is None else gate.last + 1
